@@ -1,0 +1,138 @@
+//! Tokenizer weights on disk: one safetensors file whose metadata holds the config JSON.
+//! Loading validates the file, the config and every tensor shape before building.
+
+use crate::config::TokenizerConfig;
+use crate::model::VideoTokenizer;
+use crate::params::ShapeRecorder;
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Metadata key of the config JSON.
+const CONFIG_KEY: &str = "dw_tokenizer_config";
+
+/// Names and shapes of every tensor of a model with this config, sorted by name,
+/// without allocating any weights.
+pub fn expected_tensors(cfg: &TokenizerConfig) -> Result<Vec<(String, Shape)>> {
+    let rec = ShapeRecorder::default();
+    VideoTokenizer::new(cfg, rec.var_builder())?;
+    Ok(rec.take())
+}
+
+/// Total number of parameters of a model with this config.
+pub fn parameter_count(cfg: &TokenizerConfig) -> Result<usize> {
+    Ok(expected_tensors(cfg)?.iter().map(|(_, s)| s.elem_count()).sum())
+}
+
+/// Saves `tensors` with the config in the metadata, converted to `dtype` (F16 halves the
+/// size of a shipped model; training checkpoints stay F32).
+pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>, cfg: &TokenizerConfig, dtype: DType) -> Result<()> {
+    let mut converted = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        converted.push((name.clone(), t.to_dtype(dtype)?));
+    }
+    converted.sort_by(|a, b| a.0.cmp(&b.0));
+    let meta = HashMap::from([(CONFIG_KEY.to_string(), serde_json::to_string(cfg)?)]);
+    safetensors::serialize_to_file(converted, Some(meta), path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// Saves the variables of a `VarMap` (what a trainer holds), see `save_tensors`.
+pub fn save_varmap(path: &Path, varmap: &VarMap, cfg: &TokenizerConfig, dtype: DType) -> Result<()> {
+    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
+    let tensors: HashMap<String, Tensor> = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    drop(data);
+    save_tensors(path, &tensors, cfg, dtype)
+}
+
+/// A checkpoint's bytes, parsed: the tensors and the stored config (if any).
+struct Checkpoint {
+    tensors: HashMap<String, Tensor>,
+    config: Option<TokenizerConfig>,
+}
+
+fn read_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading tokenizer checkpoint {}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
+        anyhow::anyhow!(
+            "{} is not a valid safetensors file ({} bytes; truncated or corrupt?): {e}",
+            path.display(),
+            bytes.len()
+        )
+    })?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: unreadable safetensors header: {e}", path.display()))?;
+    drop(st);
+    let config = match meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY)) {
+        Some(json) => Some(
+            serde_json::from_str(json).with_context(|| format!("{}: the stored tokenizer config is invalid", path.display()))?,
+        ),
+        None => None,
+    };
+    let tensors = candle_core::safetensors::load_buffer(&bytes, device)
+        .with_context(|| format!("{}: could not read the tensors", path.display()))?;
+    Ok(Checkpoint { tensors, config })
+}
+
+/// The config stored in a checkpoint, if it has one.
+pub fn read_config(path: &Path) -> Result<Option<TokenizerConfig>> {
+    Ok(read_checkpoint(path, &Device::Cpu)?.config)
+}
+
+/// Lists every way `tensors` fails to fit `cfg`: missing, unexpected, wrong shape.
+fn validate_tensors(tensors: &HashMap<String, Tensor>, cfg: &TokenizerConfig) -> Result<Vec<String>> {
+    let expected = expected_tensors(cfg)?;
+    let mut problems = Vec::new();
+    for (name, shape) in &expected {
+        match tensors.get(name) {
+            None => problems.push(format!("missing tensor {name} {:?}", shape.dims())),
+            Some(t) if t.shape() != shape => {
+                problems.push(format!("tensor {name} has shape {:?}, the config needs {:?}", t.dims(), shape.dims()))
+            }
+            Some(_) => {}
+        }
+    }
+    let known: std::collections::HashSet<&str> = expected.iter().map(|(n, _)| n.as_str()).collect();
+    let mut extra: Vec<&String> = tensors.keys().filter(|k| !known.contains(k.as_str())).collect();
+    extra.sort();
+    problems.extend(extra.into_iter().map(|n| format!("unexpected tensor {n}")));
+    Ok(problems)
+}
+
+/// Loads a tokenizer for `cfg` from `path`, computing in f32 (weights saved in f16 are
+/// widened). Fails, naming the problem, on a file that is not valid safetensors, a stored
+/// config that differs from `cfg`, or tensors that do not fit `cfg`.
+pub fn load(path: &Path, cfg: &TokenizerConfig, device: &Device) -> Result<VideoTokenizer> {
+    let tensors = load_tensors(path, cfg, device)?;
+    VideoTokenizer::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, device))
+}
+
+/// The tensors of a checkpoint, validated against `cfg` (see `load`).
+pub(crate) fn load_tensors(path: &Path, cfg: &TokenizerConfig, device: &Device) -> Result<HashMap<String, Tensor>> {
+    cfg.validate()?;
+    let ckpt = read_checkpoint(path, device)?;
+    if let Some(stored) = &ckpt.config {
+        let diff = stored.differences(cfg);
+        if !diff.is_empty() {
+            bail!("{}: checkpoint config does not match: {}", path.display(), diff.join("; "));
+        }
+    }
+    let problems = validate_tensors(&ckpt.tensors, cfg)?;
+    if !problems.is_empty() {
+        let n = problems.len();
+        let shown: Vec<_> = problems.into_iter().take(8).collect();
+        bail!("{}: {n} tensor(s) do not fit the config: {}", path.display(), shown.join("; "));
+    }
+    Ok(ckpt.tensors)
+}
+
+/// Loads a tokenizer with the config stored in the checkpoint.
+pub fn load_with_stored_config(path: &Path, device: &Device) -> Result<VideoTokenizer> {
+    match read_config(path)? {
+        Some(cfg) => load(path, &cfg, device),
+        None => bail!("{} has no stored tokenizer config; pass one to `load`", path.display()),
+    }
+}

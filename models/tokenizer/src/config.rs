@@ -1,0 +1,192 @@
+//! Architecture config of the temporal-aware VQ tokenizer, with named presets.
+
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+
+/// The architecture: everything that decides the checkpoint's tensor names and shapes.
+/// Loss weights and optimiser settings live in `TrainConfig`, so changing them never
+/// invalidates a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TokenizerConfig {
+    /// Frame height in pixels (a multiple of the downsampling factor).
+    pub image_height: usize,
+    /// Frame width in pixels.
+    pub image_width: usize,
+    /// Width of the first conv level; level i has `channels * channel_mult[i]`.
+    pub channels: usize,
+    /// One entry per resolution level; `len() - 1` stride-2 downsamplings.
+    pub channel_mult: Vec<usize>,
+    /// ResBlocks per level in the encoder (the decoder has one more, as in VQGAN).
+    pub num_res_blocks: usize,
+    /// Width of the latent around the quantizer, where the temporal layers run.
+    pub z_channels: usize,
+    /// Spatial self-attention in the middle blocks (lowest resolution), as in VQGAN.
+    pub mid_attention: bool,
+    /// GroupNorm groups; must divide every channel count.
+    pub norm_groups: usize,
+    /// Number of codebook entries K.
+    pub codebook_size: usize,
+    /// Dimension of a code (the codebook is l2-normalised, LlamaGen style).
+    pub code_dim: usize,
+    /// Causal temporal attention before and after the quantizer (the paper's tokenizer);
+    /// `false` gives the per-frame baseline of the ablation.
+    pub temporal: bool,
+    /// How many frames (including the current one) a temporal layer attends to.
+    pub temporal_window: usize,
+    /// Attention heads of the temporal layers.
+    pub temporal_heads: usize,
+    /// Hidden width of the temporal MLP as a multiple of `z_channels`.
+    pub temporal_mlp_ratio: usize,
+}
+
+impl TokenizerConfig {
+    /// For unit tests: 16x32 frames, downsample 2, runs a training step in milliseconds.
+    pub fn tiny() -> Self {
+        Self {
+            image_height: 16,
+            image_width: 32,
+            channels: 8,
+            channel_mult: vec![1, 2],
+            num_res_blocks: 1,
+            z_channels: 16,
+            mid_attention: true,
+            norm_groups: 4,
+            codebook_size: 64,
+            code_dim: 8,
+            temporal: true,
+            temporal_window: 4,
+            temporal_heads: 2,
+            temporal_mlp_ratio: 2,
+        }
+    }
+
+    /// The shipped default: 64x128 frames -> 8x16 = 128 tokens, 1024 codes, sized so that
+    /// training fits about 6 hours on 2 CPU cores (see the crate docs for the measurement).
+    pub fn small() -> Self {
+        Self {
+            image_height: 64,
+            image_width: 128,
+            channels: 32,
+            channel_mult: vec![1, 2, 2, 4],
+            num_res_blocks: 1,
+            z_channels: 128,
+            mid_attention: true,
+            norm_groups: 8,
+            codebook_size: 1024,
+            code_dim: 32,
+            temporal: true,
+            temporal_window: 8,
+            temporal_heads: 4,
+            temporal_mlp_ratio: 2,
+        }
+    }
+
+    /// The paper's tokenizer (official release): 256x512, downsample 16 -> 16x32 = 512
+    /// tokens, 16384 x 32 codes, LlamaGen VQ-16 trunk, 16-frame temporal window.
+    /// Constructible for parameter counts; far too large to train on a CPU.
+    pub fn paper() -> Self {
+        Self {
+            image_height: 256,
+            image_width: 512,
+            channels: 128,
+            channel_mult: vec![1, 1, 2, 2, 4],
+            num_res_blocks: 2,
+            z_channels: 256,
+            mid_attention: true,
+            norm_groups: 32,
+            codebook_size: 16384,
+            code_dim: 32,
+            temporal: true,
+            temporal_window: 16,
+            temporal_heads: 8,
+            temporal_mlp_ratio: 4,
+        }
+    }
+
+    /// A preset by name: "tiny", "small" or "paper".
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "tiny" => Ok(Self::tiny()),
+            "small" => Ok(Self::small()),
+            "paper" => Ok(Self::paper()),
+            _ => bail!("unknown tokenizer preset {name:?} (expected tiny, small or paper)"),
+        }
+    }
+
+    /// The same architecture without the temporal layers (the per-frame ablation).
+    pub fn per_frame(mut self) -> Self {
+        self.temporal = false;
+        self
+    }
+
+    /// Spatial downsampling factor, 2^(levels - 1).
+    pub fn downsample(&self) -> usize {
+        1 << self.channel_mult.len().saturating_sub(1)
+    }
+
+    /// Latent grid (h, w) per frame.
+    pub fn latent_hw(&self) -> (usize, usize) {
+        (self.image_height / self.downsample(), self.image_width / self.downsample())
+    }
+
+    /// Tokens per frame, h * w.
+    pub fn num_tokens_per_frame(&self) -> usize {
+        let (h, w) = self.latent_hw();
+        h * w
+    }
+
+    /// Checks the divisibility constraints the modules rely on.
+    pub fn validate(&self) -> Result<()> {
+        let ds = self.downsample();
+        if self.channel_mult.is_empty() {
+            bail!("channel_mult must have at least one level");
+        }
+        if self.image_height % ds != 0 || self.image_width % ds != 0 || self.image_height == 0 {
+            bail!(
+                "image {}x{} is not divisible by the downsampling factor {ds} (channel_mult {:?})",
+                self.image_height,
+                self.image_width,
+                self.channel_mult
+            );
+        }
+        for &m in &self.channel_mult {
+            if m == 0 || (self.channels * m) % self.norm_groups != 0 {
+                bail!("channels {} x mult {m} is not divisible by norm_groups {}", self.channels, self.norm_groups);
+            }
+        }
+        if self.z_channels % self.norm_groups != 0 {
+            bail!("z_channels {} is not divisible by norm_groups {}", self.z_channels, self.norm_groups);
+        }
+        if self.codebook_size < 2 || self.code_dim == 0 {
+            bail!("codebook {} x {} is too small", self.codebook_size, self.code_dim);
+        }
+        if self.temporal
+            && (self.temporal_window == 0 || self.temporal_heads == 0 || self.z_channels % self.temporal_heads != 0)
+        {
+            bail!(
+                "temporal layers need window >= 1 and z_channels {} divisible by heads {}",
+                self.z_channels,
+                self.temporal_heads
+            );
+        }
+        Ok(())
+    }
+
+    /// Human-readable list of the fields where `self` (the checkpoint) and `other` differ.
+    pub fn differences(&self, other: &Self) -> Vec<String> {
+        let (a, b) = (serde_json::to_value(self), serde_json::to_value(other));
+        let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) = (a, b) else {
+            return vec!["configs could not be compared".into()];
+        };
+        a.iter()
+            .filter(|(k, v)| b.get(*k) != Some(v))
+            .map(|(k, v)| format!("{k}: checkpoint {v}, requested {}", b.get(k).cloned().unwrap_or_default()))
+            .collect()
+    }
+}
+
+impl Default for TokenizerConfig {
+    fn default() -> Self {
+        Self::small()
+    }
+}

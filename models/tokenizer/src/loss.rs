@@ -1,0 +1,160 @@
+//! Reconstruction losses. The paper trains with Charbonnier + LPIPS + codebook terms;
+//! LPIPS needs a VGG/AlexNet trunk that cannot be fetched offline and is too slow on this
+//! CPU, so the perceptual term here is a structural one: 1 - SSIM with an 11-tap Gaussian
+//! window, computed with two small matmuls per image (exact gradients, no pooling ops:
+//! candle's avg_pool2d has no backward for overlapping windows).
+
+use crate::model::TrainOutput;
+use anyhow::{bail, Result};
+use candle_core::{Tensor, D};
+use serde::{Deserialize, Serialize};
+
+/// Loss weights. The codebook/commitment terms follow VQ-VAE (commitment 0.25).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LossConfig {
+    /// Charbonnier epsilon, in the [-1, 1] pixel scale.
+    pub charbonnier_eps: f64,
+    /// Weight of 1 - SSIM.
+    pub structural_weight: f64,
+    /// Gaussian window of the SSIM statistics: taps (odd) and sigma in pixels.
+    pub ssim_window: usize,
+    pub ssim_sigma: f64,
+    pub codebook_weight: f64,
+    pub commit_weight: f64,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            charbonnier_eps: 1e-3,
+            structural_weight: 0.2,
+            ssim_window: 11,
+            ssim_sigma: 1.5,
+            codebook_weight: 1.0,
+            commit_weight: 0.25,
+        }
+    }
+}
+
+/// The loss terms of one batch (scalar tensors; `total` is the one to backpropagate).
+#[derive(Debug, Clone)]
+pub struct TokenizerLoss {
+    pub charbonnier: Tensor,
+    /// 1 - SSIM.
+    pub structural: Tensor,
+    pub codebook: Tensor,
+    /// Unweighted commitment term.
+    pub commit: Tensor,
+    pub total: Tensor,
+}
+
+/// The same terms as plain numbers, for logs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct LossValues {
+    pub charbonnier: f64,
+    pub structural: f64,
+    pub codebook: f64,
+    pub commit: f64,
+    pub total: f64,
+}
+
+impl TokenizerLoss {
+    /// Losses of a forward pass against the target frames (B, T, 3, H, W).
+    pub fn compute(out: &TrainOutput, target: &Tensor, cfg: &LossConfig) -> Result<Self> {
+        if out.recon.dims() != target.dims() {
+            bail!("reconstruction {:?} and target {:?} differ in shape", out.recon.dims(), target.dims());
+        }
+        let charb = charbonnier(&out.recon, target, cfg.charbonnier_eps)?;
+        let structural = (1.0 - ssim(&out.recon, target, cfg.ssim_window, cfg.ssim_sigma)?)?;
+        let total = (&charb
+            + (&structural * cfg.structural_weight)?
+            + (&out.codebook_loss * cfg.codebook_weight)?
+            + (&out.commit_loss * cfg.commit_weight)?)?;
+        Ok(Self {
+            charbonnier: charb,
+            structural,
+            codebook: out.codebook_loss.clone(),
+            commit: out.commit_loss.clone(),
+            total,
+        })
+    }
+
+    pub fn values(&self) -> Result<LossValues> {
+        let v = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?) };
+        Ok(LossValues {
+            charbonnier: v(&self.charbonnier)?,
+            structural: v(&self.structural)?,
+            codebook: v(&self.codebook)?,
+            commit: v(&self.commit)?,
+            total: v(&self.total)?,
+        })
+    }
+}
+
+/// mean sqrt((x - y)^2 + eps^2), a smooth L1.
+pub fn charbonnier(x: &Tensor, y: &Tensor, eps: f64) -> Result<Tensor> {
+    Ok(((x - y)?.sqr()? + eps * eps)?.sqrt()?.mean_all()?)
+}
+
+/// (out, in) matrix of a valid 1-D Gaussian blur along an axis of length `n`.
+fn blur_matrix(n: usize, window: usize, sigma: f64, like: &Tensor) -> Result<Tensor> {
+    let half = (window / 2) as f64;
+    let taps: Vec<f64> = (0..window).map(|i| (-(i as f64 - half).powi(2) / (2.0 * sigma * sigma)).exp()).collect();
+    let sum: f64 = taps.iter().sum();
+    let out = n + 1 - window;
+    let mut m = vec![0f64; out * n];
+    for o in 0..out {
+        for (j, t) in taps.iter().enumerate() {
+            m[o * n + o + j] = t / sum;
+        }
+    }
+    Ok(Tensor::from_vec(m, (out, n), like.device())?.to_dtype(like.dtype())?)
+}
+
+/// Valid Gaussian blur of (M, H, W) images -> (M, W', H') (transposed; only averaged).
+fn blur(x: &Tensor, bh: &Tensor, bw: &Tensor) -> Result<Tensor> {
+    let (m, h, w) = x.dims3()?;
+    let (wo, ho) = (bw.dim(0)?, bh.dim(0)?);
+    let x = x.reshape((m * h, w))?.matmul(&bw.t()?)?; // (M*H, W')
+    let x = x.reshape((m, h, wo))?.transpose(1, 2)?.reshape((m * wo, h))?; // (M*W', H)
+    Ok(x.matmul(&bh.t()?)?.reshape((m, wo, ho))?)
+}
+
+/// Mean SSIM of images (..., H, W) in [-1, 1] (mapped to [0, 1], standard constants).
+pub fn ssim(x: &Tensor, y: &Tensor, window: usize, sigma: f64) -> Result<Tensor> {
+    let dims = x.dims();
+    if dims.len() < 2 || x.dims() != y.dims() {
+        bail!("ssim: images {:?} and {:?} must have the same (..., H, W) shape", x.dims(), y.dims());
+    }
+    let (h, w) = (dims[dims.len() - 2], dims[dims.len() - 1]);
+    if window % 2 == 0 || h < window || w < window {
+        bail!("ssim: window {window} must be odd and fit the {h}x{w} images");
+    }
+    let x = ((x.reshape(((), h, w))? + 1.0)? * 0.5)?;
+    let y = ((y.reshape(((), h, w))? + 1.0)? * 0.5)?;
+    let m = x.dim(0)?;
+    let (bh, bw) = (blur_matrix(h, window, sigma, &x)?, blur_matrix(w, window, sigma, &x)?);
+    // One blur for the five statistics stacked along the batch axis.
+    let stats = blur(&Tensor::cat(&[&x, &y, &x.sqr()?, &y.sqr()?, &(&x * &y)?], 0)?, &bh, &bw)?;
+    let part = |i: usize| stats.narrow(0, i * m, m);
+    let (mx, my) = (part(0)?, part(1)?);
+    let (mx2, my2, mxy) = (mx.sqr()?, my.sqr()?, (&mx * &my)?);
+    let (vx, vy, cxy) = ((part(2)? - &mx2)?, (part(3)? - &my2)?, (part(4)? - &mxy)?);
+    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
+    let num = (((mxy * 2.0)? + c1)? * ((cxy * 2.0)? + c2)?)?;
+    let den = (((mx2 + my2)? + c1)? * ((vx + vy)? + c2)?)?;
+    Ok((num / den)?.mean_all()?)
+}
+
+/// Mean per-frame PSNR in dB of frames (..., C, H, W) in [-1, 1], peak 1 after mapping
+/// to [0, 1]. `x` and `y` must have at least 3 dims; frames are the leading ones.
+pub fn psnr(x: &Tensor, y: &Tensor) -> Result<f64> {
+    let dims = x.dims();
+    if dims.len() < 3 || x.dims() != y.dims() {
+        bail!("psnr: frames {:?} and {:?} must have the same (..., C, H, W) shape", x.dims(), y.dims());
+    }
+    let per_frame: usize = dims[dims.len() - 3..].iter().product();
+    let mse = ((x - y)? * 0.5)?.sqr()?.reshape(((), per_frame))?.mean(D::Minus1)?;
+    let mse = mse.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
+    Ok(mse.iter().map(|m| -10.0 * m.max(1e-10).log10()).sum::<f64>() / mse.len() as f64)
+}

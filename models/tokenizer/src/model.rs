@@ -1,0 +1,708 @@
+//! DrivingWorld's temporal-aware VQ video tokenizer (arXiv 2412.19505, sec. 3.2): a
+//! VQGAN conv encoder/decoder (Esser et al., arXiv 2012.09841) with a causal temporal
+//! attention layer at every latent position before and after the quantizer, and an
+//! l2-normalised codebook as in LlamaGen (arXiv 2406.06525).
+//!
+//! Differs from the official release: the two temporal layers have their own weights
+//! (the release shares one block), and they use a learned relative-position bias instead
+//! of absolute time embeddings, so a frame's output depends only on the frames inside its
+//! window and not on where the window sits in the clip. That makes one-frame-at-a-time
+//! decoding with a sliding window exact.
+
+use crate::config::TokenizerConfig;
+use crate::ops::{self, ConvSpec};
+use anyhow::{bail, Result};
+use candle_core::{DType, IndexOp, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+const NORM_EPS: f64 = 1e-6;
+/// Logit for masked attention pairs: exp underflows to exactly 0 in f32/f64.
+const MASKED: f32 = -1e9;
+
+/// Conv2d with bias through the im2col kernel of `ops` (fast exact backward on CPU).
+struct Conv2d {
+    weight: Tensor,
+    bias: Tensor,
+    spec: ConvSpec,
+}
+
+impl Conv2d {
+    fn new(c_in: usize, c_out: usize, spec: ConvSpec, vb: VarBuilder) -> Result<Self> {
+        // PyTorch's default conv init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+        let bound = 1.0 / ((c_in * spec.k * spec.k) as f64).sqrt();
+        let init = Init::Uniform { lo: -bound, up: bound };
+        let weight = vb.get_with_hints((c_out, c_in, spec.k, spec.k), "weight", init)?;
+        let bias = vb.get_with_hints(c_out, "bias", Init::Const(0.0))?;
+        Ok(Self { weight, bias, spec })
+    }
+
+    /// (N, C_in, H, W) -> (N, C_out, H', W')
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = ops::conv2d(x, &self.weight, self.spec)?;
+        Ok(y.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)?)
+    }
+}
+
+/// GroupNorm, optionally fused with the SiLU that follows it in every VQGAN ResBlock.
+struct GroupNorm {
+    gamma: Tensor,
+    beta: Tensor,
+    groups: usize,
+}
+
+impl GroupNorm {
+    fn new(c: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
+        let gamma = vb.get_with_hints(c, "weight", Init::Const(1.0))?;
+        let beta = vb.get_with_hints(c, "bias", Init::Const(0.0))?;
+        Ok(Self { gamma, beta, groups })
+    }
+
+    fn forward(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
+        Ok(ops::group_norm(x, &self.gamma, &self.beta, self.groups, NORM_EPS, silu)?)
+    }
+}
+
+struct ResBlock {
+    norm1: GroupNorm,
+    conv1: Conv2d,
+    norm2: GroupNorm,
+    conv2: Conv2d,
+    shortcut: Option<Conv2d>,
+}
+
+impl ResBlock {
+    fn new(c_in: usize, c_out: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
+        let shortcut = match c_in != c_out {
+            true => Some(Conv2d::new(c_in, c_out, ConvSpec::same(1), vb.pp("nin_shortcut"))?),
+            false => None,
+        };
+        Ok(Self {
+            norm1: GroupNorm::new(c_in, groups, vb.pp("norm1"))?,
+            conv1: Conv2d::new(c_in, c_out, ConvSpec::same(3), vb.pp("conv1"))?,
+            norm2: GroupNorm::new(c_out, groups, vb.pp("norm2"))?,
+            conv2: Conv2d::new(c_out, c_out, ConvSpec::same(3), vb.pp("conv2"))?,
+            shortcut,
+        })
+    }
+
+    /// (N, C_in, H, W) -> (N, C_out, H, W)
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.conv1.forward(&self.norm1.forward(x, true)?)?;
+        let h = self.conv2.forward(&self.norm2.forward(&h, true)?)?;
+        let skip = match &self.shortcut {
+            Some(c) => c.forward(x)?,
+            None => x.clone(),
+        };
+        Ok((skip + h)?)
+    }
+}
+
+/// VQGAN's downsampler: pad right/bottom by one, 3x3 conv with stride 2.
+const DOWNSAMPLE: ConvSpec = ConvSpec { k: 3, stride: 2, pad_lo: 0, pad_hi: 1 };
+
+/// (N, C, H, W) -> (N, C, 2H, 2W) by broadcasting. candle's upsample_nearest2d overwrites
+/// accumulated gradients instead of adding them (candle-notes), broadcast sums correctly.
+fn upsample_nearest2x(x: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    let x = x.reshape((n, c, h, 1, w, 1))?.broadcast_as((n, c, h, 2, w, 2))?;
+    Ok(x.reshape((n, c, 2 * h, 2 * w))?)
+}
+
+/// Single-head self-attention over the positions of one frame (VQGAN's AttnBlock).
+struct SpatialAttention {
+    norm: GroupNorm,
+    qkv: Conv2d,
+    proj: Conv2d,
+}
+
+impl SpatialAttention {
+    fn new(c: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            norm: GroupNorm::new(c, groups, vb.pp("norm"))?,
+            qkv: Conv2d::new(c, 3 * c, ConvSpec::same(1), vb.pp("qkv"))?,
+            proj: Conv2d::new(c, c, ConvSpec::same(1), vb.pp("proj_out"))?,
+        })
+    }
+
+    /// (N, C, H, W) -> (N, C, H, W)
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        let qkv = self.qkv.forward(&self.norm.forward(x, false)?)?.reshape((n, 3, c, h * w))?;
+        let q = qkv.i((.., 0))?.transpose(1, 2)?.contiguous()?; // (N, HW, C)
+        let k = qkv.i((.., 1))?.contiguous()?; // (N, C, HW)
+        let v = qkv.i((.., 2))?.contiguous()?; // (N, C, HW)
+        let att = (q.matmul(&k)? * (c as f64).powf(-0.5))?; // (N, HW_q, HW_k)
+        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let out = v.matmul(&att.t()?)?.reshape((n, c, h, w))?; // (N, C, HW_q)
+        Ok((x + self.proj.forward(&out)?)?)
+    }
+}
+
+/// ResBlock, attention, ResBlock at the lowest resolution.
+struct MidBlock {
+    res1: ResBlock,
+    attn: Option<SpatialAttention>,
+    res2: ResBlock,
+}
+
+impl MidBlock {
+    fn new(c: usize, cfg: &TokenizerConfig, vb: VarBuilder) -> Result<Self> {
+        let g = cfg.norm_groups;
+        let attn = match cfg.mid_attention {
+            true => Some(SpatialAttention::new(c, g, vb.pp("attn_1"))?),
+            false => None,
+        };
+        Ok(Self { res1: ResBlock::new(c, c, g, vb.pp("block_1"))?, attn, res2: ResBlock::new(c, c, g, vb.pp("block_2"))? })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = self.res1.forward(x)?;
+        if let Some(a) = &self.attn {
+            h = a.forward(&h)?;
+        }
+        self.res2.forward(&h)
+    }
+}
+
+struct Level {
+    blocks: Vec<ResBlock>,
+    /// Downsample (encoder) or upsample conv (decoder) after the blocks, if any.
+    resample: Option<Conv2d>,
+}
+
+/// Per-frame conv encoder: (N, 3, H, W) -> (N, z_channels, H/ds, W/ds).
+struct Encoder {
+    conv_in: Conv2d,
+    levels: Vec<Level>,
+    mid: MidBlock,
+    norm_out: GroupNorm,
+    conv_out: Conv2d,
+}
+
+impl Encoder {
+    fn new(cfg: &TokenizerConfig, vb: VarBuilder) -> Result<Self> {
+        let (g, nl) = (cfg.norm_groups, cfg.channel_mult.len());
+        let conv_in = Conv2d::new(3, cfg.channels, ConvSpec::same(3), vb.pp("conv_in"))?;
+        let mut c = cfg.channels;
+        let mut levels = Vec::with_capacity(nl);
+        for (i, m) in cfg.channel_mult.iter().enumerate() {
+            let vbl = vb.pp(format!("down.{i}"));
+            let mut blocks = Vec::with_capacity(cfg.num_res_blocks);
+            for j in 0..cfg.num_res_blocks {
+                blocks.push(ResBlock::new(c, cfg.channels * m, g, vbl.pp(format!("block.{j}")))?);
+                c = cfg.channels * m;
+            }
+            let resample = match i + 1 < nl {
+                true => Some(Conv2d::new(c, c, DOWNSAMPLE, vbl.pp("downsample"))?),
+                false => None,
+            };
+            levels.push(Level { blocks, resample });
+        }
+        Ok(Self {
+            conv_in,
+            levels,
+            mid: MidBlock::new(c, cfg, vb.pp("mid"))?,
+            norm_out: GroupNorm::new(c, g, vb.pp("norm_out"))?,
+            conv_out: Conv2d::new(c, cfg.z_channels, ConvSpec::same(3), vb.pp("conv_out"))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = self.conv_in.forward(x)?;
+        for level in &self.levels {
+            for b in &level.blocks {
+                h = b.forward(&h)?;
+            }
+            if let Some(down) = &level.resample {
+                h = down.forward(&h)?;
+            }
+        }
+        let h = self.mid.forward(&h)?;
+        self.conv_out.forward(&self.norm_out.forward(&h, true)?)
+    }
+}
+
+/// Per-frame conv decoder: (N, z_channels, h, w) -> (N, 3, H, W).
+struct Decoder {
+    conv_in: Conv2d,
+    mid: MidBlock,
+    /// In processing order, lowest resolution first.
+    levels: Vec<Level>,
+    norm_out: GroupNorm,
+    conv_out: Conv2d,
+}
+
+impl Decoder {
+    fn new(cfg: &TokenizerConfig, vb: VarBuilder) -> Result<Self> {
+        let g = cfg.norm_groups;
+        let mut c = cfg.channels * cfg.channel_mult[cfg.channel_mult.len() - 1];
+        let conv_in = Conv2d::new(cfg.z_channels, c, ConvSpec::same(3), vb.pp("conv_in"))?;
+        let mid = MidBlock::new(c, cfg, vb.pp("mid"))?;
+        let mut levels = Vec::with_capacity(cfg.channel_mult.len());
+        for (i, m) in cfg.channel_mult.iter().enumerate().rev() {
+            let vbl = vb.pp(format!("up.{i}"));
+            let mut blocks = Vec::with_capacity(cfg.num_res_blocks + 1);
+            for j in 0..cfg.num_res_blocks + 1 {
+                blocks.push(ResBlock::new(c, cfg.channels * m, g, vbl.pp(format!("block.{j}")))?);
+                c = cfg.channels * m;
+            }
+            let resample = match i > 0 {
+                true => Some(Conv2d::new(c, c, ConvSpec::same(3), vbl.pp("upsample"))?),
+                false => None,
+            };
+            levels.push(Level { blocks, resample });
+        }
+        Ok(Self {
+            conv_in,
+            mid,
+            levels,
+            norm_out: GroupNorm::new(c, g, vb.pp("norm_out"))?,
+            conv_out: Conv2d::new(c, 3, ConvSpec::same(3), vb.pp("conv_out"))?,
+        })
+    }
+
+    fn forward(&self, z: &Tensor) -> Result<Tensor> {
+        let mut h = self.mid.forward(&self.conv_in.forward(z)?)?;
+        for level in &self.levels {
+            for b in &level.blocks {
+                h = b.forward(&h)?;
+            }
+            if let Some(up) = &level.resample {
+                h = up.forward(&upsample_nearest2x(&h)?)?;
+            }
+        }
+        self.conv_out.forward(&self.norm_out.forward(&h, true)?)
+    }
+}
+
+/// LayerNorm through `layer_norm_slow`: the fused candle op has no backward (candle-notes).
+struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    fn new(c: usize, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(c, "weight", Init::Const(1.0))?;
+        let bias = vb.get_with_hints(c, "bias", Init::Const(0.0))?;
+        Ok(Self { weight, bias })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)?)
+    }
+}
+
+struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    /// `zero`: output projections of the temporal block start at zero, so the block starts
+    /// as the identity and the per-frame autoencoder trains first.
+    fn new(c_in: usize, c_out: usize, zero: bool, vb: VarBuilder) -> Result<Self> {
+        let bound = 1.0 / (c_in as f64).sqrt();
+        let init = match zero {
+            true => Init::Const(0.0),
+            false => Init::Uniform { lo: -bound, up: bound },
+        };
+        let weight = vb.get_with_hints((c_out, c_in), "weight", init)?;
+        let bias = vb.get_with_hints(c_out, "bias", Init::Const(0.0))?;
+        Ok(Self { weight, bias })
+    }
+
+    /// (..., C_in) -> (..., C_out)
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut dims = x.dims().to_vec();
+        let c_in = dims.pop().unwrap_or(0);
+        let y = x.reshape(((), c_in))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+        dims.push(self.weight.dim(0)?);
+        Ok(y.reshape(dims)?)
+    }
+}
+
+/// Pre-norm transformer block whose attention runs along time at each latent position,
+/// causal and limited to the last `window` frames.
+struct TemporalBlock {
+    norm1: LayerNorm,
+    qkv: Linear,
+    /// (heads, window): logit bias by distance in frames, 0 = the frame itself.
+    rel_bias: Tensor,
+    proj: Linear,
+    norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    heads: usize,
+    window: usize,
+}
+
+impl TemporalBlock {
+    fn new(cfg: &TokenizerConfig, vb: VarBuilder) -> Result<Self> {
+        let (c, heads, window) = (cfg.z_channels, cfg.temporal_heads, cfg.temporal_window);
+        let hidden = c * cfg.temporal_mlp_ratio;
+        Ok(Self {
+            norm1: LayerNorm::new(c, vb.pp("norm1"))?,
+            qkv: Linear::new(c, 3 * c, false, vb.pp("qkv"))?,
+            rel_bias: vb.get_with_hints((heads, window), "rel_bias", Init::Const(0.0))?,
+            proj: Linear::new(c, c, true, vb.pp("proj"))?,
+            norm2: LayerNorm::new(c, vb.pp("norm2"))?,
+            fc1: Linear::new(c, hidden, false, vb.pp("fc1"))?,
+            fc2: Linear::new(hidden, c, true, vb.pp("fc2"))?,
+            heads,
+            window,
+        })
+    }
+
+    /// (B, T, C, h, w) -> (B, T, C, h, w)
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t, c, h, w) = x.dims5()?;
+        let s = x.permute((0, 3, 4, 1, 2))?.reshape((b * h * w, t, c))?; // (S, T, C), S = B*h*w
+        let s = (&s + self.attention(&self.norm1.forward(&s)?)?)?;
+        let mlp = self.fc2.forward(&self.fc1.forward(&self.norm2.forward(&s)?)?.gelu_erf()?)?;
+        let s = (s + mlp)?;
+        Ok(s.reshape((b, h, w, t, c))?.permute((0, 3, 4, 1, 2))?.contiguous()?)
+    }
+
+    /// (S, T, C) -> (S, T, C)
+    fn attention(&self, x: &Tensor) -> Result<Tensor> {
+        let (s, t, c) = x.dims3()?;
+        let hd = c / self.heads;
+        let qkv = self.qkv.forward(x)?.reshape((s, t, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+        let q = qkv.i(0)?.contiguous()?; // (S, H, T, hd)
+        let k = qkv.i(1)?.contiguous()?;
+        let v = qkv.i(2)?.contiguous()?;
+        let att = (q.matmul(&k.t()?)? * (hd as f64).powf(-0.5))?; // (S, H, T_q, T_k)
+        let att = att.broadcast_add(&self.bias(t, att.dtype())?)?;
+        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((s, t, c))?; // (S, T, C)
+        self.proj.forward(&y)
+    }
+
+    /// (H, T, T) logit bias: the learned bias by distance inside the causal window, a large
+    /// negative value elsewhere. Built as rel_bias @ one-hot so its gradient is a matmul.
+    fn bias(&self, t: usize, dtype: DType) -> Result<Tensor> {
+        let (wn, dev) = (self.window, self.rel_bias.device());
+        let mut onehot = vec![0f32; wn * t * t];
+        let mut mask = vec![MASKED; t * t];
+        for i in 0..t {
+            for j in i.saturating_sub(wn - 1)..=i {
+                onehot[(i - j) * t * t + i * t + j] = 1.0;
+                mask[i * t + j] = 0.0;
+            }
+        }
+        let onehot = Tensor::from_vec(onehot, (wn, t * t), dev)?.to_dtype(dtype)?;
+        let mask = Tensor::from_vec(mask, (t, t), dev)?.to_dtype(dtype)?;
+        let bias = self.rel_bias.matmul(&onehot)?.reshape((self.heads, t, t))?;
+        Ok(bias.broadcast_add(&mask)?)
+    }
+}
+
+/// Result of quantizing (N, D, h, w) latents.
+struct Quantized {
+    /// (N, D, h, w) codebook vectors with straight-through gradients to the encoder.
+    z_q: Tensor,
+    /// (N, h, w) u32 code indices.
+    codes: Tensor,
+    /// mean |z_q - sg(z)|^2: moves the codes towards the encoder outputs.
+    codebook_loss: Tensor,
+    /// mean |sg(z_q) - z|^2 (unweighted): keeps the encoder near its codes.
+    commit_loss: Tensor,
+    /// (N*h*w, D) the l2-normalised encoder outputs, detached (for dead-code restarts).
+    latents: Tensor,
+}
+
+fn l2_normalize(x: &Tensor) -> Result<Tensor> {
+    let norm = (x.sqr()?.sum_keepdim(D::Minus1)? + 1e-12)?.sqrt()?;
+    Ok(x.broadcast_div(&norm)?)
+}
+
+/// Nearest-code lookup by cosine similarity in an l2-normalised codebook.
+struct Quantizer {
+    /// (K, D), normalised on use, so restarts and Adam never have to keep it on the sphere.
+    embedding: Tensor,
+}
+
+impl Quantizer {
+    fn new(cfg: &TokenizerConfig, vb: VarBuilder) -> Result<Self> {
+        // Rows of norm ~1 (as LlamaGen, which normalises its init): Adam's step then moves a
+        // code by about lr radians, whatever the codebook size.
+        let init = Init::Randn { mean: 0.0, stdev: (cfg.code_dim as f64).powf(-0.5) };
+        Ok(Self { embedding: vb.get_with_hints((cfg.codebook_size, cfg.code_dim), "embedding", init)? })
+    }
+
+    /// (N, D, h, w) -> Quantized
+    fn forward(&self, z: &Tensor) -> Result<Quantized> {
+        let (n, d, h, w) = z.dims4()?;
+        let zf = l2_normalize(&z.permute((0, 2, 3, 1))?.reshape((n * h * w, d))?)?; // (M, D)
+        let codes = self.nearest(&zf)?; // (M,)
+        let zq = l2_normalize(&self.embedding)?.index_select(&codes, 0)?; // (M, D)
+        let codebook_loss = (&zq - zf.detach())?.sqr()?.mean_all()?;
+        let commit_loss = (zq.detach() - &zf)?.sqr()?.mean_all()?;
+        let st = (&zf + (&zq - &zf)?.detach())?;
+        Ok(Quantized {
+            z_q: st.reshape((n, h, w, d))?.permute((0, 3, 1, 2))?.contiguous()?,
+            codes: codes.reshape((n, h, w))?,
+            codebook_loss,
+            commit_loss,
+            latents: zf.detach(),
+        })
+    }
+
+    /// (M, D) normalised latents -> (M,) u32 indices of the most similar codes.
+    fn nearest(&self, zf: &Tensor) -> Result<Tensor> {
+        let e = l2_normalize(&self.embedding.detach())?;
+        Ok(zf.detach().matmul(&e.t()?)?.argmax(D::Minus1)?)
+    }
+
+    /// (...) u32 codes -> (..., D) normalised codebook vectors.
+    fn lookup(&self, codes: &Tensor) -> Result<Tensor> {
+        let mut dims = codes.dims().to_vec();
+        let e = l2_normalize(&self.embedding)?.index_select(&codes.flatten_all()?, 0)?;
+        dims.push(e.dim(1)?);
+        Ok(e.reshape(dims)?)
+    }
+}
+
+/// Codes of a clip and the codebook vectors they select.
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    /// (B, T, h, w) u32 code indices.
+    pub codes: Tensor,
+    /// (B, T, D, h, w) the codebook vectors (what the decoder consumes).
+    pub quantized: Tensor,
+    /// (B, T, D, h, w) l2-normalised encoder outputs before quantization.
+    pub latents: Tensor,
+}
+
+/// Everything a training step needs from one forward pass.
+#[derive(Debug, Clone)]
+pub struct TrainOutput {
+    /// (B, T, 3, H, W) reconstruction, in [-1, 1] when trained.
+    pub recon: Tensor,
+    /// (B, T, h, w) u32 codes.
+    pub codes: Tensor,
+    /// Scalar: mean squared distance of the selected codes to sg(latents).
+    pub codebook_loss: Tensor,
+    /// Scalar, unweighted: mean squared distance of the latents to sg(codes).
+    pub commit_loss: Tensor,
+    /// (B*T*h*w, D) detached normalised latents, the pool dead codes restart from.
+    pub latents: Tensor,
+}
+
+/// The temporal-aware VQ video tokenizer: frames (B, T, 3, H, W) in [-1, 1] <-> codes
+/// (B, T, h, w). Causal in time: frame t's codes depend on frames <= t only, and so does
+/// the decoding of frame t on codes <= t.
+pub struct VideoTokenizer {
+    cfg: TokenizerConfig,
+    encoder: Encoder,
+    pre_temporal: Option<TemporalBlock>,
+    quant_conv: Conv2d,
+    quantizer: Quantizer,
+    post_quant_conv: Conv2d,
+    post_temporal: Option<TemporalBlock>,
+    decoder: Decoder,
+    dtype: DType,
+}
+
+impl VideoTokenizer {
+    pub fn new(cfg: &TokenizerConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let temporal = |name: &str| -> Result<Option<TemporalBlock>> {
+            match cfg.temporal {
+                true => Ok(Some(TemporalBlock::new(cfg, vb.pp(name))?)),
+                false => Ok(None),
+            }
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            encoder: Encoder::new(cfg, vb.pp("encoder"))?,
+            pre_temporal: temporal("pre_temporal")?,
+            quant_conv: Conv2d::new(cfg.z_channels, cfg.code_dim, ConvSpec::same(1), vb.pp("quant_conv"))?,
+            quantizer: Quantizer::new(cfg, vb.pp("quantizer"))?,
+            post_quant_conv: Conv2d::new(cfg.code_dim, cfg.z_channels, ConvSpec::same(1), vb.pp("post_quant_conv"))?,
+            post_temporal: temporal("post_temporal")?,
+            decoder: Decoder::new(cfg, vb.pp("decoder"))?,
+            dtype: vb.dtype(),
+        })
+    }
+
+    pub fn config(&self) -> &TokenizerConfig {
+        &self.cfg
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    /// The codebook variable (K, D), unnormalised; the trainer restarts dead rows in it.
+    pub fn codebook(&self) -> &Tensor {
+        &self.quantizer.embedding
+    }
+
+    /// Checks frames are (B, T, 3, H, W) in the model's dtype; returns (B, T).
+    fn check_frames(&self, frames: &Tensor) -> Result<(usize, usize)> {
+        let (h, w) = (self.cfg.image_height, self.cfg.image_width);
+        let (b, t) = match *frames.dims() {
+            [b, t, 3, fh, fw] if fh == h && fw == w && t > 0 => (b, t),
+            _ => bail!("expected frames (B, T, 3, {h}, {w}) in [-1, 1], got shape {:?}", frames.dims()),
+        };
+        if frames.dtype() != self.dtype {
+            bail!("frames are {:?} but the tokenizer runs in {:?}", frames.dtype(), self.dtype);
+        }
+        Ok((b, t))
+    }
+
+    /// Checks codes are (B, T, h, w) integers below the codebook size; returns them as u32.
+    fn check_codes(&self, codes: &Tensor) -> Result<Tensor> {
+        let (h, w) = self.cfg.latent_hw();
+        match *codes.dims() {
+            [_, t, ch, cw] if ch == h && cw == w && t > 0 => {}
+            _ => bail!("expected codes (B, T, {h}, {w}), got shape {:?}", codes.dims()),
+        }
+        if codes.dtype().is_float() {
+            bail!("codes must be integers, got {:?}", codes.dtype());
+        }
+        let codes = codes.to_dtype(DType::U32)?;
+        let max = codes.flatten_all()?.max(0)?.to_scalar::<u32>()? as usize;
+        if max >= self.cfg.codebook_size {
+            bail!("code {max} is out of range for a codebook of {}", self.cfg.codebook_size);
+        }
+        Ok(codes)
+    }
+
+    /// (B, T, 3, H, W) -> (B*T, D, h, w) pre-quantization latents.
+    fn encode_latents(&self, frames: &Tensor, b: usize, t: usize) -> Result<Tensor> {
+        let (h, w) = (self.cfg.image_height, self.cfg.image_width);
+        let z = self.encoder.forward(&frames.reshape((b * t, 3, h, w))?)?; // (B*T, Cz, h, w)
+        let z = match &self.pre_temporal {
+            Some(tb) => {
+                let (_, c, lh, lw) = z.dims4()?;
+                tb.forward(&z.reshape((b, t, c, lh, lw))?)?.reshape((b * t, c, lh, lw))?
+            }
+            None => z,
+        };
+        self.quant_conv.forward(&z)
+    }
+
+    /// (B*T, D, h, w) code vectors -> (B*T, Cz, h, w) decoder input.
+    fn pre_decoder(&self, zq: &Tensor, b: usize, t: usize) -> Result<Tensor> {
+        let z = self.post_quant_conv.forward(zq)?;
+        match &self.post_temporal {
+            Some(tb) => {
+                let (_, c, lh, lw) = z.dims4()?;
+                Ok(tb.forward(&z.reshape((b, t, c, lh, lw))?)?.reshape((b * t, c, lh, lw))?)
+            }
+            None => Ok(z),
+        }
+    }
+
+    /// Frames (B, T, 3, H, W) in [-1, 1] -> codes. Frames beyond the temporal window are
+    /// masked out, so a long clip gives exactly the codes of a sliding window.
+    pub fn encode(&self, frames: &Tensor) -> Result<Encoded> {
+        let (b, t) = self.check_frames(frames)?;
+        let q = self.quantizer.forward(&self.encode_latents(frames, b, t)?)?;
+        let (lh, lw) = self.cfg.latent_hw();
+        let d = self.cfg.code_dim;
+        let codes = q.codes.reshape((b, t, lh, lw))?;
+        let quantized = self.quantizer.lookup(&codes)?.permute((0, 1, 4, 2, 3))?.contiguous()?;
+        let latents = q.latents.reshape((b, t, lh, lw, d))?.permute((0, 1, 4, 2, 3))?.contiguous()?;
+        Ok(Encoded { codes, quantized, latents })
+    }
+
+    /// Codes (B, T, h, w) -> frames (B, T, 3, H, W).
+    pub fn decode_codes(&self, codes: &Tensor) -> Result<Tensor> {
+        let codes = self.check_codes(codes)?;
+        let (b, t, lh, lw) = codes.dims4()?;
+        let zq = self.quantizer.lookup(&codes)?.permute((0, 1, 4, 2, 3))?; // (B, T, D, h, w)
+        let zq = zq.reshape((b * t, self.cfg.code_dim, lh, lw))?;
+        let recon = self.decoder.forward(&self.pre_decoder(&zq, b, t)?)?;
+        Ok(recon.reshape((b, t, 3, self.cfg.image_height, self.cfg.image_width))?)
+    }
+
+    /// Codes (B, T, h, w) of a window ending at the newest frame -> that frame (B, 3, H, W).
+    /// Runs the conv decoder on the last frame only: the streaming decode of a world model.
+    pub fn decode_last(&self, codes: &Tensor) -> Result<Tensor> {
+        let codes = self.check_codes(codes)?;
+        let (b, t, lh, lw) = codes.dims4()?;
+        let zq = self.quantizer.lookup(&codes)?.permute((0, 1, 4, 2, 3))?;
+        let zq = zq.reshape((b * t, self.cfg.code_dim, lh, lw))?;
+        let z = self.pre_decoder(&zq, b, t)?; // (B*T, Cz, h, w)
+        let (_, c, _, _) = z.dims4()?;
+        let last = z.reshape((b, t, c, lh, lw))?.i((.., t - 1))?.contiguous()?;
+        self.decoder.forward(&last)
+    }
+
+    /// One differentiable pass: encode, quantize with straight-through gradients, decode.
+    pub fn forward_train(&self, frames: &Tensor) -> Result<TrainOutput> {
+        let (b, t) = self.check_frames(frames)?;
+        let q = self.quantizer.forward(&self.encode_latents(frames, b, t)?)?;
+        let recon = self.decoder.forward(&self.pre_decoder(&q.z_q, b, t)?)?;
+        let (lh, lw) = self.cfg.latent_hw();
+        Ok(TrainOutput {
+            recon: recon.reshape((b, t, 3, self.cfg.image_height, self.cfg.image_width))?,
+            codes: q.codes.reshape((b, t, lh, lw))?,
+            codebook_loss: q.codebook_loss,
+            commit_loss: q.commit_loss,
+            latents: q.latents,
+        })
+    }
+
+    /// Code usage of a batch of codes (any shape) from this tokenizer.
+    pub fn codebook_usage(&self, codes: &Tensor) -> Result<crate::usage::CodeUsage> {
+        crate::usage::CodeUsage::from_codes(codes, self.cfg.codebook_size)
+    }
+}
+
+#[cfg(test)]
+mod probe {
+    use super::*;
+    use std::time::Instant;
+    fn t<F: FnMut() -> Result<()>>(name: &str, mut f: F) -> Result<()> {
+        f()?;
+        let s = Instant::now();
+        for _ in 0..3 {
+            f()?;
+        }
+        println!("{name}: {:.1} ms", s.elapsed().as_secs_f64() * 1e3 / 3.0);
+        Ok(())
+    }
+    #[test]
+    #[ignore]
+    fn probe_parts() -> Result<()> {
+        let dev = candle_core::Device::Cpu;
+        let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (8, 64, 32, 64), &dev)?)?;
+        t("upsample fwd", || { upsample_nearest2x(&x)?; Ok(()) })?;
+        t("upsample fwd+bwd", || { upsample_nearest2x(&x)?.sum_all()?.backward()?; Ok(()) })?;
+        let b = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., 64, &dev)?)?;
+        t("bias fwd", || { x.broadcast_add(&b.reshape((1, (), 1, 1))?)?; Ok(()) })?;
+        t("bias fwd+bwd", || { x.broadcast_add(&b.reshape((1, (), 1, 1))?)?.sum_all()?.backward()?; Ok(()) })?;
+        t("add fwd+bwd", || { (x.as_tensor() + x.as_tensor())?.sum_all()?.backward()?; Ok(()) })?;
+        let img = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (2, 4, 3, 64, 128), &dev)?)?;
+        let tgt = Tensor::randn(0f32, 1., (2, 4, 3, 64, 128), &dev)?;
+        t("ssim fwd+bwd", || { crate::loss::ssim(&img, &tgt, 11, 1.5)?.backward()?; Ok(()) })?;
+        t("charb fwd+bwd", || { crate::loss::charbonnier(&img, &tgt, 1e-3)?.backward()?; Ok(()) })?;
+        let cfg = TokenizerConfig::small();
+        let vm = candle_nn::VarMap::new();
+        let vb = crate::params::seeded_var_builder(&vm, 0, DType::F32, &dev);
+        let tb = TemporalBlock::new(&cfg, vb.pp("t"))?;
+        let z = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (2, 4, 128, 8, 16), &dev)?)?;
+        t("temporal fwd", || { tb.forward(&z)?; Ok(()) })?;
+        t("temporal fwd+bwd", || { tb.forward(&z)?.sum_all()?.backward()?; Ok(()) })?;
+        let enc = Encoder::new(&cfg, vb.pp("e"))?;
+        let f = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (8, 3, 64, 128), &dev)?)?;
+        t("encoder fwd", || { enc.forward(&f)?; Ok(()) })?;
+        t("encoder fwd+bwd", || { enc.forward(&f)?.sum_all()?.backward()?; Ok(()) })?;
+        let dec = Decoder::new(&cfg, vb.pp("d"))?;
+        let zz = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (8, 128, 8, 16), &dev)?)?;
+        t("decoder fwd", || { dec.forward(&zz)?; Ok(()) })?;
+        t("decoder fwd+bwd", || { dec.forward(&zz)?.sum_all()?.backward()?; Ok(()) })?;
+        let rb = ResBlock::new(64, 64, 8, vb.pp("r"))?;
+        t("resblock64@32x64 fwd", || { rb.forward(&x)?; Ok(()) })?;
+        t("resblock64@32x64 fwd+bwd", || { rb.forward(&x)?.sum_all()?.backward()?; Ok(()) })?;
+        let at = SpatialAttention::new(128, 8, vb.pp("a"))?;
+        let za = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (8, 128, 8, 16), &dev)?)?;
+        t("attn fwd+bwd", || { at.forward(&za)?.sum_all()?.backward()?; Ok(()) })?;
+        Ok(())
+    }
+}

@@ -1,0 +1,826 @@
+//! CPU kernels with hand-written backward passes, for the two places where candle 0.11.1
+//! is too slow for training on a 2-core machine: conv2d (its input gradient runs through a
+//! direct-loop conv_transpose2d at ~14 GFLOP/s) and group norm (a chain of ~10 elementwise
+//! passes each way).
+//!
+//! Both ops fall back to candle's own (correct, slower) implementations on other devices
+//! and dtypes, so CUDA/Metal users still get a working model. Every kernel here is checked
+//! against finite differences and against the candle reference in the tests at the bottom.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// Geometry of a square-kernel convolution with possibly asymmetric zero padding
+/// (VQGAN's downsampler pads by (0, 1) before a stride-2 conv).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct ConvSpec {
+    pub k: usize,
+    pub stride: usize,
+    pub pad_lo: usize,
+    pub pad_hi: usize,
+}
+
+impl ConvSpec {
+    /// A `k`x`k` "same" convolution with stride 1 (odd `k`).
+    pub fn same(k: usize) -> Self {
+        Self { k, stride: 1, pad_lo: k / 2, pad_hi: k / 2 }
+    }
+}
+
+/// Conv2d of `x` (N, C_in, H, W) with `w` (C_out, C_in, k, k), no bias.
+pub(crate) fn conv2d(x: &Tensor, w: &Tensor, spec: ConvSpec) -> Result<Tensor> {
+    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+        x.contiguous()?.apply_op2(&w.contiguous()?, Conv2dIm2col { spec })
+    } else if spec.pad_lo == spec.pad_hi {
+        x.conv2d(w, spec.pad_lo, spec.stride, 1, 1)
+    } else {
+        let x = x
+            .pad_with_zeros(2, spec.pad_lo, spec.pad_hi)?
+            .pad_with_zeros(3, spec.pad_lo, spec.pad_hi)?;
+        x.conv2d(w, 0, spec.stride, 1, 1)
+    }
+}
+
+/// Element types the kernels run in: f32 for training, f64 for gradient checks.
+trait Elem:
+    Copy
+    + Send
+    + Sync
+    + 'static
+    + std::ops::AddAssign
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+{
+    const ZERO: Self;
+    const ONE: Self;
+    fn from_f64(v: f64) -> Self;
+    fn to_f64(self) -> f64;
+    fn exp(self) -> Self;
+}
+
+macro_rules! impl_elem {
+    ($t:ty) => {
+        impl Elem for $t {
+            const ZERO: Self = 0.0;
+            const ONE: Self = 1.0;
+            fn from_f64(v: f64) -> Self {
+                v as $t
+            }
+            fn to_f64(self) -> f64 {
+                self as f64
+            }
+            fn exp(self) -> Self {
+                <$t>::exp(self)
+            }
+        }
+    };
+}
+impl_elem!(f32);
+impl_elem!(f64);
+
+/// A row-major (or transposed, through the strides) matrix view for `gemm_into`.
+struct MatRef<'a, T> {
+    data: &'a [T],
+    rs: usize,
+    cs: usize,
+}
+
+/// dst (m, n) [+]= lhs (m, k) * rhs (k, n); dst is row-major with row stride `dst_rs`.
+fn gemm_into<T: Elem>(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [T],
+    dst_rs: usize,
+    lhs: MatRef<T>,
+    rhs: MatRef<T>,
+    accumulate: bool,
+    par: Parallelism,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    // The bounds gemm will touch; checked here so the unsafe call below cannot go out of range.
+    assert!((m - 1) * dst_rs + n <= dst.len(), "gemm dst out of range");
+    if k > 0 {
+        assert!((m - 1) * lhs.rs + (k - 1) * lhs.cs < lhs.data.len(), "gemm lhs out of range");
+        assert!((k - 1) * rhs.rs + (n - 1) * rhs.cs < rhs.data.len(), "gemm rhs out of range");
+    }
+    // SAFETY: all three matrices are in bounds (asserted above) and dst does not alias them.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            T::ONE,
+            T::ONE,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// Frames go to rayon threads one each when there are enough of them; otherwise gemm
+/// threads inside each product (small gemms lose to thread overhead, see candle-notes).
+fn split_frames(n: usize) -> (bool, Parallelism) {
+    let threads = rayon::current_num_threads();
+    if threads > 1 && n >= threads {
+        (true, Parallelism::None)
+    } else if threads > 1 {
+        (false, Parallelism::Rayon(threads))
+    } else {
+        (false, Parallelism::None)
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Geom {
+    n: usize,
+    c_in: usize,
+    c_out: usize,
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    spec: ConvSpec,
+}
+
+impl Geom {
+    fn new(spec: ConvSpec, (n, c_in, h, w): (usize, usize, usize, usize), c_out: usize) -> Result<Self> {
+        let (hp, wp) = (h + spec.pad_lo + spec.pad_hi, w + spec.pad_lo + spec.pad_hi);
+        if spec.stride == 0 || spec.k == 0 || hp < spec.k || wp < spec.k {
+            bail!("conv2d: input {h}x{w} padded by {spec:?} is smaller than the kernel");
+        }
+        let oh = (hp - spec.k) / spec.stride + 1;
+        let ow = (wp - spec.k) / spec.stride + 1;
+        Ok(Self { n, c_in, c_out, h, w, oh, ow, spec })
+    }
+    fn ckk(&self) -> usize {
+        self.c_in * self.spec.k * self.spec.k
+    }
+    fn hw(&self) -> usize {
+        self.h * self.w
+    }
+    fn ohw(&self) -> usize {
+        self.oh * self.ow
+    }
+    /// A 1x1 stride-1 unpadded conv needs no im2col: the input frame is the column matrix.
+    fn pointwise(&self) -> bool {
+        self.spec.k == 1 && self.spec.stride == 1 && self.spec.pad_lo == 0 && self.spec.pad_hi == 0
+    }
+    /// For output row `oy` and kernel row `ky`, the input row, if inside the image.
+    fn in_row(&self, oy: usize, ky: usize) -> Option<usize> {
+        (oy * self.spec.stride + ky).checked_sub(self.spec.pad_lo).filter(|&iy| iy < self.h)
+    }
+    /// For stride 1 and kernel column `kx`: the output columns [lo, hi) that read inside
+    /// the image (possibly empty), and the input column read by `lo`.
+    fn valid_cols(&self, kx: usize) -> (usize, usize, usize) {
+        let lo = self.spec.pad_lo.saturating_sub(kx).min(self.ow);
+        let hi = (self.w + self.spec.pad_lo).saturating_sub(kx).min(self.ow).max(lo);
+        (lo, hi, (lo + kx).saturating_sub(self.spec.pad_lo))
+    }
+}
+
+/// col (C_in*k*k, OH*OW) from one input frame x (C_in, H, W); row index (c, ky, kx).
+fn im2col<T: Elem>(g: &Geom, x: &[T], col: &mut [T]) {
+    let (k, s, ow, ohw) = (g.spec.k, g.spec.stride, g.ow, g.ohw());
+    for ci in 0..g.c_in {
+        let plane = &x[ci * g.hw()..(ci + 1) * g.hw()];
+        for ky in 0..k {
+            for kx in 0..k {
+                let row = &mut col[((ci * k + ky) * k + kx) * ohw..][..ohw];
+                let (lo, hi, src0) = g.valid_cols(kx);
+                for oy in 0..g.oh {
+                    let dst = &mut row[oy * ow..(oy + 1) * ow];
+                    let Some(iy) = g.in_row(oy, ky) else {
+                        dst.fill(T::ZERO);
+                        continue;
+                    };
+                    let src = &plane[iy * g.w..(iy + 1) * g.w];
+                    if s == 1 {
+                        dst[..lo].fill(T::ZERO);
+                        dst[hi..].fill(T::ZERO);
+                        if hi > lo {
+                            dst[lo..hi].copy_from_slice(&src[src0..src0 + hi - lo]);
+                        }
+                    } else {
+                        for (ox, d) in dst.iter_mut().enumerate() {
+                            *d = (ox * s + kx)
+                                .checked_sub(g.spec.pad_lo)
+                                .filter(|&ix| ix < g.w)
+                                .map_or(T::ZERO, |ix| src[ix]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The adjoint of `im2col`: scatter-add col (C_in*k*k, OH*OW) into gx (C_in, H, W).
+fn col2im<T: Elem>(g: &Geom, col: &[T], gx: &mut [T]) {
+    let (k, s, ow, ohw) = (g.spec.k, g.spec.stride, g.ow, g.ohw());
+    for ci in 0..g.c_in {
+        let plane = &mut gx[ci * g.hw()..(ci + 1) * g.hw()];
+        for ky in 0..k {
+            for kx in 0..k {
+                let row = &col[((ci * k + ky) * k + kx) * ohw..][..ohw];
+                let (lo, hi, src0) = g.valid_cols(kx);
+                for oy in 0..g.oh {
+                    let Some(iy) = g.in_row(oy, ky) else { continue };
+                    let src = &row[oy * ow..(oy + 1) * ow];
+                    let dst = &mut plane[iy * g.w..(iy + 1) * g.w];
+                    if s == 1 {
+                        if hi > lo {
+                            for (d, &v) in dst[src0..src0 + hi - lo].iter_mut().zip(&src[lo..hi]) {
+                                *d += v;
+                            }
+                        }
+                    } else {
+                        for (ox, &v) in src.iter().enumerate() {
+                            if let Some(ix) = (ox * s + kx).checked_sub(g.spec.pad_lo).filter(|&ix| ix < g.w) {
+                                dst[ix] += v;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// y (N, C_out, OH*OW): per frame y_f = W (C_out, C_in*k*k) * col_f.
+fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
+    let (ckk, ohw, fx) = (g.ckk(), g.ohw(), g.c_in * g.hw());
+    let mut y = vec![T::ZERO; g.n * g.c_out * ohw];
+    let (par_frames, par) = split_frames(g.n);
+    let frame = |(f, yf): (usize, &mut [T])| {
+        let xf = &x[f * fx..(f + 1) * fx];
+        let buf;
+        let col: &[T] = if g.pointwise() {
+            xf
+        } else {
+            let mut b = vec![T::ZERO; ckk * ohw];
+            im2col(g, xf, &mut b);
+            buf = b;
+            &buf
+        };
+        let lhs = MatRef { data: w, rs: ckk, cs: 1 };
+        let rhs = MatRef { data: col, rs: ohw, cs: 1 };
+        gemm_into((g.c_out, ohw, ckk), yf, ohw, lhs, rhs, false, par);
+    };
+    if par_frames {
+        y.par_chunks_mut(g.c_out * ohw).enumerate().for_each(frame);
+    } else {
+        y.chunks_mut(g.c_out * ohw).enumerate().for_each(frame);
+    }
+    y
+}
+
+/// gx (N, C_in, H, W): per frame col2im(W^T * gy_f).
+fn conv_bwd_input<T: Elem>(g: &Geom, gy: &[T], w: &[T]) -> Vec<T> {
+    let (ckk, ohw, fx) = (g.ckk(), g.ohw(), g.c_in * g.hw());
+    let mut gx = vec![T::ZERO; g.n * fx];
+    let (par_frames, par) = split_frames(g.n);
+    let frame = |(f, gxf): (usize, &mut [T])| {
+        let gyf = &gy[f * g.c_out * ohw..(f + 1) * g.c_out * ohw];
+        let lhs = MatRef { data: w, rs: 1, cs: ckk };
+        let rhs = MatRef { data: gyf, rs: ohw, cs: 1 };
+        if g.pointwise() {
+            gemm_into((ckk, ohw, g.c_out), gxf, ohw, lhs, rhs, false, par);
+        } else {
+            let mut gcol = vec![T::ZERO; ckk * ohw];
+            gemm_into((ckk, ohw, g.c_out), &mut gcol, ohw, lhs, rhs, false, par);
+            col2im(g, &gcol, gxf);
+        }
+    };
+    if par_frames {
+        gx.par_chunks_mut(fx).enumerate().for_each(frame);
+    } else {
+        gx.chunks_mut(fx).enumerate().for_each(frame);
+    }
+    gx
+}
+
+/// gw (C_out, C_in*k*k) = sum over frames of gy_f * col_f^T.
+fn conv_bwd_weight<T: Elem>(g: &Geom, x: &[T], gy: &[T]) -> Vec<T> {
+    let (ckk, ohw, fx) = (g.ckk(), g.ohw(), g.c_in * g.hw());
+    let (par_frames, par) = split_frames(g.n);
+    let frame = |mut acc: Vec<T>, f: usize| {
+        let xf = &x[f * fx..(f + 1) * fx];
+        let buf;
+        let col: &[T] = if g.pointwise() {
+            xf
+        } else {
+            let mut b = vec![T::ZERO; ckk * ohw];
+            im2col(g, xf, &mut b);
+            buf = b;
+            &buf
+        };
+        let lhs = MatRef { data: &gy[f * g.c_out * ohw..(f + 1) * g.c_out * ohw], rs: ohw, cs: 1 };
+        let rhs = MatRef { data: col, rs: 1, cs: ohw };
+        gemm_into((g.c_out, ckk, ohw), &mut acc, ckk, lhs, rhs, true, par);
+        acc
+    };
+    let zeros = || vec![T::ZERO; g.c_out * ckk];
+    let add = |mut a: Vec<T>, b: Vec<T>| {
+        a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
+        a
+    };
+    if par_frames {
+        (0..g.n).into_par_iter().fold(zeros, frame).reduce(zeros, add)
+    } else {
+        (0..g.n).fold(zeros(), frame)
+    }
+}
+
+/// The contiguous data of a storage, or an error if the layout is strided.
+fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    if !l.is_contiguous() {
+        bail!("custom op expects contiguous inputs, got strides {:?}", l.stride());
+    }
+    let data = s.as_slice::<T>()?;
+    Ok(&data[l.start_offset()..l.start_offset() + l.shape().elem_count()])
+}
+
+/// Runs `f` on the two storages in f32 or f64.
+macro_rules! dispatch2 {
+    ($s1:expr, $l1:expr, $s2:expr, $l2:expr, $f:expr) => {
+        match ($s1, $s2) {
+            (CpuStorage::F32(_), CpuStorage::F32(_)) => {
+                CpuStorage::F32($f(slice::<f32>($s1, $l1)?, slice::<f32>($s2, $l2)?))
+            }
+            (CpuStorage::F64(_), CpuStorage::F64(_)) => {
+                CpuStorage::F64($f(slice::<f64>($s1, $l1)?, slice::<f64>($s2, $l2)?))
+            }
+            (a, b) => bail!("custom op: unsupported dtypes {:?} and {:?}", a.dtype(), b.dtype()),
+        }
+    };
+}
+
+fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
+    match l.shape().dims() {
+        &[a, b, c, d] => Ok((a, b, c, d)),
+        d => bail!("{what}: expected a rank-4 tensor, got shape {d:?}"),
+    }
+}
+
+/// Conv2d as im2col + gemm, with an input gradient that is also a gemm (+ col2im).
+struct Conv2dIm2col {
+    spec: ConvSpec,
+}
+
+impl CustomOp2 for Conv2dIm2col {
+    fn name(&self) -> &'static str {
+        "conv2d-im2col"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let xd = dims4(l1, "conv2d input")?;
+        let (c_out, c_in, kh, kw) = dims4(l2, "conv2d kernel")?;
+        if c_in != xd.1 || kh != self.spec.k || kw != self.spec.k {
+            bail!("conv2d: input {:?} does not match kernel {:?} for {:?}", l1.dims(), l2.dims(), self.spec);
+        }
+        let g = Geom::new(self.spec, xd, c_out)?;
+        let out = dispatch2!(s1, l1, s2, l2, |x, w| conv_fwd(&g, x, w));
+        Ok((out, Shape::from((g.n, c_out, g.oh, g.ow))))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _y: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (_, _, h, wd) = x.dims4()?;
+        let gy = gy.contiguous()?;
+        let gx = gy.apply_op2_no_bwd(w, &ConvInputGrad { spec: self.spec, h, w: wd })?;
+        let gw = x.apply_op2_no_bwd(&gy, &ConvWeightGrad { spec: self.spec })?;
+        Ok((Some(gx), Some(gw)))
+    }
+}
+
+/// (gy (N, C_out, OH, OW), w) -> gx (N, C_in, h, w).
+struct ConvInputGrad {
+    spec: ConvSpec,
+    h: usize,
+    w: usize,
+}
+
+impl CustomOp2 for ConvInputGrad {
+    fn name(&self) -> &'static str {
+        "conv2d-im2col-input-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c_out, _, _) = dims4(l1, "conv2d output grad")?;
+        let (_, c_in, _, _) = dims4(l2, "conv2d kernel")?;
+        let g = Geom::new(self.spec, (n, c_in, self.h, self.w), c_out)?;
+        let out = dispatch2!(s1, l1, s2, l2, |gy, w| conv_bwd_input(&g, gy, w));
+        Ok((out, Shape::from((n, c_in, self.h, self.w))))
+    }
+}
+
+/// (x (N, C_in, H, W), gy (N, C_out, OH, OW)) -> gw (C_out, C_in, k, k).
+struct ConvWeightGrad {
+    spec: ConvSpec,
+}
+
+impl CustomOp2 for ConvWeightGrad {
+    fn name(&self) -> &'static str {
+        "conv2d-im2col-weight-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let xd = dims4(l1, "conv2d input")?;
+        let (_, c_out, _, _) = dims4(l2, "conv2d output grad")?;
+        let g = Geom::new(self.spec, xd, c_out)?;
+        let out = dispatch2!(s1, l1, s2, l2, |x, gy| conv_bwd_weight(&g, x, gy));
+        Ok((out, Shape::from((c_out, xd.1, self.spec.k, self.spec.k))))
+    }
+}
+
+/// Group norm of `x` (N, C, H, W) with per-channel `gamma`, `beta` (C), optionally followed
+/// by SiLU (the VQGAN ResBlock always applies them together).
+pub(crate) fn group_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, groups: usize, eps: f64, silu: bool) -> Result<Tensor> {
+    let (_, c, _, _) = x.dims4()?;
+    if groups == 0 || c % groups != 0 {
+        bail!("group norm: {c} channels do not split into {groups} groups");
+    }
+    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+        return x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, GroupNormOp { groups, eps, silu });
+    }
+    let (n, c, h, w) = x.dims4()?;
+    let xg = x.reshape((n, groups, (c / groups) * h * w))?;
+    let xg = xg.broadcast_sub(&xg.mean_keepdim(2)?)?;
+    let var = xg.sqr()?.mean_keepdim(2)?;
+    let xhat = xg.broadcast_div(&(var + eps)?.sqrt()?)?.reshape((n, c, h, w))?;
+    let y = xhat
+        .broadcast_mul(&gamma.reshape((1, c, 1, 1))?)?
+        .broadcast_add(&beta.reshape((1, c, 1, 1))?)?;
+    if silu {
+        y.silu()
+    } else {
+        Ok(y)
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct GnGeom {
+    n: usize,
+    c: usize,
+    hw: usize,
+    groups: usize,
+    eps: f64,
+    silu: bool,
+}
+
+impl GnGeom {
+    fn cg(&self) -> usize {
+        self.c / self.groups
+    }
+    fn group_len(&self) -> usize {
+        self.cg() * self.hw
+    }
+}
+
+/// Mean and 1/std of one group, two-pass in f64.
+fn gn_stats<T: Elem>(xg: &[T], eps: f64) -> (f64, f64) {
+    let m = xg.len() as f64;
+    let mean = xg.iter().map(|v| v.to_f64()).sum::<f64>() / m;
+    let var = xg.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / m;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+fn sigmoid<T: Elem>(v: T) -> T {
+    T::ONE / (T::ONE + (T::ZERO - v).exp())
+}
+
+fn gn_fwd<T: Elem>(p: &GnGeom, x: &[T], gamma: &[T], beta: &[T]) -> Vec<T> {
+    let (cg, hw) = (p.cg(), p.hw);
+    let mut y = vec![T::ZERO; x.len()];
+    y.par_chunks_mut(p.group_len()).enumerate().for_each(|(ng, yg)| {
+        let xg = &x[ng * p.group_len()..(ng + 1) * p.group_len()];
+        let (mean, rstd) = gn_stats(xg, p.eps);
+        for cl in 0..cg {
+            let ch = (ng % p.groups) * cg + cl;
+            let a = gamma[ch].to_f64() * rstd;
+            let (a, b) = (T::from_f64(a), T::from_f64(beta[ch].to_f64() - mean * a));
+            let (xs, ys) = (&xg[cl * hw..(cl + 1) * hw], &mut yg[cl * hw..(cl + 1) * hw]);
+            for (yv, &xv) in ys.iter_mut().zip(xs) {
+                let v = xv * a + b;
+                *yv = if p.silu { v * sigmoid(v) } else { v };
+            }
+        }
+    });
+    y
+}
+
+/// Packed gradients [gx (N*C*H*W) | ggamma (C) | gbeta (C)], since a custom op has one output.
+fn gn_bwd<T: Elem>(p: &GnGeom, x: &[T], gamma: &[T], beta: &[T], gout: &[T]) -> Vec<T> {
+    let (cg, hw, len) = (p.cg(), p.hw, p.group_len());
+    let mut out = vec![T::ZERO; x.len() + 2 * p.c];
+    let (gx, gparams) = out.split_at_mut(x.len());
+    // Per (n, channel): (sum dy, sum dy * xhat), reduced over n afterwards.
+    let mut part = vec![(0f64, 0f64); p.n * p.c];
+    gx.par_chunks_mut(len).zip(part.par_chunks_mut(cg)).enumerate().for_each(|(ng, (gxg, partg))| {
+        let xg = &x[ng * len..(ng + 1) * len];
+        let gog = &gout[ng * len..(ng + 1) * len];
+        let (mean, rstd) = gn_stats(xg, p.eps);
+        let (mut s1, mut s2) = (0f64, 0f64);
+        for (cl, pc) in partg.iter_mut().enumerate() {
+            let ch = (ng % p.groups) * cg + cl;
+            let (gam, bet) = (gamma[ch], beta[ch]);
+            let (a, b) = (T::from_f64(rstd), T::from_f64(-mean * rstd));
+            let (mut c1, mut c2) = (0f64, 0f64);
+            for i in cl * hw..(cl + 1) * hw {
+                let xhat = xg[i] * a + b;
+                let dy = if p.silu {
+                    let y = gam * xhat + bet;
+                    let s = sigmoid(y);
+                    gog[i] * s * (T::ONE + y * (T::ONE - s))
+                } else {
+                    gog[i]
+                };
+                let (dyf, xf) = (dy.to_f64(), xhat.to_f64());
+                c1 += dyf;
+                c2 += dyf * xf;
+                gxg[i] = dy * gam; // dxhat, finished in the second pass
+            }
+            *pc = (c1, c2);
+            s1 += c1 * gam.to_f64();
+            s2 += c2 * gam.to_f64();
+        }
+        let m = len as f64;
+        let (m1, m2) = (T::from_f64(s1 / m), T::from_f64(s2 / m));
+        let (a, b, r) = (T::from_f64(rstd), T::from_f64(-mean * rstd), T::from_f64(rstd));
+        for (g, &xv) in gxg.iter_mut().zip(xg) {
+            let xhat = xv * a + b;
+            *g = r * (*g - m1 - xhat * m2);
+        }
+    });
+    let (ggamma, gbeta) = gparams.split_at_mut(p.c);
+    for ch in 0..p.c {
+        let (mut sb, mut sg) = (0f64, 0f64);
+        for n in 0..p.n {
+            let (c1, c2) = part[n * p.c + ch];
+            sb += c1;
+            sg += c2;
+        }
+        gbeta[ch] = T::from_f64(sb);
+        ggamma[ch] = T::from_f64(sg);
+    }
+    out
+}
+
+/// Runs `f` on three storages in f32 or f64.
+macro_rules! dispatch3 {
+    ($s:expr, $f:expr) => {{
+        let [(s1, l1), (s2, l2), (s3, l3)] = $s;
+        match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32($f(
+                slice::<f32>(s1, l1)?,
+                slice::<f32>(s2, l2)?,
+                slice::<f32>(s3, l3)?,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64($f(
+                slice::<f64>(s1, l1)?,
+                slice::<f64>(s2, l2)?,
+                slice::<f64>(s3, l3)?,
+            )),
+            s => bail!("custom op: unsupported dtype {:?}", s.dtype()),
+        }
+    }};
+}
+
+struct GroupNormOp {
+    groups: usize,
+    eps: f64,
+    silu: bool,
+}
+
+impl GroupNormOp {
+    fn geom(&self, l: &Layout) -> Result<GnGeom> {
+        let (n, c, h, w) = dims4(l, "group norm input")?;
+        Ok(GnGeom { n, c, hw: h * w, groups: self.groups, eps: self.eps, silu: self.silu })
+    }
+}
+
+impl CustomOp3 for GroupNormOp {
+    fn name(&self) -> &'static str {
+        "group-norm-silu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let p = self.geom(l1)?;
+        if l2.shape().elem_count() != p.c || l3.shape().elem_count() != p.c {
+            bail!("group norm: {} channels but gamma {:?}, beta {:?}", p.c, l2.dims(), l3.dims());
+        }
+        let out = dispatch3!([(s1, l1), (s2, l2), (s3, l3)], |x, g, b| gn_fwd(&p, x, g, b));
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let c = gamma.elem_count();
+        let params = Tensor::cat(&[gamma.flatten_all()?, beta.flatten_all()?], 0)?;
+        let packed = x.apply_op3_no_bwd(&params, &grad.contiguous()?, &GroupNormBwd { fwd: *self })?;
+        let gx = packed.narrow(0, 0, x.elem_count())?.reshape(x.shape())?;
+        let gg = packed.narrow(0, x.elem_count(), c)?.reshape(gamma.shape())?;
+        let gb = packed.narrow(0, x.elem_count() + c, c)?.reshape(beta.shape())?;
+        Ok((Some(gx), Some(gg), Some(gb)))
+    }
+}
+
+impl Clone for GroupNormOp {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl Copy for GroupNormOp {}
+
+/// (x, [gamma | beta], grad_out) -> packed gradients, see `gn_bwd`.
+struct GroupNormBwd {
+    fwd: GroupNormOp,
+}
+
+impl CustomOp3 for GroupNormBwd {
+    fn name(&self) -> &'static str {
+        "group-norm-silu-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let p = self.fwd.geom(l1)?;
+        let out = dispatch3!([(s1, l1), (s2, l2), (s3, l3)], |x: &[_], gb: &[_], go: &[_]| {
+            gn_bwd(&p, x, &gb[..p.c], &gb[p.c..], go)
+        });
+        Ok((out, Shape::from(l1.shape().elem_count() + 2 * p.c)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testutil::{check_grads, project, randn, var};
+
+    const SPECS: [ConvSpec; 4] = [
+        ConvSpec { k: 3, stride: 1, pad_lo: 1, pad_hi: 1 },
+        ConvSpec { k: 1, stride: 1, pad_lo: 0, pad_hi: 0 },
+        ConvSpec { k: 3, stride: 2, pad_lo: 0, pad_hi: 1 },
+        ConvSpec { k: 3, stride: 1, pad_lo: 0, pad_hi: 0 },
+    ];
+
+    /// candle's own conv, the reference (correct but slow backward).
+    fn reference(x: &Tensor, w: &Tensor, s: ConvSpec) -> Result<Tensor> {
+        let x = x.pad_with_zeros(2, s.pad_lo, s.pad_hi)?.pad_with_zeros(3, s.pad_lo, s.pad_hi)?;
+        x.conv2d(w, 0, s.stride, 1, 1)
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f64>().unwrap()
+    }
+
+    #[test]
+    fn conv_matches_candle_forward_and_backward() -> anyhow::Result<()> {
+        // n = 1 runs the gemm-threaded path, n = 3 the frame-parallel one. Square inputs:
+        // candle's own conv2d backward takes the output padding of both axes from the height,
+        // which breaks for strided convs on inputs whose height and width differ in parity.
+        for (i, spec) in SPECS.iter().enumerate() {
+            for n in [1, 3] {
+                let x = var(&[n, 3, 7, 7], 1.0, i as u64)?;
+                let w = var(&[4, 3, spec.k, spec.k], 0.5, 10 + i as u64)?;
+                let ours = conv2d(&x, &w, *spec)?;
+                let theirs = reference(&x, &w, *spec)?;
+                assert_eq!(ours.dims(), theirs.dims(), "{spec:?}");
+                assert!(max_diff(&ours, &theirs) < 1e-12, "{spec:?} forward");
+                let g1 = project(&ours, 3)?.backward()?;
+                let g2 = project(&theirs, 3)?.backward()?;
+                for t in [x.as_tensor(), w.as_tensor()] {
+                    let d = max_diff(g1.get(t).unwrap(), g2.get(t).unwrap());
+                    assert!(d < 1e-10, "{spec:?} n={n}: gradient differs from candle's by {d}");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn conv_gradients_match_finite_differences() -> anyhow::Result<()> {
+        for (i, spec) in SPECS.iter().enumerate() {
+            let x = var(&[2, 3, 6, 5], 1.0, 20 + i as u64)?;
+            let w = var(&[2, 3, spec.k, spec.k], 0.5, 30 + i as u64)?;
+            let f = || Ok(project(&conv2d(&x, &w, *spec)?, 4)?);
+            check_grads(&format!("conv {spec:?}"), &[&x, &w], &f, 40)?;
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn conv_f32_matches_f64() -> anyhow::Result<()> {
+        let x = randn(&[2, 8, 9, 12], 1)?;
+        let w = (randn(&[5, 8, 3, 3], 2)? * 0.2)?;
+        let spec = SPECS[0];
+        let y64 = conv2d(&x, &w, spec)?;
+        let y32 = conv2d(&x.to_dtype(DType::F32)?, &w.to_dtype(DType::F32)?, spec)?;
+        assert!(max_diff(&y64, &y32.to_dtype(DType::F64)?) < 1e-4);
+        Ok(())
+    }
+
+    #[test]
+    fn group_norm_matches_reference_and_finite_differences() -> anyhow::Result<()> {
+        for silu in [false, true] {
+            let x = var(&[2, 6, 3, 4], 2.0, 40)?;
+            let gamma = candle_core::Var::from_tensor(&((randn(&[6], 41)? * 0.5)? + 1.0)?)?;
+            let beta = var(&[6], 0.5, 42)?;
+            let ours = group_norm(&x, &gamma, &beta, 3, 1e-6, silu)?;
+            // The composite path is what non-CPU devices run; it is built from ops whose
+            // gradients candle gets right, so it doubles as the reference here.
+            let xg = x.reshape((2, 3, 24))?;
+            let xc = xg.broadcast_sub(&xg.mean_keepdim(2)?)?;
+            let var_ = xc.sqr()?.mean_keepdim(2)?;
+            let xhat = xc.broadcast_div(&(var_ + 1e-6)?.sqrt()?)?.reshape((2, 6, 3, 4))?;
+            let r = xhat
+                .broadcast_mul(&gamma.reshape((1, 6, 1, 1))?)?
+                .broadcast_add(&beta.reshape((1, 6, 1, 1))?)?;
+            let r = if silu { r.silu()? } else { r };
+            assert!(max_diff(&ours, &r) < 1e-12);
+            let f = || Ok(project(&group_norm(&x, &gamma, &beta, 3, 1e-6, silu)?, 5)?);
+            check_grads(&format!("group norm silu={silu}"), &[&x, &gamma, &beta], &f, 40)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod probe {
+    use super::*;
+    use candle_core::{Device, Var};
+    use std::time::Instant;
+
+    fn t<F: FnMut() -> Result<()>>(name: &str, n: usize, mut f: F) -> Result<()> {
+        f()?;
+        let s = Instant::now();
+        for _ in 0..n {
+            f()?;
+        }
+        println!("{name}: {:.1} ms", s.elapsed().as_secs_f64() * 1e3 / n as f64);
+        Ok(())
+    }
+
+    #[test]
+    #[ignore]
+    fn probe_speed() -> Result<()> {
+        let dev = Device::Cpu;
+        for &(b, c, h, w) in &[(8usize, 32usize, 64usize, 128usize), (8, 64, 32, 64), (8, 128, 16, 32), (1, 32, 64, 128)] {
+            let x = Var::from_tensor(&Tensor::randn(0f32, 1., (b, c, h, w), &dev)?)?;
+            let k = Var::from_tensor(&Tensor::randn(0f32, 0.1, (c, c, 3, 3), &dev)?)?;
+            let gy = Tensor::randn(0f32, 1., (b, c, h, w), &dev)?;
+            let flops = 2.0 * 9.0 * (c * c * b * h * w) as f64;
+            println!("shape {b}x{c}x{h}x{w}: {:.2} GFLOP per conv", flops / 1e9);
+            t("candle fwd", 3, || { x.as_tensor().conv2d(&k, 1, 1, 1, 1)?; Ok(()) })?;
+            t("candle fwd+bwd", 3, || { let y = x.as_tensor().conv2d(&k, 1, 1, 1, 1)?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
+            t("ours fwd", 3, || { conv2d(&x, &k, ConvSpec::same(3))?; Ok(()) })?;
+            t("ours fwd+bwd", 3, || { let y = conv2d(&x, &k, ConvSpec::same(3))?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
+            let g = Var::from_tensor(&Tensor::ones(c, DType::F32, &dev)?)?;
+            let be = Var::from_tensor(&Tensor::zeros(c, DType::F32, &dev)?)?;
+            let gn = candle_nn::GroupNorm::new(g.as_tensor().clone(), be.as_tensor().clone(), c, 8, 1e-6)?;
+            use candle_core::Module;
+            t("candle gn+silu fwd", 3, || { gn.forward(&x)?.silu()?; Ok(()) })?;
+            t("candle gn+silu fwd+bwd", 3, || { let y = gn.forward(&x)?.silu()?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
+            t("ours gn+silu fwd", 3, || { group_norm(&x, &g, &be, 8, 1e-6, true)?; Ok(()) })?;
+            t("ours gn+silu fwd+bwd", 3, || { let y = group_norm(&x, &g, &be, 8, 1e-6, true)?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
+        }
+        Ok(())
+    }
+}

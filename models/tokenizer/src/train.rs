@@ -1,0 +1,432 @@
+//! One training step of the tokenizer: AdamW with warm-up + cosine decay, global-norm
+//! gradient clipping, code-usage tracking with dead-code restarts, and exact resume.
+//!
+//! AdamW is implemented here rather than taken from candle_nn: candle's keeps its moments
+//! private, and an exact `--resume` needs them saved; restarting a code also has to clear
+//! that code's moments.
+
+use crate::checkpoint;
+use crate::config::TokenizerConfig;
+use crate::loss::{psnr, LossConfig, LossValues, TokenizerLoss};
+use crate::model::VideoTokenizer;
+use crate::params::seeded_var_builder;
+use crate::usage::CodeUsage;
+use anyhow::{bail, Context, Result};
+use candle_core::{backprop::GradStore, DType, Device, Tensor, Var, D};
+use candle_nn::VarMap;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+use std::time::Instant;
+
+/// Name of the codebook variable (no weight decay, restarts).
+const CODEBOOK: &str = "quantizer.embedding";
+
+/// Optimiser, schedule and code-restart settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Peak learning rate, reached after the warm-up.
+    pub lr: f64,
+    /// Final learning rate of the cosine decay.
+    pub min_lr: f64,
+    pub warmup_steps: usize,
+    /// Length of the cosine schedule; later steps stay at `min_lr`.
+    pub total_steps: usize,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub adam_eps: f64,
+    /// Decoupled weight decay on conv/linear weights (not norms, biases or the codebook).
+    pub weight_decay: f64,
+    /// Gradients are rescaled when their global l2 norm exceeds this (0 = no clipping).
+    pub grad_clip: f64,
+    pub loss: LossConfig,
+    /// Check for dead codes every this many steps (0 = never restart).
+    pub restart_every: usize,
+    /// No restarts after this fraction of `total_steps`, so the codebook settles.
+    pub restart_until: f64,
+    /// Decay of the per-code usage average (per step).
+    pub usage_decay: f64,
+    /// A code is dead when its average use falls below this fraction of the uniform rate
+    /// (tokens per step / codebook size).
+    pub dead_fraction: f64,
+    /// Seed of the initial weights and of the restart sampling.
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            lr: 4e-4,
+            min_lr: 4e-5,
+            warmup_steps: 300,
+            total_steps: 20_000,
+            beta1: 0.9,
+            beta2: 0.99,
+            adam_eps: 1e-8,
+            weight_decay: 0.0,
+            grad_clip: 1.0,
+            loss: LossConfig::default(),
+            restart_every: 100,
+            restart_until: 0.8,
+            usage_decay: 0.99,
+            dead_fraction: 0.03,
+            seed: 0,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Learning rate at `step` (0-based): linear warm-up, then cosine to `min_lr`.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let decay_steps = self.total_steps.saturating_sub(self.warmup_steps).max(1);
+        let p = ((step - self.warmup_steps) as f64 / decay_steps as f64).min(1.0);
+        self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * p).cos())
+    }
+}
+
+/// What one step did.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StepStats {
+    /// Steps completed, including this one.
+    pub step: usize,
+    pub lr: f64,
+    pub loss: LossValues,
+    /// Mean per-frame PSNR (dB) of the reconstruction.
+    pub psnr: f64,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Perplexity of the codes in this batch.
+    pub perplexity: f64,
+    /// Fraction of the codebook used in this batch.
+    pub batch_usage: f64,
+    /// Fraction of codes whose running usage is above the dead threshold.
+    pub active_codes: f64,
+    /// Codes restarted after this step.
+    pub restarted: usize,
+    pub ms: f64,
+}
+
+struct AdamParam {
+    name: String,
+    var: Var,
+    m: Tensor,
+    v: Tensor,
+    decay: bool,
+}
+
+/// AdamW (Loshchilov & Hutter) with bias correction and decoupled weight decay.
+struct AdamW {
+    params: Vec<AdamParam>,
+    t: usize,
+}
+
+impl AdamW {
+    fn new(varmap: &VarMap) -> Result<Self> {
+        let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
+        let mut params = Vec::with_capacity(data.len());
+        for (name, var) in data.iter() {
+            let decay = var.rank() >= 2 && name != CODEBOOK;
+            let m = var.zeros_like()?;
+            params.push(AdamParam { name: name.clone(), var: var.clone(), v: m.clone(), m, decay });
+        }
+        params.sort_by(|a, b| a.name.cmp(&b.name));
+        Ok(Self { params, t: 0 })
+    }
+
+    /// Global l2 norm of the gradients.
+    fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+        let mut sq = 0f64;
+        for p in &self.params {
+            if let Some(g) = grads.get(p.var.as_tensor()) {
+                sq += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+            }
+        }
+        Ok(sq.sqrt())
+    }
+
+    fn step(&mut self, grads: &GradStore, lr: f64, grad_scale: f64, tc: &TrainConfig) -> Result<()> {
+        self.t += 1;
+        let (b1, b2) = (tc.beta1, tc.beta2);
+        let (c1, c2) = (1.0 - b1.powi(self.t as i32), 1.0 - b2.powi(self.t as i32));
+        for p in &mut self.params {
+            let Some(g) = grads.get(p.var.as_tensor()) else { continue };
+            let g = (g * grad_scale)?;
+            p.m = ((&p.m * b1)? + (&g * (1.0 - b1))?)?;
+            p.v = ((&p.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let update = ((&p.m / c1)? / ((&p.v / c2)?.sqrt()? + tc.adam_eps)?)?;
+            let mut w = p.var.as_tensor().clone();
+            if p.decay && tc.weight_decay > 0.0 {
+                w = (w * (1.0 - lr * tc.weight_decay))?;
+            }
+            p.var.set(&(w - (update * lr)?)?)?;
+        }
+        Ok(())
+    }
+
+    /// Clears the moments of the given rows of a (rows, ...) parameter.
+    fn reset_rows(&mut self, name: &str, rows: &[usize]) -> Result<()> {
+        let Some(p) = self.params.iter_mut().find(|p| p.name == name) else {
+            bail!("optimizer has no parameter {name}");
+        };
+        let n = p.m.dim(0)?;
+        let mut keep = vec![1f32; n];
+        rows.iter().for_each(|&r| keep[r] = 0.0);
+        let mut shape = vec![1; p.m.rank()];
+        shape[0] = n;
+        let keep = Tensor::from_vec(keep, shape, p.m.device())?.to_dtype(p.m.dtype())?;
+        p.m = p.m.broadcast_mul(&keep)?;
+        p.v = p.v.broadcast_mul(&keep)?;
+        Ok(())
+    }
+
+    fn moments(&self) -> HashMap<String, Tensor> {
+        let mut out = HashMap::new();
+        for p in &self.params {
+            out.insert(format!("m/{}", p.name), p.m.clone());
+            out.insert(format!("v/{}", p.name), p.v.clone());
+        }
+        out
+    }
+
+    fn load_moments(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
+        for p in &mut self.params {
+            for (key, slot) in [(format!("m/{}", p.name), &mut p.m), (format!("v/{}", p.name), &mut p.v)] {
+                let t = tensors.get(&key).with_context(|| format!("optimizer state lacks {key}"))?;
+                if t.shape() != slot.shape() {
+                    bail!("optimizer state {key} has shape {:?}, expected {:?}", t.dims(), slot.dims());
+                }
+                *slot = t.to_dtype(slot.dtype())?.to_device(slot.device())?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The small JSON part of a training checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainerState {
+    config: TokenizerConfig,
+    train: TrainConfig,
+    step: usize,
+    adam_t: usize,
+    usage_ema: Vec<f64>,
+}
+
+/// Owns the variables, the model built on them and the optimiser state.
+pub struct Trainer {
+    model: VideoTokenizer,
+    varmap: VarMap,
+    opt: AdamW,
+    cfg: TokenizerConfig,
+    train: TrainConfig,
+    step: usize,
+    /// Running average of how often each code is used per step.
+    usage_ema: Vec<f64>,
+}
+
+impl Trainer {
+    /// A fresh model initialised from `train.seed`, in f32 on `device`.
+    pub fn new(cfg: &TokenizerConfig, train: &TrainConfig, device: &Device) -> Result<Self> {
+        let varmap = VarMap::new();
+        let model = VideoTokenizer::new(cfg, seeded_var_builder(&varmap, train.seed, DType::F32, device))?;
+        let opt = AdamW::new(&varmap)?;
+        Ok(Self {
+            model,
+            varmap,
+            opt,
+            cfg: cfg.clone(),
+            train: train.clone(),
+            step: 0,
+            usage_ema: Vec::new(),
+        })
+    }
+
+    pub fn model(&self) -> &VideoTokenizer {
+        &self.model
+    }
+
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    pub fn config(&self) -> &TokenizerConfig {
+        &self.cfg
+    }
+
+    pub fn train_config(&self) -> &TrainConfig {
+        &self.train
+    }
+
+    /// Steps completed.
+    pub fn steps_done(&self) -> usize {
+        self.step
+    }
+
+    /// Number of trainable parameters.
+    pub fn parameter_count(&self) -> usize {
+        self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// Fraction of codes whose running usage is above the dead threshold.
+    pub fn active_codes(&self) -> f64 {
+        if self.usage_ema.is_empty() {
+            return 1.0;
+        }
+        let th = self.dead_threshold();
+        self.usage_ema.iter().filter(|&&u| u >= th).count() as f64 / self.usage_ema.len() as f64
+    }
+
+    fn tokens_per_step(&self, frames: usize) -> f64 {
+        (frames * self.cfg.num_tokens_per_frame()) as f64
+    }
+
+    fn dead_threshold(&self) -> f64 {
+        // usage_ema is kept in units of the uniform rate, see `track_usage`.
+        self.train.dead_fraction
+    }
+
+    /// One optimisation step on frames (B, T, 3, H, W) in [-1, 1].
+    pub fn step(&mut self, frames: &Tensor) -> Result<StepStats> {
+        let start = Instant::now();
+        let out = self.model.forward_train(frames)?;
+        let loss = TokenizerLoss::compute(&out, frames, &self.train.loss)?;
+        let grads = loss.total.backward()?;
+        let grad_norm = self.opt.grad_norm(&grads)?;
+        if !grad_norm.is_finite() {
+            bail!("step {}: gradient norm is {grad_norm}; loss {:?}", self.step, loss.values()?);
+        }
+        let scale = match self.train.grad_clip > 0.0 && grad_norm > self.train.grad_clip {
+            true => self.train.grad_clip / grad_norm,
+            false => 1.0,
+        };
+        let lr = self.train.lr_at(self.step);
+        self.opt.step(&grads, lr, scale, &self.train)?;
+        self.step += 1;
+
+        let usage = CodeUsage::from_codes(&out.codes, self.cfg.codebook_size)?;
+        self.track_usage(&usage, frames.dims()[0] * frames.dims()[1]);
+        let restart_window = (self.train.total_steps as f64 * self.train.restart_until) as usize;
+        let restarted = match self.train.restart_every > 0
+            && self.step % self.train.restart_every == 0
+            && self.step <= restart_window
+        {
+            true => self.restart_dead_codes(&out.latents)?,
+            false => 0,
+        };
+        Ok(StepStats {
+            step: self.step,
+            lr,
+            loss: loss.values()?,
+            psnr: psnr(&out.recon.detach(), frames)?,
+            grad_norm,
+            perplexity: usage.perplexity(),
+            batch_usage: usage.usage_fraction(),
+            active_codes: self.active_codes(),
+            restarted,
+            ms: start.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    /// Updates the running usage, in units of the uniform rate (1.0 = used as often as
+    /// if all codes were equally likely), so the dead threshold is batch-size independent.
+    fn track_usage(&mut self, usage: &CodeUsage, frames: usize) {
+        let uniform = self.tokens_per_step(frames) / self.cfg.codebook_size as f64;
+        if self.usage_ema.is_empty() {
+            self.usage_ema = vec![1.0; self.cfg.codebook_size];
+        }
+        let d = self.train.usage_decay;
+        for (e, &c) in self.usage_ema.iter_mut().zip(&usage.counts) {
+            *e = d * *e + (1.0 - d) * c as f64 / uniform;
+        }
+    }
+
+    /// Restart rule: every code whose running usage is below `dead_fraction` of the
+    /// uniform rate is moved onto one of this batch's latents, chosen at random among
+    /// the worst-quantized half of the batch (where the codebook lacks coverage); its Adam
+    /// moments are cleared and its usage reset to the uniform rate (a grace period).
+    /// Returns the number of codes restarted.
+    pub fn restart_dead_codes(&mut self, latents: &Tensor) -> Result<usize> {
+        let th = self.dead_threshold();
+        let dead: Vec<usize> = (0..self.usage_ema.len()).filter(|&i| self.usage_ema[i] < th).collect();
+        if dead.is_empty() {
+            return Ok(0);
+        }
+        let codebook = self.model.codebook();
+        let (k, d) = codebook.dims2()?;
+        let latents = latents.to_dtype(DType::F32)?;
+        let raw = codebook.detach().to_dtype(DType::F32)?;
+        let e = raw.broadcast_div(&(raw.sqr()?.sum_keepdim(D::Minus1)? + 1e-12)?.sqrt()?)?;
+        let best = latents.matmul(&e.t()?)?.max(D::Minus1)?.to_vec1::<f32>()?; // (M,)
+        let mut order: Vec<usize> = (0..best.len()).collect();
+        order.sort_by(|&a, &b| best[a].total_cmp(&best[b]));
+        let mut pool: Vec<usize> = order[..order.len().div_ceil(2)].to_vec();
+        let mut rng = ChaCha8Rng::seed_from_u64(self.train.seed ^ (self.step as u64).wrapping_mul(0x9e37_79b9));
+        pool.shuffle(&mut rng);
+        let n = dead.len().min(pool.len());
+        let rows = latents.to_vec2::<f32>()?;
+        let mut table = raw.flatten_all()?.to_vec1::<f32>()?;
+        for (&code, &src) in dead[..n].iter().zip(&pool[..n]) {
+            table[code * d..(code + 1) * d].copy_from_slice(&rows[src]);
+            self.usage_ema[code] = 1.0;
+        }
+        let var = self.codebook_var()?;
+        var.set(&Tensor::from_vec(table, (k, d), var.device())?.to_dtype(var.dtype())?)?;
+        self.opt.reset_rows(CODEBOOK, &dead[..n])?;
+        Ok(n)
+    }
+
+    fn codebook_var(&self) -> Result<Var> {
+        let data = self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
+        data.get(CODEBOOK).cloned().with_context(|| format!("no variable {CODEBOOK}"))
+    }
+
+    /// Writes `model.safetensors` (f32 weights + config), `optimizer.safetensors` (Adam
+    /// moments) and `trainer.json` (step, configs, code usage) into `dir`.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        checkpoint::save_varmap(&dir.join("model.safetensors"), &self.varmap, &self.cfg, DType::F32)?;
+        candle_core::safetensors::save(&self.opt.moments(), dir.join("optimizer.safetensors"))?;
+        let state = TrainerState {
+            config: self.cfg.clone(),
+            train: self.train.clone(),
+            step: self.step,
+            adam_t: self.opt.t,
+            usage_ema: self.usage_ema.clone(),
+        };
+        std::fs::write(dir.join("trainer.json"), serde_json::to_string_pretty(&state)?)?;
+        Ok(())
+    }
+
+    /// Continues from a `save` directory exactly where it stopped (same weights, moments,
+    /// step and usage statistics; restarts are seeded by step, so they replay too).
+    pub fn resume(dir: &Path, device: &Device) -> Result<Self> {
+        let json = std::fs::read_to_string(dir.join("trainer.json"))
+            .with_context(|| format!("reading {}", dir.join("trainer.json").display()))?;
+        let state: TrainerState =
+            serde_json::from_str(&json).with_context(|| format!("{}: invalid trainer.json", dir.display()))?;
+        let mut tr = Self::new(&state.config, &state.train, device)?;
+        let tensors = checkpoint::load_tensors(&dir.join("model.safetensors"), &state.config, device)?;
+        for (name, var) in tr.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.iter() {
+            let t = tensors.get(name).with_context(|| format!("checkpoint lacks {name}"))?;
+            var.set(&t.to_dtype(var.dtype())?)?;
+        }
+        let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
+            .with_context(|| format!("reading {}", dir.join("optimizer.safetensors").display()))?;
+        tr.opt.load_moments(&moments)?;
+        tr.opt.t = state.adam_t;
+        tr.step = state.step;
+        tr.usage_ema = state.usage_ema;
+        Ok(tr)
+    }
+
+    /// Writes the weights for shipping (e.g. `DType::F16`), loadable with `checkpoint::load`.
+    pub fn export(&self, path: &Path, dtype: DType) -> Result<()> {
+        checkpoint::save_varmap(path, &self.varmap, &self.cfg, dtype)
+    }
+}
