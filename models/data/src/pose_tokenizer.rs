@@ -153,14 +153,17 @@ pub struct PoseTokenizerConfig {
 }
 
 impl PoseTokenizerConfig {
-    /// Defaults for the bundled world at 10 Hz, to be retuned from its measured spread.
-    /// dx: 128 bins of 1/32 m from 0 (up to ~4 m per step = 40 m/s); dy: 65 bins of
-    /// 1/128 m centred (+-0.25 m); yaw: 255 bins over +-8 degrees centred.
+    /// Defaults for the bundled world at 10 Hz, from its measured spread (1240 steps of
+    /// `data make --clips 40 --frames 32 --seed 3`: dx 0..2.21 m, dy -0.011..0.014 m,
+    /// dyaw -2.6..2.2 deg; 3600 policy steps in the world tests reach 3.9 deg).
+    /// dx: 128 bins of 2.5 cm from 0 (up to 3.2 m per step = 32 m/s); dy: 33 bins of
+    /// 2 mm centred (+-3.2 cm: the kinematic car barely slips sideways); yaw: 255 bins of
+    /// 0.04 deg centred (+-5.1 deg per step).
     pub const fn hz10() -> Self {
         PoseTokenizerConfig {
-            dx: AxisBins::from_zero(128, 0.03125),
-            dy: AxisBins::centred(65, 0.0078125),
-            dyaw_deg: AxisBins::centred(255, 16.0 / 255.0),
+            dx: AxisBins::from_zero(128, 0.025),
+            dy: AxisBins::centred(33, 0.002),
+            dyaw_deg: AxisBins::centred(255, 0.04),
         }
     }
 
@@ -423,10 +426,10 @@ mod tests {
     fn default_vocab_sizes() {
         let t = tokenizer();
         assert_eq!(t.phi_vocab(), 255);
-        assert_eq!(t.v_vocab(), 128 * 65);
+        assert_eq!(t.v_vocab(), 128 * 33);
         let (lo, hi) = t.config().dyaw_deg.range();
         assert!(
-            (lo + 8.0).abs() < 1e-12 && (hi - 8.0).abs() < 1e-12,
+            (lo + 5.1).abs() < 1e-12 && (hi - 5.1).abs() < 1e-12,
             "yaw range {lo}..{hi}"
         );
     }
@@ -505,10 +508,10 @@ mod tests {
             }
         );
         assert_eq!(enc.tokens.phi, 254);
-        assert_eq!(enc.tokens.v, 127 * 65);
+        assert_eq!(enc.tokens.v, 127 * 33);
         let dec = t.decode_step(enc.tokens).unwrap();
-        assert!((dec.dx - 127.0 * 0.03125).abs() < 1e-12);
-        assert!((dec.dy + 32.0 * 0.0078125).abs() < 1e-12);
+        assert!((dec.dx - 127.0 * 0.025).abs() < 1e-12);
+        assert!((dec.dy + 16.0 * 0.002).abs() < 1e-12);
 
         // Reversing clamps dx to the zero bin; the other axes stay exact.
         let enc = t
@@ -606,7 +609,7 @@ mod tests {
             yaw_rate = (yaw_rate + rng.random_range(-0.5..0.5)).clamp(-4.0, 4.0);
             let step = RelPose {
                 dx: rng.random_range(0.5..1.5),
-                dy: rng.random_range(-0.05..0.05),
+                dy: rng.random_range(-0.02..0.02),
                 dyaw_rad: yaw_rate.to_radians(),
             };
             pose = pose.then(step);

@@ -10,6 +10,17 @@ use candle_core::{Device, Tensor};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+/// CPU seconds (user + system) this process has used, from /proc/self/stat on Linux.
+/// On a shared machine this is a steadier cost measure than wall time.
+pub fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
 /// One line per config: geometry, codebook and parameter counts by part.
 pub fn describe(cfg: &TokenizerConfig) -> Result<String> {
     let mut parts: BTreeMap<String, usize> = BTreeMap::new();

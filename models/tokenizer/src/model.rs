@@ -38,8 +38,7 @@ impl Conv2d {
 
     /// (N, C_in, H, W) -> (N, C_out, H', W')
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = ops::conv2d(x, &self.weight, self.spec)?;
-        Ok(y.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)?)
+        Ok(ops::conv2d(x, &self.weight, &self.bias, self.spec)?)
     }
 }
 
@@ -100,13 +99,6 @@ impl ResBlock {
 /// VQGAN's downsampler: pad right/bottom by one, 3x3 conv with stride 2.
 const DOWNSAMPLE: ConvSpec = ConvSpec { k: 3, stride: 2, pad_lo: 0, pad_hi: 1 };
 
-/// (N, C, H, W) -> (N, C, 2H, 2W) by broadcasting. candle's upsample_nearest2d overwrites
-/// accumulated gradients instead of adding them (candle-notes), broadcast sums correctly.
-fn upsample_nearest2x(x: &Tensor) -> Result<Tensor> {
-    let (n, c, h, w) = x.dims4()?;
-    let x = x.reshape((n, c, h, 1, w, 1))?.broadcast_as((n, c, h, 2, w, 2))?;
-    Ok(x.reshape((n, c, 2 * h, 2 * w))?)
-}
 
 /// Single-head self-attention over the positions of one frame (VQGAN's AttnBlock).
 struct SpatialAttention {
@@ -268,7 +260,7 @@ impl Decoder {
                 h = b.forward(&h)?;
             }
             if let Some(up) = &level.resample {
-                h = up.forward(&upsample_nearest2x(&h)?)?;
+                h = up.forward(&ops::upsample2x(&h)?)?;
             }
         }
         self.conv_out.forward(&self.norm_out.forward(&h, true)?)
@@ -372,11 +364,13 @@ impl TemporalBlock {
         let q = qkv.i(0)?.contiguous()?; // (S, H, T, hd)
         let k = qkv.i(1)?.contiguous()?;
         let v = qkv.i(2)?.contiguous()?;
-        let att = (q.matmul(&k.t()?)? * (hd as f64).powf(-0.5))?; // (S, H, T_q, T_k)
-        let att = att.broadcast_add(&self.bias(t, att.dtype())?)?;
+        // T is a handful of frames: S*H tiny matmuls cost more in dispatch than these
+        // broadcast products, which run as a few large elementwise passes.
+        let att = q.unsqueeze(3)?.broadcast_mul(&k.unsqueeze(2)?)?.sum(D::Minus1)?; // (S, H, T_q, T_k)
+        let att = (att * (hd as f64).powf(-0.5))?.broadcast_add(&self.bias(t, q.dtype())?)?;
         let att = candle_nn::ops::softmax(&att, D::Minus1)?;
-        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((s, t, c))?; // (S, T, C)
-        self.proj.forward(&y)
+        let y = att.unsqueeze(4)?.broadcast_mul(&v.unsqueeze(2)?)?.sum(3)?; // (S, H, T_q, hd)
+        self.proj.forward(&y.transpose(1, 2)?.reshape((s, t, c))?) // (S, T, C)
     }
 
     /// (H, T, T) logit bias: the learned bias by distance inside the causal window, a large
@@ -660,11 +654,15 @@ mod probe {
     use std::time::Instant;
     fn t<F: FnMut() -> Result<()>>(name: &str, mut f: F) -> Result<()> {
         f()?;
-        let s = Instant::now();
-        for _ in 0..3 {
+        let mut best = f64::MAX;
+        let c0 = crate::bench::process_cpu_seconds().unwrap_or(0.0);
+        for _ in 0..4 {
+            let s = Instant::now();
             f()?;
+            best = best.min(s.elapsed().as_secs_f64() * 1e3);
         }
-        println!("{name}: {:.1} ms", s.elapsed().as_secs_f64() * 1e3 / 3.0);
+        let cpu = (crate::bench::process_cpu_seconds().unwrap_or(0.0) - c0) * 1e3 / 4.0;
+        println!("{name}: {best:.1} ms wall (min of 4), {cpu:.0} ms cpu (mean)");
         Ok(())
     }
     #[test]
@@ -672,8 +670,8 @@ mod probe {
     fn probe_parts() -> Result<()> {
         let dev = candle_core::Device::Cpu;
         let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (8, 64, 32, 64), &dev)?)?;
-        t("upsample fwd", || { upsample_nearest2x(&x)?; Ok(()) })?;
-        t("upsample fwd+bwd", || { upsample_nearest2x(&x)?.sum_all()?.backward()?; Ok(()) })?;
+        t("upsample fwd", || { ops::upsample2x(&x)?; Ok(()) })?;
+        t("upsample fwd+bwd", || { ops::upsample2x(&x)?.sum_all()?.backward()?; Ok(()) })?;
         let b = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., 64, &dev)?)?;
         t("bias fwd", || { x.broadcast_add(&b.reshape((1, (), 1, 1))?)?; Ok(()) })?;
         t("bias fwd+bwd", || { x.broadcast_add(&b.reshape((1, (), 1, 1))?)?.sum_all()?.backward()?; Ok(()) })?;

@@ -29,18 +29,31 @@ impl ConvSpec {
     }
 }
 
-/// Conv2d of `x` (N, C_in, H, W) with `w` (C_out, C_in, k, k), no bias.
-pub(crate) fn conv2d(x: &Tensor, w: &Tensor, spec: ConvSpec) -> Result<Tensor> {
+/// Conv2d of `x` (N, C_in, H, W) with `w` (C_out, C_in, k, k) plus bias `b` (C_out).
+pub(crate) fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor, spec: ConvSpec) -> Result<Tensor> {
     if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
-        x.contiguous()?.apply_op2(&w.contiguous()?, Conv2dIm2col { spec })
-    } else if spec.pad_lo == spec.pad_hi {
-        x.conv2d(w, spec.pad_lo, spec.stride, 1, 1)
+        return x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, Conv2dIm2col { spec });
+    }
+    let y = if spec.pad_lo == spec.pad_hi {
+        x.conv2d(w, spec.pad_lo, spec.stride, 1, 1)?
     } else {
         let x = x
             .pad_with_zeros(2, spec.pad_lo, spec.pad_hi)?
             .pad_with_zeros(3, spec.pad_lo, spec.pad_hi)?;
-        x.conv2d(w, 0, spec.stride, 1, 1)
+        x.conv2d(w, 0, spec.stride, 1, 1)?
+    };
+    y.broadcast_add(&b.reshape((1, (), 1, 1))?)
+}
+
+/// Nearest-neighbour 2x upsampling (N, C, H, W) -> (N, C, 2H, 2W). candle's
+/// upsample_nearest2d overwrites accumulated gradients instead of adding (candle-notes),
+/// and the broadcast-reshape formulation is correct but ~5x slower than this kernel.
+pub(crate) fn upsample2x(x: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+        return x.contiguous()?.apply_op1(Upsample2x);
     }
+    let (n, c, h, w) = x.dims4()?;
+    x.reshape((n, c, h, 1, w, 1))?.broadcast_as((n, c, h, 2, w, 2))?.reshape((n, c, 2 * h, 2 * w))
 }
 
 /// Element types the kernels run in: f32 for training, f64 for gradient checks.
@@ -263,12 +276,15 @@ fn col2im<T: Elem>(g: &Geom, col: &[T], gx: &mut [T]) {
     }
 }
 
-/// y (N, C_out, OH*OW): per frame y_f = W (C_out, C_in*k*k) * col_f.
-fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
+/// y (N, C_out, OH*OW): per frame y_f = b + W (C_out, C_in*k*k) * col_f.
+fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: &[T]) -> Vec<T> {
     let (ckk, ohw, fx) = (g.ckk(), g.ohw(), g.c_in * g.hw());
     let mut y = vec![T::ZERO; g.n * g.c_out * ohw];
     let (par_frames, par) = split_frames(g.n);
     let frame = |(f, yf): (usize, &mut [T])| {
+        for (row, &bv) in yf.chunks_mut(ohw).zip(b) {
+            row.fill(bv);
+        }
         let xf = &x[f * fx..(f + 1) * fx];
         let buf;
         let col: &[T] = if g.pointwise() {
@@ -281,7 +297,7 @@ fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
         };
         let lhs = MatRef { data: w, rs: ckk, cs: 1 };
         let rhs = MatRef { data: col, rs: ohw, cs: 1 };
-        gemm_into((g.c_out, ohw, ckk), yf, ohw, lhs, rhs, false, par);
+        gemm_into((g.c_out, ohw, ckk), yf, ohw, lhs, rhs, true, par);
     };
     if par_frames {
         y.par_chunks_mut(g.c_out * ohw).enumerate().for_each(frame);
@@ -316,7 +332,7 @@ fn conv_bwd_input<T: Elem>(g: &Geom, gy: &[T], w: &[T]) -> Vec<T> {
     gx
 }
 
-/// gw (C_out, C_in*k*k) = sum over frames of gy_f * col_f^T.
+/// Packed [gw (C_out, C_in*k*k) | gb (C_out)]: sums over frames of gy_f * col_f^T and of gy_f.
 fn conv_bwd_weight<T: Elem>(g: &Geom, x: &[T], gy: &[T]) -> Vec<T> {
     let (ckk, ohw, fx) = (g.ckk(), g.ohw(), g.c_in * g.hw());
     let (par_frames, par) = split_frames(g.n);
@@ -331,12 +347,17 @@ fn conv_bwd_weight<T: Elem>(g: &Geom, x: &[T], gy: &[T]) -> Vec<T> {
             buf = b;
             &buf
         };
-        let lhs = MatRef { data: &gy[f * g.c_out * ohw..(f + 1) * g.c_out * ohw], rs: ohw, cs: 1 };
+        let gyf = &gy[f * g.c_out * ohw..(f + 1) * g.c_out * ohw];
+        let (gw, gb) = acc.split_at_mut(g.c_out * ckk);
+        let lhs = MatRef { data: gyf, rs: ohw, cs: 1 };
         let rhs = MatRef { data: col, rs: 1, cs: ohw };
-        gemm_into((g.c_out, ckk, ohw), &mut acc, ckk, lhs, rhs, true, par);
+        gemm_into((g.c_out, ckk, ohw), gw, ckk, lhs, rhs, true, par);
+        for (b, row) in gb.iter_mut().zip(gyf.chunks(ohw)) {
+            *b += T::from_f64(row.iter().map(|v| v.to_f64()).sum::<f64>());
+        }
         acc
     };
-    let zeros = || vec![T::ZERO; g.c_out * ckk];
+    let zeros = || vec![T::ZERO; g.c_out * (ckk + 1)];
     let add = |mut a: Vec<T>, b: Vec<T>| {
         a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
         a
@@ -372,6 +393,26 @@ macro_rules! dispatch2 {
     };
 }
 
+/// Runs `f` on three storages in f32 or f64.
+macro_rules! dispatch3 {
+    ($s:expr, $f:expr) => {{
+        let [(s1, l1), (s2, l2), (s3, l3)] = $s;
+        match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32($f(
+                slice::<f32>(s1, l1)?,
+                slice::<f32>(s2, l2)?,
+                slice::<f32>(s3, l3)?,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64($f(
+                slice::<f64>(s1, l1)?,
+                slice::<f64>(s2, l2)?,
+                slice::<f64>(s3, l3)?,
+            )),
+            s => bail!("custom op: unsupported dtype {:?}", s.dtype()),
+        }
+    }};
+}
+
 fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
     match l.shape().dims() {
         &[a, b, c, d] => Ok((a, b, c, d)),
@@ -379,33 +420,57 @@ fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
     }
 }
 
-/// Conv2d as im2col + gemm, with an input gradient that is also a gemm (+ col2im).
+/// Conv2d + bias as im2col + gemm, with an input gradient that is also a gemm (+ col2im).
 struct Conv2dIm2col {
     spec: ConvSpec,
 }
 
-impl CustomOp2 for Conv2dIm2col {
+impl CustomOp3 for Conv2dIm2col {
     fn name(&self) -> &'static str {
         "conv2d-im2col"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let xd = dims4(l1, "conv2d input")?;
         let (c_out, c_in, kh, kw) = dims4(l2, "conv2d kernel")?;
-        if c_in != xd.1 || kh != self.spec.k || kw != self.spec.k {
-            bail!("conv2d: input {:?} does not match kernel {:?} for {:?}", l1.dims(), l2.dims(), self.spec);
+        if c_in != xd.1 || kh != self.spec.k || kw != self.spec.k || l3.shape().elem_count() != c_out {
+            bail!(
+                "conv2d: input {:?}, kernel {:?} and bias {:?} do not fit {:?}",
+                l1.dims(),
+                l2.dims(),
+                l3.dims(),
+                self.spec
+            );
         }
         let g = Geom::new(self.spec, xd, c_out)?;
-        let out = dispatch2!(s1, l1, s2, l2, |x, w| conv_fwd(&g, x, w));
+        let out = dispatch3!([(s1, l1), (s2, l2), (s3, l3)], |x, w, b| conv_fwd(&g, x, w, b));
         Ok((out, Shape::from((g.n, c_out, g.oh, g.ow))))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _y: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (_, _, h, wd) = x.dims4()?;
         let gy = gy.contiguous()?;
         let gx = gy.apply_op2_no_bwd(w, &ConvInputGrad { spec: self.spec, h, w: wd })?;
-        let gw = x.apply_op2_no_bwd(&gy, &ConvWeightGrad { spec: self.spec })?;
-        Ok((Some(gx), Some(gw)))
+        let packed = x.apply_op2_no_bwd(&gy, &ConvWeightGrad { spec: self.spec })?;
+        let nw = w.elem_count();
+        let gw = packed.narrow(0, 0, nw)?.reshape(w.shape())?;
+        let gb = packed.narrow(0, nw, b.elem_count())?.reshape(b.shape())?;
+        Ok((Some(gx), Some(gw), Some(gb)))
     }
 }
 
@@ -430,7 +495,7 @@ impl CustomOp2 for ConvInputGrad {
     }
 }
 
-/// (x (N, C_in, H, W), gy (N, C_out, OH, OW)) -> gw (C_out, C_in, k, k).
+/// (x (N, C_in, H, W), gy (N, C_out, OH, OW)) -> packed [gw (C_out, C_in, k, k) | gb (C_out)].
 struct ConvWeightGrad {
     spec: ConvSpec,
 }
@@ -445,7 +510,7 @@ impl CustomOp2 for ConvWeightGrad {
         let (_, c_out, _, _) = dims4(l2, "conv2d output grad")?;
         let g = Geom::new(self.spec, xd, c_out)?;
         let out = dispatch2!(s1, l1, s2, l2, |x, gy| conv_bwd_weight(&g, x, gy));
-        Ok((out, Shape::from((c_out, xd.1, self.spec.k, self.spec.k))))
+        Ok((out, Shape::from(c_out * (g.ckk() + 1))))
     }
 }
 
@@ -582,26 +647,6 @@ fn gn_bwd<T: Elem>(p: &GnGeom, x: &[T], gamma: &[T], beta: &[T], gout: &[T]) -> 
     out
 }
 
-/// Runs `f` on three storages in f32 or f64.
-macro_rules! dispatch3 {
-    ($s:expr, $f:expr) => {{
-        let [(s1, l1), (s2, l2), (s3, l3)] = $s;
-        match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32($f(
-                slice::<f32>(s1, l1)?,
-                slice::<f32>(s2, l2)?,
-                slice::<f32>(s3, l3)?,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64($f(
-                slice::<f64>(s1, l1)?,
-                slice::<f64>(s2, l2)?,
-                slice::<f64>(s3, l3)?,
-            )),
-            s => bail!("custom op: unsupported dtype {:?}", s.dtype()),
-        }
-    }};
-}
-
 struct GroupNormOp {
     groups: usize,
     eps: f64,
@@ -689,6 +734,82 @@ impl CustomOp3 for GroupNormBwd {
     }
 }
 
+
+/// 2x nearest upsampling of contiguous (N, C, H, W) planes.
+struct Upsample2x;
+
+fn upsample_fwd<T: Elem>(x: &[T], (h, w): (usize, usize)) -> Vec<T> {
+    let mut y = vec![T::ZERO; x.len() * 4];
+    y.par_chunks_mut(4 * h * w).zip(x.par_chunks(h * w)).for_each(|(yp, xp)| {
+        for (iy, row) in xp.chunks(w).enumerate() {
+            let (top, bottom) = yp[2 * iy * 2 * w..(2 * iy + 2) * 2 * w].split_at_mut(2 * w);
+            for (ix, &v) in row.iter().enumerate() {
+                top[2 * ix] = v;
+                top[2 * ix + 1] = v;
+            }
+            bottom.copy_from_slice(top);
+        }
+    });
+    y
+}
+
+/// The adjoint: each input pixel receives the sum of its 2x2 block.
+fn upsample_bwd<T: Elem>(gy: &[T], (h, w): (usize, usize)) -> Vec<T> {
+    let mut gx = vec![T::ZERO; gy.len() / 4];
+    gx.par_chunks_mut(h * w).zip(gy.par_chunks(4 * h * w)).for_each(|(gp, yp)| {
+        for (iy, row) in gp.chunks_mut(w).enumerate() {
+            let (top, bottom) = yp[2 * iy * 2 * w..(2 * iy + 2) * 2 * w].split_at(2 * w);
+            for (ix, g) in row.iter_mut().enumerate() {
+                *g = top[2 * ix] + top[2 * ix + 1] + bottom[2 * ix] + bottom[2 * ix + 1];
+            }
+        }
+    });
+    gx
+}
+
+impl candle_core::CustomOp1 for Upsample2x {
+    fn name(&self) -> &'static str {
+        "upsample-nearest-2x"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = dims4(l, "upsample input")?;
+        let out = match s {
+            CpuStorage::F32(_) => CpuStorage::F32(upsample_fwd(slice::<f32>(s, l)?, (h, w))),
+            CpuStorage::F64(_) => CpuStorage::F64(upsample_fwd(slice::<f64>(s, l)?, (h, w))),
+            s => bail!("upsample: unsupported dtype {:?}", s.dtype()),
+        };
+        Ok((out, Shape::from((n, c, 2 * h, 2 * w))))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Upsample2xBwd { like: x.dims4()? })?))
+    }
+}
+
+struct Upsample2xBwd {
+    like: (usize, usize, usize, usize),
+}
+
+impl candle_core::CustomOp1 for Upsample2xBwd {
+    fn name(&self) -> &'static str {
+        "upsample-nearest-2x-bwd"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = self.like;
+        if l.shape().dims() != [n, c, 2 * h, 2 * w] {
+            bail!("upsample backward: gradient {:?} does not match input {:?}", l.dims(), self.like);
+        }
+        let out = match s {
+            CpuStorage::F32(_) => CpuStorage::F32(upsample_bwd(slice::<f32>(s, l)?, (h, w))),
+            CpuStorage::F64(_) => CpuStorage::F64(upsample_bwd(slice::<f64>(s, l)?, (h, w))),
+            s => bail!("upsample: unsupported dtype {:?}", s.dtype()),
+        };
+        Ok((out, Shape::from(self.like)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -702,9 +823,9 @@ mod tests {
     ];
 
     /// candle's own conv, the reference (correct but slow backward).
-    fn reference(x: &Tensor, w: &Tensor, s: ConvSpec) -> Result<Tensor> {
+    fn reference(x: &Tensor, w: &Tensor, b: &Tensor, s: ConvSpec) -> Result<Tensor> {
         let x = x.pad_with_zeros(2, s.pad_lo, s.pad_hi)?.pad_with_zeros(3, s.pad_lo, s.pad_hi)?;
-        x.conv2d(w, 0, s.stride, 1, 1)
+        x.conv2d(w, 0, s.stride, 1, 1)?.broadcast_add(&b.reshape((1, (), 1, 1))?)
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
@@ -720,13 +841,14 @@ mod tests {
             for n in [1, 3] {
                 let x = var(&[n, 3, 7, 7], 1.0, i as u64)?;
                 let w = var(&[4, 3, spec.k, spec.k], 0.5, 10 + i as u64)?;
-                let ours = conv2d(&x, &w, *spec)?;
-                let theirs = reference(&x, &w, *spec)?;
+                let b = var(&[4], 0.5, 15 + i as u64)?;
+                let ours = conv2d(&x, &w, &b, *spec)?;
+                let theirs = reference(&x, &w, &b, *spec)?;
                 assert_eq!(ours.dims(), theirs.dims(), "{spec:?}");
                 assert!(max_diff(&ours, &theirs) < 1e-12, "{spec:?} forward");
                 let g1 = project(&ours, 3)?.backward()?;
                 let g2 = project(&theirs, 3)?.backward()?;
-                for t in [x.as_tensor(), w.as_tensor()] {
+                for t in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
                     let d = max_diff(g1.get(t).unwrap(), g2.get(t).unwrap());
                     assert!(d < 1e-10, "{spec:?} n={n}: gradient differs from candle's by {d}");
                 }
@@ -740,8 +862,9 @@ mod tests {
         for (i, spec) in SPECS.iter().enumerate() {
             let x = var(&[2, 3, 6, 5], 1.0, 20 + i as u64)?;
             let w = var(&[2, 3, spec.k, spec.k], 0.5, 30 + i as u64)?;
-            let f = || Ok(project(&conv2d(&x, &w, *spec)?, 4)?);
-            check_grads(&format!("conv {spec:?}"), &[&x, &w], &f, 40)?;
+            let b = var(&[2], 0.5, 35 + i as u64)?;
+            let f = || Ok(project(&conv2d(&x, &w, &b, *spec)?, 4)?);
+            check_grads(&format!("conv {spec:?}"), &[&x, &w, &b], &f, 40)?;
         }
         Ok(())
     }
@@ -750,10 +873,26 @@ mod tests {
     fn conv_f32_matches_f64() -> anyhow::Result<()> {
         let x = randn(&[2, 8, 9, 12], 1)?;
         let w = (randn(&[5, 8, 3, 3], 2)? * 0.2)?;
+        let b = randn(&[5], 3)?;
         let spec = SPECS[0];
-        let y64 = conv2d(&x, &w, spec)?;
-        let y32 = conv2d(&x.to_dtype(DType::F32)?, &w.to_dtype(DType::F32)?, spec)?;
+        let y64 = conv2d(&x, &w, &b, spec)?;
+        let y32 = conv2d(&x.to_dtype(DType::F32)?, &w.to_dtype(DType::F32)?, &b.to_dtype(DType::F32)?, spec)?;
         assert!(max_diff(&y64, &y32.to_dtype(DType::F64)?) < 1e-4);
+        Ok(())
+    }
+
+    #[test]
+    fn upsample_matches_broadcast_and_finite_differences() -> anyhow::Result<()> {
+        let x = var(&[2, 3, 3, 5], 1.0, 50)?;
+        let ours = upsample2x(&x)?;
+        let (n, c, h, w) = x.dims4()?;
+        let reference =
+            x.reshape((n, c, h, 1, w, 1))?.broadcast_as((n, c, h, 2, w, 2))?.reshape((n, c, 2 * h, 2 * w))?;
+        assert_eq!(ours.dims(), &[2, 3, 6, 10]);
+        assert!(max_diff(&ours, &reference) == 0.0);
+        // Used twice so the two gradient contributions must add up (the candle bug).
+        let f = || Ok((project(&upsample2x(&x)?, 6)? + project(&upsample2x(&x)?, 7)?)?);
+        check_grads("upsample2x", &[&x], &f, 30)?;
         Ok(())
     }
 
@@ -810,8 +949,9 @@ mod probe {
             println!("shape {b}x{c}x{h}x{w}: {:.2} GFLOP per conv", flops / 1e9);
             t("candle fwd", 3, || { x.as_tensor().conv2d(&k, 1, 1, 1, 1)?; Ok(()) })?;
             t("candle fwd+bwd", 3, || { let y = x.as_tensor().conv2d(&k, 1, 1, 1, 1)?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
-            t("ours fwd", 3, || { conv2d(&x, &k, ConvSpec::same(3))?; Ok(()) })?;
-            t("ours fwd+bwd", 3, || { let y = conv2d(&x, &k, ConvSpec::same(3))?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
+            let bias = Var::from_tensor(&Tensor::zeros(c, DType::F32, &dev)?)?;
+            t("ours fwd", 3, || { conv2d(&x, &k, &bias, ConvSpec::same(3))?; Ok(()) })?;
+            t("ours fwd+bwd", 3, || { let y = conv2d(&x, &k, &bias, ConvSpec::same(3))?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
             let g = Var::from_tensor(&Tensor::ones(c, DType::F32, &dev)?)?;
             let be = Var::from_tensor(&Tensor::zeros(c, DType::F32, &dev)?)?;
             let gn = candle_nn::GroupNorm::new(g.as_tensor().clone(), be.as_tensor().clone(), c, 8, 1e-6)?;

@@ -150,8 +150,8 @@ impl ClipFolder {
         if !yaw_path.is_file() {
             return Err(Error::invalid(&dir, format!("missing {YAW_FILE}")));
         }
-        let xy = read_table(&pose_path, 2)?;
-        let yaw = read_table(&yaw_path, 1)?;
+        let xy = read_npy_table(&pose_path, 2)?;
+        let yaw = read_npy_table(&yaw_path, 1)?;
         for (path, rows) in [(&pose_path, xy.len() / 2), (&yaw_path, yaw.len())] {
             if rows != frames.len() {
                 return Err(Error::invalid(
@@ -303,7 +303,7 @@ fn list_frames(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// A float npy array as `F x cols` values in row order. Accepts `[1, F, cols]`,
 /// `[F, cols]` and, for one column, `[F]`; float32 or float64 in either byte order.
-fn read_table(path: &Path, cols: u64) -> Result<Vec<f64>> {
+fn read_npy_table(path: &Path, cols: u64) -> Result<Vec<f64>> {
     let bytes = std::fs::read(path).map_err(Error::io(path, "read"))?;
     let npy = npyz::NpyFile::new(&bytes[..])
         .map_err(|e| Error::invalid(path, format!("not a readable .npy file: {e}")))?;
