@@ -4,7 +4,6 @@ use crate::cli::{DataCommand, InspectArgs, MakeArgs};
 use anyhow::{bail, Context, Result};
 use dw_data::{inspect, read_throughput, Clip, Dataset, DatasetInfo, DatasetSummary, DatasetWriter, PoseTokenizerConfig};
 use dw_world::{record_clip, World};
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::path::Path;
@@ -61,8 +60,7 @@ fn make(a: MakeArgs) -> Result<()> {
     let n_worlds = a.clips.div_ceil(a.clips_per_world);
     let jobs: Vec<(usize, u64)> = (0..a.clips).map(|c| (c / a.clips_per_world, (c % a.clips_per_world) as u64)).collect();
     let mut writer = DatasetWriter::create(&a.out, &["train", "val", "test"])?;
-    let bar = ProgressBar::new(a.clips as u64);
-    bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} clips {per_sec} eta {eta}")?.progress_chars("=> "));
+    let bar = crate::progress::Progress::new(a.clips as u64, "clips");
     let t0 = Instant::now();
     // Render a batch of worlds in parallel, write in order: memory stays bounded.
     for batch in jobs.chunks(rayon::current_num_threads() * 8) {
@@ -81,7 +79,7 @@ fn make(a: MakeArgs) -> Result<()> {
             writer.split(split_of(w, n_worlds, a.holdout))?.write_clip(&clip)?;
         }
     }
-    bar.finish_and_clear();
+    bar.finish();
     let seconds = t0.elapsed().as_secs_f64();
     let info = DatasetInfo {
         pose_tokenizer: Some(PoseTokenizerConfig::default()),

@@ -158,12 +158,12 @@ impl PoseTokenizerConfig {
     /// dyaw -2.6..2.2 deg; 3600 policy steps in the world tests reach 3.9 deg).
     /// dx: 128 bins of 2.5 cm from 0 (up to 3.2 m per step = 32 m/s); dy: 33 bins of
     /// 2 mm centred (+-3.2 cm: the kinematic car barely slips sideways); yaw: 255 bins of
-    /// 0.04 deg centred (+-5.1 deg per step).
+    /// 0.05 deg centred (+-6.4 deg per step; tight junction turns reach 5.7).
     pub const fn hz10() -> Self {
         PoseTokenizerConfig {
             dx: AxisBins::from_zero(128, 0.025),
             dy: AxisBins::centred(33, 0.002),
-            dyaw_deg: AxisBins::centred(255, 0.04),
+            dyaw_deg: AxisBins::centred(255, 0.05),
         }
     }
 
@@ -429,7 +429,7 @@ mod tests {
         assert_eq!(t.v_vocab(), 128 * 33);
         let (lo, hi) = t.config().dyaw_deg.range();
         assert!(
-            (lo + 5.1).abs() < 1e-12 && (hi - 5.1).abs() < 1e-12,
+            (lo + 6.375).abs() < 1e-12 && (hi - 6.375).abs() < 1e-12,
             "yaw range {lo}..{hi}"
         );
     }

@@ -44,6 +44,8 @@ struct RoutePoint {
     /// Outer edge of the shoulder on the right, from the centreline (metres).
     right_reach: f64,
     in_junction: bool,
+    /// Where on which road this is (road, direction, s); None inside a turn.
+    on_road: Option<(usize, i32, f64)>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -81,7 +83,10 @@ impl Maneuver {
 }
 
 /// Plan a route from road `road` at `s` in direction `dir`, at least `length` metres.
-fn plan_route(world: &World, mut road: usize, mut dir: i32, mut s: f64, length: f64, rng: &mut ChaCha8Rng, events: &mut Vec<String>) -> Vec<RoutePoint> {
+/// Plan a route; `turns` gets (route index where the turn starts, event name).
+/// With `straight_first`, the first junction is crossed without turning.
+#[allow(clippy::too_many_arguments)]
+fn plan_route(world: &World, mut road: usize, mut dir: i32, mut s: f64, length: f64, straight_first: bool, rng: &mut ChaCha8Rng, turns: &mut Vec<(usize, &'static str)>) -> Vec<RoutePoint> {
     let mut pts: Vec<RoutePoint> = Vec::new();
     let point = |road: usize, dir: i32, s: f64, in_junction: bool| {
         let r = &world.roads[road];
@@ -95,6 +100,7 @@ fn plan_route(world: &World, mut road: usize, mut dir: i32, mut s: f64, length: 
             lane_width: r.lane_width,
             right_reach: if dir > 0 { -re } else { le } + r.shoulder,
             in_junction,
+            on_road: Some((road, dir, s)),
         }
     };
     let mut passed: Vec<usize> = Vec::new();
@@ -134,16 +140,16 @@ fn plan_route(world: &World, mut road: usize, mut dir: i32, mut s: f64, length: 
         // Which way does the other road's +s point, seen from our heading?
         let h = r.sample(sj).heading + if dir > 0 { 0.0 } else { PI };
         let cross = (ob.sample(sb).heading - h).sin();
-        let choice = rng.random_range(0..10);
+        let choice = if straight_first && passed.len() == 1 { 9 } else { rng.random_range(0..10) };
         let turn = match choice {
-            0..=2 => Some(("turn-left", if cross > 0.0 { 1 } else { -1 })),
-            3..=5 => Some(("turn-right", if cross > 0.0 { -1 } else { 1 })),
+            0..=3 => Some(("turn-left", if cross > 0.0 { 1 } else { -1 })),
+            4..=6 => Some(("turn-right", if cross > 0.0 { -1 } else { 1 })),
             _ => None,
         };
         let room = |d: i32| if d > 0 { ob.length() - sb } else { sb };
         match turn {
             Some((name, dirb)) if room(dirb) > 120.0 => {
-                events.push(name.to_string());
+                turns.push((pts.len(), name));
                 let exit = sb + dirb as f64 * half;
                 let p0 = point(road, dir, s, true);
                 let p3 = point(other, dirb, exit, true);
@@ -172,7 +178,7 @@ fn plan_route(world: &World, mut road: usize, mut dir: i32, mut s: f64, length: 
                     if acc >= STEP {
                         acc -= STEP;
                         let lanes = p0.lanes.min(p3.lanes);
-                        pts.push(RoutePoint { x: q.0, y: q.1, heading: 0.0, lanes, lane_width: p3.lane_width, right_reach: p3.right_reach, in_junction: true });
+                        pts.push(RoutePoint { x: q.0, y: q.1, heading: 0.0, lanes, lane_width: p3.lane_width, right_reach: p3.right_reach, in_junction: true, on_road: None });
                     }
                 }
                 road = other;
@@ -219,26 +225,40 @@ pub fn drive(world: &World, spec: &DriveSpec, rng: &mut ChaCha8Rng) -> Result<Dr
     let needed = 20.0 * duration + 80.0;
     let total: f64 = world.roads.iter().map(|r| r.length()).sum();
     for _attempt in 0..50 {
-        // A start: road weighted by length, a direction, a lane, a position with room.
-        let mut pick = rng.random_range(0.0..total);
-        let mut road = 0;
-        for r in &world.roads {
-            if pick < r.length() {
-                road = r.id;
-                break;
+        // A start: often shortly before a junction (so turns are common), otherwise a
+        // road weighted by length; then a direction, a lane and room ahead.
+        let near_junction = !world.junctions.is_empty() && rng.random_bool(0.5);
+        let (road, dir, s) = if near_junction {
+            let j = &world.junctions[rng.random_range(0..world.junctions.len())];
+            let (road, sj) = j.roads[rng.random_range(0..2)];
+            let dir = if rng.random_bool(0.5) { 1 } else { -1 };
+            (road, dir, sj - dir as f64 * rng.random_range(25.0..90.0))
+        } else {
+            let mut pick = rng.random_range(0.0..total);
+            let mut road = 0;
+            for r in &world.roads {
+                if pick < r.length() {
+                    road = r.id;
+                    break;
+                }
+                pick -= r.length();
             }
-            pick -= r.length();
-        }
+            let r = &world.roads[road];
+            let dir = if rng.random_bool(0.5) { 1 } else { -1 };
+            if r.length() < needed + 80.0 {
+                continue;
+            }
+            let s = if dir > 0 { rng.random_range(40.0..r.length() - needed) } else { rng.random_range(needed..r.length() - 40.0) };
+            (road, dir, s)
+        };
         let r = &world.roads[road];
-        let dir = if rng.random_bool(0.5) { 1 } else { -1 };
-        if r.length() < needed + 80.0 || r.lanes(dir) == 0 {
+        if r.lanes(dir) == 0 || s < 30.0 || s > r.length() - 30.0 {
             continue;
         }
-        let s = if dir > 0 { rng.random_range(40.0..r.length() - needed) } else { rng.random_range(needed..r.length() - 40.0) };
         let lane = rng.random_range(0..r.lanes(dir));
-        let mut events = Vec::new();
-        let route = plan_route(world, road, dir, s, needed, rng, &mut events);
-        if route.len() < 20 {
+        let mut turns = Vec::new();
+        let route = plan_route(world, road, dir, s, needed, false, rng, &mut turns);
+        if (route.len() as f64) * STEP < needed.min(150.0) {
             continue;
         }
         let d0 = (lane as f64 + 0.5) * route[0].lane_width;
@@ -252,7 +272,7 @@ pub fn drive(world: &World, spec: &DriveSpec, rng: &mut ChaCha8Rng) -> Result<Dr
         if crowded || world.collision(&start, spec.start_time).is_some() {
             continue;
         }
-        return Ok(Driver::new(world, route, lane, start, spec, rng, events).run(rng));
+        return Ok(Driver::new(world, route, turns, lane, start, spec, rng).run(rng));
     }
     bail!("world {} has no road with room for a {:.0} m drive", world.seed, needed)
 }
@@ -273,10 +293,12 @@ struct Driver<'w> {
     desired: f64,
     next_speed_change: f64,
     events: Vec<String>,
+    /// Planned turns (route index, event); reported once the ego gets there.
+    turns: Vec<(usize, &'static str)>,
 }
 
 impl<'w> Driver<'w> {
-    fn new(world: &'w World, route: Vec<RoutePoint>, lane: u32, start: Pose, spec: &DriveSpec, rng: &mut ChaCha8Rng, events: Vec<String>) -> Self {
+    fn new(world: &'w World, route: Vec<RoutePoint>, turns: Vec<(usize, &'static str)>, lane: u32, start: Pose, spec: &DriveSpec, rng: &mut ChaCha8Rng) -> Self {
         let offset = (lane as f64 + 0.5) * route[0].lane_width;
         // Start at the pace of our lane's traffic when there is any near us, since it
         // does not react to us; otherwise anywhere from standstill to brisk.
@@ -303,7 +325,8 @@ impl<'w> Driver<'w> {
             maneuver: None,
             desired: v,
             next_speed_change: spec.start_time,
-            events,
+            events: Vec::new(),
+            turns,
         }
     }
 
@@ -359,6 +382,7 @@ impl<'w> Driver<'w> {
             }
             return;
         }
+        self.reconsider_turn(t, rng);
         let here = self.route[self.idx];
         if here.in_junction || self.route[(self.idx + 40).min(self.route.len() - 1)].in_junction {
             return;
@@ -400,6 +424,28 @@ impl<'w> Driver<'w> {
                 self.maneuver = Some(m);
             }
         }
+    }
+
+    /// Shortly before a planned turn, check it against the traffic; when it would cut
+    /// through a vehicle, go straight on instead (re-planning the rest of the route).
+    fn reconsider_turn(&mut self, t: f64, rng: &mut ChaCha8Rng) {
+        let Some(&(at, _)) = self.turns.first() else { return };
+        let dist = at.saturating_sub(self.idx) as f64 * STEP;
+        if dist > 25.0 || !self.crossing_conflict(t, self.idx) {
+            return;
+        }
+        // Re-plan from the last point on a road before the turn.
+        let Some(from) = (self.idx..at).rev().find(|&k| self.route[k].on_road.is_some()) else { return };
+        let Some((road, dir, s)) = self.route[from].on_road else { return };
+        let remaining = (self.route.len() - from) as f64 * STEP;
+        let mut turns = Vec::new();
+        let tail = plan_route(self.world, road, dir, s, remaining, true, rng, &mut turns);
+        if tail.len() < 2 {
+            return;
+        }
+        self.route.truncate(from);
+        self.turns = turns.into_iter().map(|(k, e)| (k + from, e)).collect();
+        self.route.extend(tail);
     }
 
     /// Would the manoeuvre, flown at the current speed, stay clear of everything?
@@ -498,6 +544,9 @@ impl<'w> Driver<'w> {
             i += 1;
         }
         self.idx = i;
+        if let Some(k) = self.turns.iter().position(|&(at, _)| at <= i) {
+            self.events.push(self.turns.remove(k).1.to_string());
+        }
         let end_gap = (n - 1 - i) as f64 * STEP;
 
         // Lateral target, rate-limited so lane changes after turns stay smooth.
@@ -536,16 +585,21 @@ impl<'w> Driver<'w> {
         }
         v_allow = v_allow.min((2.0 * 3.0 * (end_gap - 5.0).max(0.0)).sqrt());
         // Traffic does not react to us: keep ahead of a follower closing in.
+        // Yield to crossing traffic before entering a junction: always on a side road
+        // (its traffic leaves a gap around junctions, so nobody runs into us there),
+        // on the main road only with nobody behind us.
+        let follower = self.follower(t);
+        let side_road = self.route[i].on_road.is_some_and(|(road, _, _)| road != 0);
+        if let Some(entry) = self.junction_ahead(i) {
+            if (side_road || follower.is_none()) && self.crossing_conflict(t, i) {
+                v_allow = v_allow.min((2.0 * 3.0 * (entry - 3.0).max(0.0)).sqrt());
+            }
+        }
         // Speed up early enough that a faster follower never closes the gap: at 3 m/s^2
         // the gap shrinks by (v_f - v)^2 / 6 before the speeds match.
-        if let Some((gap, v_f)) = self.follower(t) {
+        if let Some((gap, v_f)) = follower {
             if v_f > self.v - 1.0 && gap - 8.0 < (v_f - self.v).max(0.0).powi(2) / 6.0 + 10.0 {
                 v_allow = v_allow.max(v_f + ((10.0 - gap) / 3.0).clamp(0.0, 3.0));
-            }
-        } else if let Some(entry) = self.junction_ahead(i) {
-            // Nobody behind: yield to crossing traffic before entering a junction.
-            if self.crossing_conflict(t, i) {
-                v_allow = v_allow.min((2.0 * 3.0 * (entry - 3.0).max(0.0)).sqrt());
             }
         }
         let accel = (2.5 * (v_allow - self.v)).clamp(-8.0, 3.5);

@@ -88,6 +88,32 @@ pub struct VehicleState {
     pub colour: Rgb,
 }
 
+/// Stretches (start s, length) of each road that hold no traffic: side roads skip their
+/// junction zones, so crossing flows never drive through each other (main-road traffic
+/// does pass through junctions; vehicles simply jump the gap on side roads).
+pub fn side_gaps(world: &World) -> Vec<Vec<(f64, f64)>> {
+    world
+        .roads
+        .iter()
+        .map(|road| {
+            if road.id == 0 {
+                return Vec::new();
+            }
+            let mut gaps: Vec<(f64, f64)> = world
+                .junctions
+                .iter()
+                .filter_map(|j| {
+                    let &(_, sj) = j.roads.iter().find(|(r, _)| *r == road.id)?;
+                    let g = world.roads[j.roads[0].0].reach().max(world.roads[j.roads[1].0].reach()) + 18.0;
+                    Some((sj - g, 2.0 * g))
+                })
+                .collect();
+            gaps.sort_by(|a, b| a.0.total_cmp(&b.0));
+            gaps
+        })
+        .collect()
+}
+
 /// Keep vehicles this far from road ends, where they wrap around.
 const END_MARGIN: f64 = 20.0;
 
@@ -97,8 +123,15 @@ impl World {
         let v = &self.vehicles[id];
         let f = &self.flows[v.flow];
         let road = &self.roads[f.road];
-        let span = (road.length() - 2.0 * END_MARGIN).max(1.0);
-        let s = END_MARGIN + (v.s0 - END_MARGIN + f.dir as f64 * f.travelled(t)).rem_euclid(span);
+        let gaps = &self.side_gaps[f.road];
+        let skipped: f64 = gaps.iter().map(|g| g.1).sum();
+        let span = (road.length() - 2.0 * END_MARGIN - skipped).max(1.0);
+        let mut s = END_MARGIN + (v.s0 - END_MARGIN + f.dir as f64 * f.travelled(t)).rem_euclid(span);
+        for &(start, len) in gaps {
+            if s >= start {
+                s += len;
+            }
+        }
         let (x, y) = road.point_at(s, f.d);
         let heading = road.sample(s).heading + if f.dir > 0 { 0.0 } else { std::f64::consts::PI };
         VehicleState {

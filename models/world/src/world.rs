@@ -118,6 +118,8 @@ pub struct World {
     pub vehicles: Vec<Vehicle>,
     /// Seed of the distant hill silhouette.
     pub hills_seed: u64,
+    /// Per road, stretches without traffic (see [`crate::traffic::side_gaps`]).
+    pub side_gaps: Vec<Vec<(f64, f64)>>,
     segments: Grid<(u32, u32)>,
     prop_grid: Grid<u32>,
 }
@@ -147,11 +149,13 @@ impl World {
             flows: Vec::new(),
             vehicles: Vec::new(),
             hills_seed: rng.random(),
+            side_gaps: Vec::new(),
             prop_grid: Grid::new(0.0, 0.0, 1.0, 1.0, 1.0),
             segments,
         };
         world.props = crate::props::place_props(&world, &mut rng);
         world.prop_grid = prop_grid(&world.props, &world.segments_bounds());
+        world.side_gaps = crate::traffic::side_gaps(&world);
         let (flows, vehicles) = crate::traffic::populate(&world, &mut rng);
         world.flows = flows;
         world.vehicles = vehicles;
