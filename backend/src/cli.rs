@@ -19,8 +19,60 @@ pub enum Command {
     /// Datasets: generate and inspect.
     #[command(subcommand)]
     Data(DataCommand),
+    /// Train models (resumable, with progress, checkpoints and loss curves).
+    #[command(subcommand)]
+    Train(TrainCommand),
     /// Benchmarks that print numbers (rendering, dataset reading).
     Bench(BenchArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum TrainCommand {
+    /// The temporal-aware VQ video tokenizer.
+    Tokenizer(TrainTokenizerArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct TrainTokenizerArgs {
+    /// Dataset folder (from `data make`): trains on `train`, validates on `val`.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Architecture preset: tiny, small (the shipped default) or paper.
+    #[arg(long, default_value = "small")]
+    pub preset: String,
+    /// Turn the temporal layers off (the per-frame baseline of the ablation).
+    #[arg(long)]
+    pub no_temporal: bool,
+    /// Run folder: checkpoint/, log.jsonl, val.jsonl, loss.png, the f16 export.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue the checkpoint in --out (the schedule and seed come from it).
+    #[arg(long)]
+    pub resume: bool,
+    /// Total optimisation steps (the cosine schedule's length).
+    #[arg(long, default_value_t = 20_000)]
+    pub steps: usize,
+    /// Clips per batch.
+    #[arg(long, default_value_t = 2)]
+    pub batch: usize,
+    /// Frames per clip window.
+    #[arg(long, default_value_t = 4)]
+    pub frames: usize,
+    /// Peak learning rate.
+    #[arg(long, default_value_t = 4e-4)]
+    pub lr: f64,
+    /// Seed of the weights and the batch order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Validate every this many steps.
+    #[arg(long, default_value_t = 250)]
+    pub val_every: usize,
+    /// Validation windows (fixed, from the val split).
+    #[arg(long, default_value_t = 16)]
+    pub val_windows: usize,
+    /// Checkpoint at least this often, minutes.
+    #[arg(long, default_value_t = 5.0)]
+    pub ckpt_minutes: f64,
 }
 
 #[derive(Debug, Subcommand)]

@@ -1,8 +1,10 @@
 //! One module per subcommand family.
 
+mod batches;
 mod bench;
 mod data;
 mod sim;
+mod train;
 
 use crate::cli::{CameraArgs, Cli, Command};
 use dw_world::Camera;
@@ -11,6 +13,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Sim(c) => sim::run(c),
         Command::Data(c) => data::run(c),
+        Command::Train(c) => train::run(c),
         Command::Bench(a) => bench::run(a),
     }
 }
