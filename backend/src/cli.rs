@@ -24,6 +24,8 @@ pub enum Command {
     Train(TrainCommand),
     /// Benchmarks that print numbers (rendering, dataset reading).
     Bench(BenchArgs),
+    /// The explorer: web UI and websocket streaming of generated frames.
+    Serve(crate::server::ServeArgs),
 }
 
 #[derive(Debug, Subcommand)]

@@ -5,6 +5,7 @@ mod cli;
 mod commands;
 mod plot;
 mod progress;
+mod server;
 
 use clap::Parser;
 use std::process::ExitCode;

@@ -15,6 +15,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Data(c) => data::run(c),
         Command::Train(c) => train::run(c),
         Command::Bench(a) => bench::run(a),
+        Command::Serve(a) => crate::server::run(a),
     }
 }
 
