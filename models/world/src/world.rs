@@ -154,16 +154,12 @@ impl World {
             segments,
         };
         world.props = crate::props::place_props(&world, &mut rng);
-        world.prop_grid = prop_grid(&world.props, &world.segments_bounds());
+        world.prop_grid = prop_grid(&world.props, &world.bounds());
         world.side_gaps = crate::traffic::side_gaps(&world);
         let (flows, vehicles) = crate::traffic::populate(&world, &mut rng);
         world.flows = flows;
         world.vehicles = vehicles;
         world
-    }
-
-    fn segments_bounds(&self) -> [f64; 4] {
-        bounds(&self.roads)
     }
 
     /// Roads whose reach (plus a margin) covers (x, y), with the point in each road's frame.
@@ -240,7 +236,7 @@ impl World {
 
     /// Horizontal extent of the road network [x0, y0, x1, y1] (with margins).
     pub fn bounds(&self) -> [f64; 4] {
-        self.segments_bounds()
+        bounds(&self.roads)
     }
 }
 
