@@ -22,6 +22,9 @@ pub enum Command {
     /// Train models (resumable, with progress, checkpoints and loss curves).
     #[command(subcommand)]
     Train(TrainCommand),
+    /// Measure models on held-out data.
+    #[command(subcommand)]
+    Eval(EvalCommand),
     /// Benchmarks that print numbers (rendering, dataset reading).
     Bench(BenchArgs),
     /// The explorer: web UI and websocket streaming of generated frames.
@@ -32,6 +35,35 @@ pub enum Command {
 pub enum TrainCommand {
     /// The temporal-aware VQ video tokenizer.
     Tokenizer(TrainTokenizerArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Tokenizer reconstruction: PSNR, SSIM, flicker, code usage per checkpoint.
+    Tokenizer(EvalTokenizerArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct EvalTokenizerArgs {
+    /// Tokenizer checkpoints (`NAME=PATH` or `PATH`; the name defaults to temporal /
+    /// per_frame from the stored config). Repeat to compare variants.
+    #[arg(long, required = true)]
+    pub checkpoint: Vec<String>,
+    /// Dataset folder.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Split to evaluate.
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Clips to evaluate (the first N of the split).
+    #[arg(long, default_value_t = 40)]
+    pub clips: usize,
+    /// Frames per clip (from the clip's start).
+    #[arg(long, default_value_t = 16)]
+    pub frames: usize,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

@@ -3,6 +3,7 @@
 mod batches;
 mod bench;
 mod data;
+mod eval;
 mod sim;
 mod train;
 
@@ -14,6 +15,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Sim(c) => sim::run(c),
         Command::Data(c) => data::run(c),
         Command::Train(c) => train::run(c),
+        Command::Eval(c) => eval::run(c),
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => crate::server::run(a),
     }
