@@ -1,16 +1,345 @@
-//! The explorer server (`drivingworld serve`).
+//! The explorer server (`drivingworld serve`): an axum app with the web UI (askama
+//! pages, static JS/CSS), a JSON API for scenes and maps, and a websocket that streams
+//! generated frames as they are made (protocol: docs/protocol.md).
+//!
+//! This module is also the `drivingworld` library (see backend/Cargo.toml), so the
+//! end-to-end tests and benchmarks can start the server in-process with [`spawn`].
+//! Paths inside it are relative (`super::`, `self::`) so it builds as either root.
+//!
+//! Frames come from a [`Generator`]; [`GroundTruth`] (the bundled world's renderer) is
+//! the one that exists today. A model generator plugs in through [`load_generators`].
 
-use anyhow::Result;
+// main.rs compiles this module a second time as `crate::server` of the binary, where
+// the library's API (tests, benchmarks) looks unused. Drop this once main.rs uses the
+// library instead (`use drivingworld as server;` in place of `mod server;`).
+#![allow(dead_code, unused_imports)]
+
+pub mod bench;
+pub mod export;
+pub mod generator;
+pub mod ground_truth;
+pub mod jobs;
+pub mod pages;
+pub mod protocol;
+pub mod routes;
+pub mod scenes;
+pub mod store;
+pub mod ws;
+
+pub use self::bench::{load_bench, load_bench_blocking, LoadBenchOptions, LoadBenchReport};
+pub use self::generator::{
+    AttentionInfo, AttentionKind, AttentionMap, BranchFrame, BranchSpec, CancelToken, Context, ContextLimits, Generator,
+    GeneratorInfo, PoseSource, RolloutRequest, RolloutStream, Sampling,
+};
+pub use self::ground_truth::GroundTruth;
+pub use self::protocol::Limits;
+pub use self::routes::app;
+
+use anyhow::{Context as _, Result};
 use clap::Args;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::{watch, Semaphore};
 
 /// Arguments of `drivingworld serve`.
 #[derive(Debug, Args)]
 pub struct ServeArgs {
-    /// Address to listen on.
+    /// Address to listen on (port 0 picks a free port; the chosen address is printed).
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: String,
+    /// World-model checkpoint folder (tokenizer + world model). Without it the server
+    /// offers what needs no weights: the ground-truth renderer.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Dataset folder (from `data make`) whose clips become scenes `d-<split>-<index>`.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Folder holding `frontend/` and `static/` (default: this source tree).
+    #[arg(long)]
+    pub web: Option<PathBuf>,
+    /// Worker threads that run rollouts (default: the number of cores, at most 4).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Rollouts that may wait for a worker; more get a "busy" error.
+    #[arg(long, default_value_t = 16)]
+    pub queue: usize,
+    /// Most future frames per rollout.
+    #[arg(long, default_value_t = 640)]
+    pub max_frames: usize,
+    /// Most open websocket connections.
+    #[arg(long, default_value_t = 256)]
+    pub max_connections: usize,
+    /// Supersamples per pixel of bundled-world renders (contexts and ground truth).
+    #[arg(long, default_value_t = 2)]
+    pub supersample: u32,
 }
 
-pub fn run(_a: ServeArgs) -> Result<()> {
-    anyhow::bail!("the explorer server is not built yet")
+/// Everything needed to build the app (what `serve` resolves its flags into).
+pub struct ServerConfig {
+    /// Generators, the default first.
+    pub generators: Vec<Arc<dyn Generator>>,
+    /// Dataset folder for `d-*` scenes.
+    pub data: Option<PathBuf>,
+    /// Camera of bundled-world renders (its size follows the generator's frames).
+    pub camera: dw_world::Camera,
+    pub limits: Limits,
+    /// Folder holding `frontend/` and `static/`.
+    pub web_root: PathBuf,
+    /// Memory for finished rollouts kept for export, bytes.
+    pub store_bytes: usize,
+}
+
+impl ServerConfig {
+    /// The ground-truth generator with `camera`, default limits, this source tree's UI.
+    pub fn ground_truth(camera: dw_world::Camera) -> Result<Self> {
+        let limits = Limits::default();
+        Ok(ServerConfig {
+            generators: vec![Arc::new(GroundTruth::new(camera.clone(), limits.max_frames)?)],
+            data: None,
+            camera,
+            limits,
+            web_root: default_web_root(),
+            store_bytes: 256 << 20,
+        })
+    }
+}
+
+/// Shared state of the app: one per server, behind an `Arc`.
+pub struct AppState {
+    /// The worker pool; it owns the generators, the scenes and the rollout store.
+    pub pool: jobs::Pool,
+    /// Limits enforced on requests (also sent to clients).
+    pub limits: Limits,
+    /// Folder holding `frontend/` and `static/`.
+    pub web_root: PathBuf,
+    /// Bounds CPU-heavy HTTP work (maps, thumbnails, GIFs) so it cannot swamp the cores.
+    pub heavy: Semaphore,
+    /// Open websocket connections.
+    pub connections: AtomicUsize,
+    /// Flips to true on shutdown; connections close with code 1001.
+    pub shutdown: watch::Receiver<bool>,
+    shutdown_tx: watch::Sender<bool>,
+    /// Source of rollout keys.
+    next_key: AtomicU64,
+    key_salt: u64,
+}
+
+impl AppState {
+    /// Build the state and start the worker pool.
+    pub fn new(cfg: ServerConfig) -> Result<Arc<AppState>> {
+        anyhow::ensure!(!cfg.generators.is_empty(), "the server needs at least one generator");
+        let infos: Vec<GeneratorInfo> = cfg.generators.iter().map(|g| g.info()).collect();
+        for (i, a) in infos.iter().enumerate() {
+            anyhow::ensure!(!infos[..i].iter().any(|b| b.id == a.id), "two generators share the id `{}`", a.id);
+        }
+        let catalog = Arc::new(scenes::SceneCatalog::new(cfg.data.as_deref(), cfg.camera)?);
+        let engine = Arc::new(jobs::Engine {
+            generators: cfg.generators,
+            infos,
+            catalog,
+            store: Arc::new(store::RolloutStore::new(64, cfg.store_bytes)),
+            stats: jobs::Stats::default(),
+        });
+        let pool = jobs::Pool::start(engine, cfg.limits.workers, cfg.limits.queue_capacity).context("cannot start the worker threads")?;
+        let (shutdown_tx, shutdown) = watch::channel(false);
+        let heavy_permits = std::thread::available_parallelism().map_or(2, |n| n.get()).clamp(1, 4);
+        Ok(Arc::new(AppState {
+            pool,
+            limits: cfg.limits,
+            web_root: cfg.web_root,
+            heavy: Semaphore::new(heavy_permits),
+            connections: AtomicUsize::new(0),
+            shutdown,
+            shutdown_tx,
+            next_key: AtomicU64::new(1),
+            key_salt: rand::random(),
+        }))
+    }
+
+    pub fn engine(&self) -> &Arc<jobs::Engine> {
+        self.pool.engine()
+    }
+
+    /// A fresh, hard-to-guess rollout key.
+    pub fn new_key(&self) -> String {
+        let n = self.next_key.fetch_add(1, Ordering::Relaxed);
+        format!("{:016x}{n:x}", self.key_salt.rotate_left(n as u32 % 64) ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+    }
+
+    /// Close websockets (1001), cancel and stop the workers.
+    pub fn begin_shutdown(&self) {
+        let _ = self.shutdown_tx.send(true);
+        self.pool.shutdown(Duration::from_secs(3));
+    }
+}
+
+/// The source tree's UI folder (holds `frontend/` and `static/`), else the current one.
+pub fn default_web_root() -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    if root.join("frontend").is_dir() {
+        root
+    } else {
+        PathBuf::from(".")
+    }
+}
+
+/// The generators `serve` offers for these flags, the default first.
+pub fn load_generators(a: &ServeArgs, camera: &dw_world::Camera, limits: &Limits) -> Result<Vec<Arc<dyn Generator>>> {
+    let mut out: Vec<Arc<dyn Generator>> = Vec::new();
+    if let Some(dir) = &a.checkpoint {
+        // The world-model generator plugs in here (it implements `Generator`).
+        anyhow::bail!("--checkpoint {}: world-model checkpoints are not supported by this build yet", dir.display());
+    }
+    out.push(Arc::new(GroundTruth::new(camera.clone(), limits.max_frames)?));
+    Ok(out)
+}
+
+/// `drivingworld serve`.
+pub fn run(a: ServeArgs) -> Result<()> {
+    init_tracing();
+    let camera = dw_world::Camera { supersample: a.supersample, ..dw_world::Camera::default() };
+    camera.validate()?;
+    anyhow::ensure!(a.max_frames >= 1, "--max-frames must be at least 1");
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let limits = Limits {
+        max_frames: a.max_frames,
+        queue_capacity: a.queue,
+        workers: a.workers.unwrap_or(cores.min(4)).max(1),
+        max_connections: a.max_connections.max(1),
+        ..Limits::default()
+    };
+    let generators = load_generators(&a, &camera, &limits)?;
+    let web_root = a.web.clone().unwrap_or_else(default_web_root);
+    anyhow::ensure!(web_root.join("frontend").is_dir(), "{} has no frontend/ folder (give --web DIR)", web_root.display());
+    let cfg = ServerConfig { generators, data: a.data.clone(), camera, limits, web_root, store_bytes: 256 << 20 };
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().worker_threads(cores.clamp(1, 4)).build()?;
+    rt.block_on(async move {
+        let state = AppState::new(cfg)?;
+        let listener = tokio::net::TcpListener::bind(&a.addr).await.with_context(|| format!("cannot listen on {}", a.addr))?;
+        let addr = listener.local_addr()?;
+        let names: Vec<String> = state.engine().infos.iter().map(|i| i.id.clone()).collect();
+        println!("explorer listening on http://{addr}/ (generators: {}; Ctrl-C stops)", names.join(", "));
+        serve(listener, state, shutdown_signal()).await
+    })
+}
+
+/// Serve `state` on `listener` until `shutdown` resolves, then close connections and stop.
+pub async fn serve(listener: tokio::net::TcpListener, state: Arc<AppState>, shutdown: impl std::future::Future<Output = ()> + Send + 'static) -> Result<()> {
+    let st = state.clone();
+    let on_shutdown = async move {
+        shutdown.await;
+        tracing::info!("shutting down");
+        // Websockets are upgraded connections the graceful shutdown would wait on:
+        // tell them to close, and stop the workers.
+        let st2 = st.clone();
+        let _ = tokio::task::spawn_blocking(move || st2.begin_shutdown()).await;
+    };
+    let server = axum::serve(listener, app(state.clone()).into_make_service()).with_graceful_shutdown(on_shutdown);
+    server.await.context("the server failed")?;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// A server running in the background (tests, benchmarks).
+pub struct RunningServer {
+    pub addr: SocketAddr,
+    pub state: Arc<AppState>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<Result<()>>>,
+}
+
+impl RunningServer {
+    /// `http://addr`
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// `ws://addr/ws`
+    pub fn ws_url(&self) -> String {
+        format!("ws://{}/ws", self.addr)
+    }
+
+    /// Shut down gracefully and wait for it (at most 10 s).
+    pub async fn stop(mut self) -> Result<()> {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        match self.task.take() {
+            Some(t) => tokio::time::timeout(Duration::from_secs(10), t).await.context("the server did not stop within 10 s")??,
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for RunningServer {
+    fn drop(&mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+    }
+}
+
+/// Start a server on `addr` (e.g. `127.0.0.1:0`) in the current tokio runtime.
+pub async fn spawn(cfg: ServerConfig, addr: &str) -> Result<RunningServer> {
+    let state = AppState::new(cfg)?;
+    let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
+    let addr = listener.local_addr()?;
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(serve(listener, state.clone(), async move {
+        let _ = rx.await;
+    }));
+    Ok(RunningServer { addr, state, stop: Some(tx), task: Some(task) })
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+/// Log to stderr; `RUST_LOG` overrides the default filter.
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "drivingworld=info,tower_http=warn".into());
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+/// PNG bytes of an RGB frame (fast compression: frames are small and streamed).
+pub fn encode_png(img: &image::RgbImage) -> Result<Vec<u8>> {
+    use image::ImageEncoder;
+    let mut buf = Vec::with_capacity(img.as_raw().len() / 2);
+    image::codecs::png::PngEncoder::new_with_quality(&mut buf, image::codecs::png::CompressionType::Fast, image::codecs::png::FilterType::Adaptive)
+        .write_image(img.as_raw(), img.width(), img.height(), image::ExtendedColorType::Rgb8)?;
+    Ok(buf)
+}
+
+/// An attention map as an 8-bit grey PNG scaled so that its maximum is white; returns
+/// the PNG and that maximum.
+pub fn encode_attention(a: &AttentionMap) -> Result<(Vec<u8>, f32)> {
+    use image::ImageEncoder;
+    anyhow::ensure!(a.values.len() == (a.rows * a.cols) as usize, "attention map has {} values for {}x{}", a.values.len(), a.rows, a.cols);
+    let max = a.values.iter().copied().filter(|v| v.is_finite()).fold(0.0f32, f32::max);
+    let scale = if max > 0.0 { 255.0 / max } else { 0.0 };
+    let grey: Vec<u8> = a.values.iter().map(|v| if v.is_finite() { (v.max(0.0) * scale).round().min(255.0) as u8 } else { 0 }).collect();
+    let mut buf = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut buf).write_image(&grey, a.cols, a.rows, image::ExtendedColorType::L8)?;
+    Ok((buf, max))
 }

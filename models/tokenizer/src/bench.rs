@@ -60,37 +60,50 @@ fn random_frames(cfg: &TokenizerConfig, batch: usize, frames: usize, device: &De
     Ok(Tensor::rand(-1f32, 1f32, shape, device)?)
 }
 
-/// Measures forward-only throughput over `iters` calls after one warm-up call.
+/// Forward-only throughput: the fastest of `iters` calls after one warm-up call (the
+/// figure least disturbed by other processes on a shared machine).
 pub fn throughput(model: &VideoTokenizer, batch: usize, frames: usize, iters: usize) -> Result<Throughput> {
     let cfg = model.config();
     let device = model.codebook().device().clone();
     let x = random_frames(cfg, batch, frames, &device)?;
     let codes = model.encode(&x)?.codes;
-    let start = Instant::now();
-    for _ in 0..iters {
-        model.encode(&x)?;
-    }
-    let enc = start.elapsed().as_secs_f64();
     model.decode_codes(&codes)?;
-    let start = Instant::now();
-    for _ in 0..iters {
+    let (mut enc, mut dec) = (f64::MAX, f64::MAX);
+    for _ in 0..iters.max(1) {
+        let start = Instant::now();
+        model.encode(&x)?;
+        enc = enc.min(start.elapsed().as_secs_f64());
+        let start = Instant::now();
         model.decode_codes(&codes)?;
+        dec = dec.min(start.elapsed().as_secs_f64());
     }
-    let dec = start.elapsed().as_secs_f64();
-    let n = (batch * frames * iters) as f64;
+    let n = (batch * frames) as f64;
     Ok(Throughput { encode_fps: n / enc, decode_fps: n / dec })
 }
 
-/// Mean milliseconds of a full training step (forward, losses, backward, AdamW) on
-/// random clips (batch, frames), after one warm-up step.
-pub fn train_step_ms(cfg: &TokenizerConfig, batch: usize, frames: usize, iters: usize) -> Result<f64> {
+/// Wall milliseconds of a training step and its parts.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StepTiming {
+    pub total_ms: f64,
+    pub forward_ms: f64,
+    pub backward_ms: f64,
+    pub optimizer_ms: f64,
+}
+
+/// The fastest of `iters` full training steps (forward, losses, backward, AdamW) on
+/// random clips (batch, frames) after one warm-up step; the minimum is the figure least
+/// disturbed by other processes on a shared machine.
+pub fn train_step_ms(cfg: &TokenizerConfig, batch: usize, frames: usize, iters: usize) -> Result<StepTiming> {
     let device = Device::Cpu;
     let mut trainer = Trainer::new(cfg, &TrainConfig::default(), &device)?;
     let x = random_frames(cfg, batch, frames, &device)?;
     trainer.step(&x)?;
-    let start = Instant::now();
+    let mut best = StepTiming { total_ms: f64::MAX, ..Default::default() };
     for _ in 0..iters {
-        trainer.step(&x)?;
+        let s = trainer.step(&x)?;
+        if s.ms < best.total_ms {
+            best = StepTiming { total_ms: s.ms, forward_ms: s.forward_ms, backward_ms: s.backward_ms, optimizer_ms: s.optimizer_ms };
+        }
     }
-    Ok(start.elapsed().as_secs_f64() * 1e3 / iters.max(1) as f64)
+    Ok(best)
 }

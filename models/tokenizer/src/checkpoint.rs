@@ -136,3 +136,95 @@ pub fn load_with_stored_config(path: &Path, device: &Device) -> Result<VideoToke
         None => bail!("{} has no stored tokenizer config; pass one to `load`", path.display()),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic;
+    use crate::train::{TrainConfig, Trainer};
+
+    fn err_of<T>(r: Result<T>) -> String {
+        match r {
+            Ok(_) => "no error".into(),
+            Err(e) => format!("{e:#}"),
+        }
+    }
+
+    fn tmp(name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("dw-tokenizer-test-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn preset_parameter_counts() -> Result<()> {
+        let paper = parameter_count(&TokenizerConfig::paper())?;
+        println!("paper {paper}, small {}", parameter_count(&TokenizerConfig::small())?);
+        // The paper reports a 70M-parameter tokenizer.
+        assert!((65_000_000..75_000_000).contains(&paper), "{paper}");
+        let small = TokenizerConfig::small();
+        assert_eq!((small.latent_hw(), small.num_tokens_per_frame(), small.downsample()), ((8, 16), 128, 8));
+        assert!(parameter_count(&small.clone().per_frame())? < parameter_count(&small)?);
+        assert!(TokenizerConfig::preset("huge").is_err());
+        Ok(())
+    }
+
+    #[test]
+    fn roundtrip_in_f32_and_f16() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let tr = Trainer::new(&cfg, &TrainConfig::default(), &Device::Cpu)?;
+        let x = synthetic::clips(0, 1, 2, 0, (16, 32), &Device::Cpu)?;
+        let reference = tr.model().decode_codes(&tr.model().encode(&x)?.codes)?;
+        let dir = tmp("roundtrip");
+        for (dtype, tol) in [(DType::F32, 0.0), (DType::F16, 5e-2)] {
+            let path = dir.join(format!("{dtype:?}.safetensors"));
+            tr.export(&path, dtype)?;
+            let m = load(&path, &cfg, &Device::Cpu)?;
+            let enc = m.encode(&x)?;
+            let d = (m.decode_codes(&enc.codes)? - &reference)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+            assert!(d <= tol, "{dtype:?}: max difference {d}");
+            assert_eq!(read_config(&path)?, Some(cfg.clone()));
+            assert!(load_with_stored_config(&path, &Device::Cpu).is_ok());
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn bad_checkpoints_are_named() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let tr = Trainer::new(&cfg, &TrainConfig::default(), &Device::Cpu)?;
+        let dir = tmp("bad");
+        let path = dir.join("model.safetensors");
+        tr.export(&path, DType::F32)?;
+
+        let other = TokenizerConfig { codebook_size: 32, ..cfg.clone() };
+        let e = err_of(load(&path, &other, &Device::Cpu));
+        assert!(e.contains("config does not match") && e.contains("codebook_size: checkpoint 64, requested 32"), "{e}");
+
+        // Without stored config, the tensor shapes still catch it.
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu)?;
+        let bare = dir.join("bare.safetensors");
+        candle_core::safetensors::save(&tensors, &bare)?;
+        let e = err_of(load(&bare, &other, &Device::Cpu));
+        assert!(e.contains("tensor quantizer.embedding has shape [64, 8], the config needs [32, 8]"), "{e}");
+        let e = err_of(load(&bare, &cfg.clone().per_frame(), &Device::Cpu));
+        assert!(e.contains("unexpected tensor post_temporal."), "{e}");
+        let mut partial = tensors.clone();
+        partial.remove("decoder.conv_out.weight");
+        candle_core::safetensors::save(&partial, &bare)?;
+        let e = err_of(load(&bare, &cfg, &Device::Cpu));
+        assert!(e.contains("missing tensor decoder.conv_out.weight [3, 8, 3, 3]"), "{e}");
+        assert!(err_of(load_with_stored_config(&bare, &Device::Cpu)).contains("no stored tokenizer config"));
+
+        let bytes = std::fs::read(&path)?;
+        let cut = dir.join("truncated.safetensors");
+        std::fs::write(&cut, &bytes[..bytes.len() / 2])?;
+        let e = err_of(load(&cut, &cfg, &Device::Cpu));
+        assert!(e.contains("truncated.safetensors is not a valid safetensors file") && e.contains("truncated"), "{e}");
+        std::fs::write(&cut, b"not a checkpoint")?;
+        assert!(err_of(load(&cut, &cfg, &Device::Cpu)).contains("not a valid safetensors file"));
+        let e = err_of(load(&dir.join("missing.safetensors"), &cfg, &Device::Cpu));
+        assert!(e.contains("reading tokenizer checkpoint") && e.contains("missing.safetensors"), "{e}");
+        Ok(())
+    }
+}

@@ -60,14 +60,17 @@ impl TokenizerConfig {
         }
     }
 
-    /// The shipped default: 64x128 frames -> 8x16 = 128 tokens, 1024 codes, sized so that
-    /// training fits about 6 hours on 2 CPU cores (see the crate docs for the measurement).
+    /// The shipped default: 64x128 frames -> 8x16 = 128 tokens, 1024 codes, sized by
+    /// measured step time to train in about 6 hours on 2 CPU cores. Against a plain VQGAN
+    /// layout it keeps 32 channels down to 32x64 (`[1, 1, 2, 4]`): the decoder's full- and
+    /// half-resolution convs are ~3/4 of the FLOPs. The temporal window equals the 4-frame
+    /// training clips, so no relative distance is used at inference that was not trained.
     pub fn small() -> Self {
         Self {
             image_height: 64,
             image_width: 128,
             channels: 32,
-            channel_mult: vec![1, 2, 2, 4],
+            channel_mult: vec![1, 1, 2, 4],
             num_res_blocks: 1,
             z_channels: 128,
             mid_attention: true,
@@ -75,7 +78,7 @@ impl TokenizerConfig {
             codebook_size: 1024,
             code_dim: 32,
             temporal: true,
-            temporal_window: 8,
+            temporal_window: 4,
             temporal_heads: 4,
             temporal_mlp_ratio: 2,
         }

@@ -158,3 +158,33 @@ pub fn psnr(x: &Tensor, y: &Tensor) -> Result<f64> {
     let mse = mse.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
     Ok(mse.iter().map(|m| -10.0 * m.max(1e-10).log10()).sum::<f64>() / mse.len() as f64)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testutil::{check_grads, randn, var};
+
+    #[test]
+    fn loss_gradients() -> Result<()> {
+        let x = var(&[2, 3, 12, 14], 0.5, 1)?;
+        let y = randn(&[2, 3, 12, 14], 2)?.tanh()?;
+        check_grads("charbonnier", &[&x], &|| charbonnier(&x, &y, 1e-3), 30)?;
+        check_grads("ssim", &[&x], &|| ssim(&x, &y, 7, 1.5), 30)?;
+        Ok(())
+    }
+
+    #[test]
+    fn ssim_and_psnr_values() -> Result<()> {
+        let x = randn(&[2, 3, 16, 20], 3)?.tanh()?;
+        assert!((ssim(&x, &x, 7, 1.5)?.to_scalar::<f64>()? - 1.0).abs() < 1e-9);
+        let noise = randn(&[2, 3, 16, 20], 4)?;
+        let s1 = ssim(&x, &(&x + (&noise * 0.1)?)?, 7, 1.5)?.to_scalar::<f64>()?;
+        let s2 = ssim(&x, &(&x + (&noise * 0.5)?)?, 7, 1.5)?.to_scalar::<f64>()?;
+        assert!(1.0 > s1 && s1 > s2 && s2 > 0.0, "ssim should fall with noise: {s1} {s2}");
+        // A constant error of 0.02 in [-1, 1] is 0.01 in [0, 1]: 40 dB.
+        assert!((psnr(&(&x + 0.02)?, &x)? - 40.0).abs() < 1e-6);
+        assert!(psnr(&x, &x)? > 99.0);
+        assert!(ssim(&x, &x, 8, 1.5).is_err() && ssim(&x, &x, 21, 1.5).is_err());
+        Ok(())
+    }
+}

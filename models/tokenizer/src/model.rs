@@ -649,58 +649,249 @@ impl VideoTokenizer {
 }
 
 #[cfg(test)]
-mod probe {
+mod tests {
     use super::*;
-    use std::time::Instant;
-    fn t<F: FnMut() -> Result<()>>(name: &str, mut f: F) -> Result<()> {
-        f()?;
-        let mut best = f64::MAX;
-        let c0 = crate::bench::process_cpu_seconds().unwrap_or(0.0);
-        for _ in 0..4 {
-            let s = Instant::now();
-            f()?;
-            best = best.min(s.elapsed().as_secs_f64() * 1e3);
-        }
-        let cpu = (crate::bench::process_cpu_seconds().unwrap_or(0.0) - c0) * 1e3 / 4.0;
-        println!("{name}: {best:.1} ms wall (min of 4), {cpu:.0} ms cpu (mean)");
+    use crate::params::random_var_builder;
+    use crate::testutil::{check_grads, check_grads_against, check_module, project, randn, var};
+    use candle_core::Var;
+    use candle_nn::VarMap;
+
+    fn vb64(vm: &VarMap, seed: u64) -> VarBuilder<'static> {
+        random_var_builder(vm, seed, DType::F64)
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
+        Ok((a - b)?.abs()?.flatten_all()?.max(0)?.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+    }
+
+    /// The tiny preset with a 3-frame window, built with every weight random (no
+    /// identity-initialised temporal layers), in f64.
+    fn random_tiny(temporal: bool, seed: u64) -> Result<(VarMap, VideoTokenizer)> {
+        let cfg = TokenizerConfig { temporal, temporal_window: 3, ..TokenizerConfig::tiny() };
+        let vm = VarMap::new();
+        let m = VideoTokenizer::new(&cfg, vb64(&vm, seed))?;
+        Ok((vm, m))
+    }
+
+    fn frames(t: usize, seed: u64) -> Result<Tensor> {
+        Ok(randn(&[1, t, 3, 16, 32], seed)?.tanh()?)
+    }
+
+    #[test]
+    fn resblock_gradients() -> Result<()> {
+        let vm = VarMap::new();
+        let block = ResBlock::new(4, 6, 2, vb64(&vm, 1))?;
+        let x = var(&[2, 4, 5, 6], 1.0, 2)?;
+        check_module("resblock", &vm, &[&x], &|| project(&block.forward(&x)?, 3), 12)
+    }
+
+    #[test]
+    fn downsample_and_upsample_gradients() -> Result<()> {
+        let vm = VarMap::new();
+        let down = Conv2d::new(3, 4, DOWNSAMPLE, vb64(&vm, 4).pp("down"))?;
+        let up = Conv2d::new(4, 3, ConvSpec::same(3), vb64(&vm, 5).pp("up"))?;
+        let x = var(&[2, 3, 6, 8], 1.0, 6)?;
+        let f = || {
+            let h = down.forward(&x)?;
+            assert_eq!(h.dims(), &[2, 4, 3, 4]);
+            project(&up.forward(&ops::upsample2x(&h)?)?, 7)
+        };
+        check_module("downsample + upsample", &vm, &[&x], &f, 12)
+    }
+
+    #[test]
+    fn group_norm_module_gradients() -> Result<()> {
+        let vm = VarMap::new();
+        let norm = GroupNorm::new(6, 3, vb64(&vm, 8))?;
+        let x = var(&[2, 6, 3, 3], 1.0, 9)?;
+        check_module("group norm + silu", &vm, &[&x], &|| project(&norm.forward(&x, true)?, 10), 12)
+    }
+
+    #[test]
+    fn spatial_attention_gradients() -> Result<()> {
+        let vm = VarMap::new();
+        let attn = SpatialAttention::new(4, 2, vb64(&vm, 11))?;
+        let x = var(&[2, 4, 3, 3], 1.0, 12)?;
+        check_module("spatial attention", &vm, &[&x], &|| project(&attn.forward(&x)?, 13), 12)
+    }
+
+    #[test]
+    fn temporal_block_gradients() -> Result<()> {
+        // T = 5 > window 3, so masked pairs and every relative distance are exercised.
+        let cfg = TokenizerConfig { z_channels: 8, temporal_heads: 2, temporal_window: 3, ..TokenizerConfig::tiny() };
+        let vm = VarMap::new();
+        let block = TemporalBlock::new(&cfg, vb64(&vm, 14))?;
+        let x = var(&[1, 5, 8, 2, 2], 1.0, 15)?;
+        check_module("temporal block", &vm, &[&x], &|| project(&block.forward(&x)?, 16), 12)
+    }
+
+    #[test]
+    fn encoder_and_decoder_gradients() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let vm = VarMap::new();
+        let enc = Encoder::new(&cfg, vb64(&vm, 17))?;
+        let x = var(&[1, 3, 16, 32], 1.0, 18)?;
+        check_module("encoder", &vm, &[&x], &|| project(&enc.forward(&x)?, 19), 3)?;
+        let vm = VarMap::new();
+        let dec = Decoder::new(&cfg, vb64(&vm, 20))?;
+        let z = var(&[1, cfg.z_channels, 8, 16], 1.0, 21)?;
+        check_module("decoder", &vm, &[&z], &|| project(&dec.forward(&z)?, 22), 3)
+    }
+
+    #[test]
+    fn quantizer_gradients() -> Result<()> {
+        let cfg = TokenizerConfig { codebook_size: 16, code_dim: 4, ..TokenizerConfig::tiny() };
+        let vm = VarMap::new();
+        let q = Quantizer::new(&cfg, vb64(&vm, 23))?;
+        let emb = crate::testutil::vars_of(&vm).remove(0).1;
+        let z = var(&[2, 4, 2, 3], 1.0, 24)?;
+        // Codebook and commitment terms: ordinary derivatives while the codes stay fixed.
+        check_grads("codebook loss", &[&emb], &|| Ok(q.forward(&z)?.codebook_loss), 20)?;
+        check_grads("commit loss", &[&z], &|| Ok(q.forward(&z)?.commit_loss), 20)?;
+        // Straight-through: d/dz of f(z_q) is d/dz of f(normalize(z)) evaluated at z_q.
+        // With a linear f the two coincide, so finite differences of the surrogate check it.
+        let st = || project(&q.forward(&z)?.z_q, 25);
+        let surrogate = || {
+            let zn = z.broadcast_div(&(z.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?)?;
+            project(&zn, 25)
+        };
+        check_grads_against("straight-through", &[&z], &st, &surrogate, 20)?;
+        // The quantizer never passes gradient from the reconstruction into the codebook.
+        let g = st()?.backward()?;
+        assert!(g.get(&emb).is_none(), "straight-through output must not depend on the codebook");
         Ok(())
     }
+
     #[test]
-    #[ignore]
-    fn probe_parts() -> Result<()> {
-        let dev = candle_core::Device::Cpu;
-        let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (8, 64, 32, 64), &dev)?)?;
-        t("upsample fwd", || { ops::upsample2x(&x)?; Ok(()) })?;
-        t("upsample fwd+bwd", || { ops::upsample2x(&x)?.sum_all()?.backward()?; Ok(()) })?;
-        let b = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., 64, &dev)?)?;
-        t("bias fwd", || { x.broadcast_add(&b.reshape((1, (), 1, 1))?)?; Ok(()) })?;
-        t("bias fwd+bwd", || { x.broadcast_add(&b.reshape((1, (), 1, 1))?)?.sum_all()?.backward()?; Ok(()) })?;
-        t("add fwd+bwd", || { (x.as_tensor() + x.as_tensor())?.sum_all()?.backward()?; Ok(()) })?;
-        let img = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (2, 4, 3, 64, 128), &dev)?)?;
-        let tgt = Tensor::randn(0f32, 1., (2, 4, 3, 64, 128), &dev)?;
-        t("ssim fwd+bwd", || { crate::loss::ssim(&img, &tgt, 11, 1.5)?.backward()?; Ok(()) })?;
-        t("charb fwd+bwd", || { crate::loss::charbonnier(&img, &tgt, 1e-3)?.backward()?; Ok(()) })?;
-        let cfg = TokenizerConfig::small();
-        let vm = candle_nn::VarMap::new();
-        let vb = crate::params::seeded_var_builder(&vm, 0, DType::F32, &dev);
-        let tb = TemporalBlock::new(&cfg, vb.pp("t"))?;
-        let z = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (2, 4, 128, 8, 16), &dev)?)?;
-        t("temporal fwd", || { tb.forward(&z)?; Ok(()) })?;
-        t("temporal fwd+bwd", || { tb.forward(&z)?.sum_all()?.backward()?; Ok(()) })?;
-        let enc = Encoder::new(&cfg, vb.pp("e"))?;
-        let f = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (8, 3, 64, 128), &dev)?)?;
-        t("encoder fwd", || { enc.forward(&f)?; Ok(()) })?;
-        t("encoder fwd+bwd", || { enc.forward(&f)?.sum_all()?.backward()?; Ok(()) })?;
-        let dec = Decoder::new(&cfg, vb.pp("d"))?;
-        let zz = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (8, 128, 8, 16), &dev)?)?;
-        t("decoder fwd", || { dec.forward(&zz)?; Ok(()) })?;
-        t("decoder fwd+bwd", || { dec.forward(&zz)?.sum_all()?.backward()?; Ok(()) })?;
-        let rb = ResBlock::new(64, 64, 8, vb.pp("r"))?;
-        t("resblock64@32x64 fwd", || { rb.forward(&x)?; Ok(()) })?;
-        t("resblock64@32x64 fwd+bwd", || { rb.forward(&x)?.sum_all()?.backward()?; Ok(()) })?;
-        let at = SpatialAttention::new(128, 8, vb.pp("a"))?;
-        let za = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1., (8, 128, 8, 16), &dev)?)?;
-        t("attn fwd+bwd", || { at.forward(&za)?.sum_all()?.backward()?; Ok(()) })?;
+    fn full_model_gradients_reach_every_variable() -> Result<()> {
+        // A fused candle op without backward drops gradients silently (candle-notes):
+        // every variable must receive a non-zero gradient from the training loss.
+        let (vm, m) = random_tiny(true, 39)?;
+        let x = frames(3, 40)?;
+        let loss_cfg = crate::loss::LossConfig { ssim_window: 7, ..Default::default() };
+        let loss = || Ok(crate::loss::TokenizerLoss::compute(&m.forward_train(&x)?, &x, &loss_cfg)?.total);
+        let grads = loss()?.backward()?;
+        let vars = crate::testutil::vars_of(&vm);
+        for (name, v) in &vars {
+            let g = grads.get(v.as_tensor()).map(|g| g.abs()?.sum_all()?.to_scalar::<f64>()).transpose()?;
+            assert!(g.unwrap_or(0.0) > 0.0, "{name} gets no gradient");
+        }
+        // Past the quantizer the loss is an ordinary function of the weights (the codes do
+        // not move), so the decoder side checks against finite differences end to end.
+        let picked: Vec<&Var> = vars
+            .iter()
+            .filter(|(n, _)| n.starts_with("post_temporal.qkv") || n.starts_with("decoder.conv_out") || n == "post_quant_conv.weight")
+            .map(|(_, v)| v)
+            .collect();
+        assert_eq!(picked.len(), 5);
+        check_grads("tokenizer loss, decoder side", &picked, &loss, 6)
+    }
+
+    #[test]
+    fn quantizer_picks_the_most_similar_code() -> Result<()> {
+        let cfg = TokenizerConfig { codebook_size: 8, code_dim: 4, ..TokenizerConfig::tiny() };
+        let vm = VarMap::new();
+        let q = Quantizer::new(&cfg, vb64(&vm, 26))?;
+        let z = randn(&[3, 4, 2, 2], 27)?;
+        let out = q.forward(&z)?;
+        let zf = l2_normalize(&z.permute((0, 2, 3, 1))?.reshape((12, 4))?)?;
+        let sims = zf.matmul(&l2_normalize(&q.embedding)?.t()?)?.to_vec2::<f64>()?;
+        for (row, code) in sims.iter().zip(out.codes.flatten_all()?.to_vec1::<u32>()?) {
+            let best = row.iter().cloned().fold(f64::MIN, f64::max);
+            assert_eq!(row[code as usize], best);
+        }
+        // z_q holds unit-norm codebook vectors.
+        let norms = out.z_q.sqr()?.sum(1)?.flatten_all()?.to_vec1::<f64>()?;
+        assert!(norms.iter().all(|n| (n - 1.0).abs() < 1e-9));
+        Ok(())
+    }
+
+    #[test]
+    fn encoding_is_causal_in_time() -> Result<()> {
+        let (_vm, m) = random_tiny(true, 30)?;
+        let x = frames(6, 31)?;
+        let mut changed = x.i((.., 3..4))?;
+        changed = (changed + 0.5)?.tanh()?;
+        let y = Tensor::cat(&[&x.i((.., ..3))?, &changed, &x.i((.., 4..))?], 1)?;
+        let (a, b) = (m.encode(&x)?, m.encode(&y)?);
+        assert_eq!(max_diff(&a.latents.i((.., ..3))?, &b.latents.i((.., ..3))?)?, 0.0, "frames < 3 saw frame 3");
+        let same_codes = a.codes.i((.., ..3))?.eq(&b.codes.i((.., ..3))?)?.to_dtype(DType::F64)?.mean_all()?;
+        assert_eq!(same_codes.to_scalar::<f64>()?, 1.0);
+        // ...while the temporal layer does carry frame 3 into frame 4.
+        assert!(max_diff(&a.latents.i((.., 4))?, &b.latents.i((.., 4))?)? > 1e-6);
+        // Window 3: frame 5 attends to frames 3..=5 only, so frame 2 cannot reach it.
+        let z = Tensor::cat(&[&x.i((.., ..2))?, &changed, &x.i((.., 3..))?], 1)?;
+        let c = m.encode(&z)?;
+        assert!(max_diff(&a.latents.i((.., 4))?, &c.latents.i((.., 4))?)? > 1e-6);
+        assert_eq!(max_diff(&a.latents.i((.., 5))?, &c.latents.i((.., 5))?)?, 0.0, "window leak");
+        Ok(())
+    }
+
+    #[test]
+    fn decoding_is_causal_and_slides_exactly() -> Result<()> {
+        let (_vm, m) = random_tiny(true, 32)?;
+        let codes = m.encode(&frames(7, 33)?)?.codes;
+        let full = m.decode_codes(&codes)?;
+        let other = Tensor::full(5u32, (1, 1, 8, 16), &candle_core::Device::Cpu)?;
+        let edited = Tensor::cat(&[&codes.i((.., ..4))?, &other, &codes.i((.., 5..))?], 1)?;
+        let dec = m.decode_codes(&edited)?;
+        assert_eq!(max_diff(&full.i((.., ..4))?, &dec.i((.., ..4))?)?, 0.0);
+        assert!(max_diff(&full.i((.., 5))?, &dec.i((.., 5))?)? > 1e-6);
+        // Streaming: the last frame of each 3-frame window equals the full-clip decode.
+        for t in 2..7 {
+            let last = m.decode_last(&codes.i((.., t - 2..=t))?)?;
+            assert!(max_diff(&last, &full.i((.., t))?)? < 1e-10, "window ending at {t}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn per_frame_switch_makes_frames_independent() -> Result<()> {
+        for temporal in [false, true] {
+            let (_vm, m) = random_tiny(temporal, 34)?;
+            let x = frames(3, 35)?;
+            let y = Tensor::cat(&[&(x.i((.., ..1))? * -1.0)?, &x.i((.., 1..))?], 1)?;
+            let (a, b) = (m.encode(&x)?, m.encode(&y)?);
+            let d_latent = max_diff(&a.latents.i((.., 1..))?, &b.latents.i((.., 1..))?)?;
+            let d_recon =
+                max_diff(&m.decode_codes(&a.codes)?.i((.., 2))?, &m.decode_codes(&a.codes.i((.., 1..))?)?.i((.., 1))?)?;
+            if temporal {
+                assert!(d_latent > 1e-6 && d_recon > 1e-6, "temporal layers must mix frames");
+            } else {
+                assert_eq!((d_latent, d_recon), (0.0, 0.0), "per-frame model mixed frames");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn forward_train_shapes_and_bad_inputs() -> Result<()> {
+        let (_vm, m) = random_tiny(true, 36)?;
+        let out = m.forward_train(&frames(2, 37)?)?;
+        assert_eq!(out.recon.dims(), &[1, 2, 3, 16, 32]);
+        assert_eq!(out.codes.dims(), &[1, 2, 8, 16]);
+        assert_eq!(out.latents.dims(), &[2 * 128, 8]);
+        let err = m.encode(&randn(&[1, 2, 3, 16, 30], 1)?).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(err.contains("expected frames (B, T, 3, 16, 32)") && err.contains("[1, 2, 3, 16, 30]"), "{err}");
+        let err = m.encode(&randn(&[2, 3, 16, 32], 1)?).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(err.contains("[2, 3, 16, 32]"), "{err}");
+        let err = m.encode(&frames(1, 1)?.to_dtype(DType::F32)?).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(err.contains("F32") && err.contains("F64"), "{err}");
+        let bad = Tensor::full(64u32, (1, 1, 8, 16), &candle_core::Device::Cpu)?;
+        let err = m.decode_codes(&bad).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(err.contains("code 64 is out of range for a codebook of 64"), "{err}");
+        let err = m.decode_codes(&bad.reshape((1, 8, 16))?).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(err.contains("expected codes (B, T, 8, 16)"), "{err}");
+        Ok(())
+    }
+
+    #[test]
+    fn zero_initialised_temporal_layers_start_as_identity() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let vm = VarMap::new();
+        let block = TemporalBlock::new(&cfg, crate::params::seeded_var_builder(&vm, 0, DType::F64, &candle_core::Device::Cpu))?;
+        let x = randn(&[1, 3, cfg.z_channels, 2, 2], 38)?;
+        assert_eq!(max_diff(&block.forward(&x)?, &x)?, 0.0);
         Ok(())
     }
 }

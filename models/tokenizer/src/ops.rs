@@ -76,7 +76,7 @@ trait Elem:
 }
 
 macro_rules! impl_elem {
-    ($t:ty) => {
+    ($t:ty, $exp:expr) => {
         impl Elem for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -87,13 +87,26 @@ macro_rules! impl_elem {
                 self as f64
             }
             fn exp(self) -> Self {
-                <$t>::exp(self)
+                $exp(self)
             }
         }
     };
 }
-impl_elem!(f32);
-impl_elem!(f64);
+impl_elem!(f32, exp_f32);
+impl_elem!(f64, f64::exp);
+
+/// e^x in f32 without a libm call, so the SiLU loops vectorize: x = (n + f) ln 2 with n
+/// rounded to nearest, 2^f by its degree-6 Taylor polynomial on |f| <= 1/2 (relative
+/// error ~2e-7 plus ~1e-7 |x| from rounding x log2(e); ample inside a sigmoid), 2^n
+/// through the exponent bits.
+fn exp_f32(x: f32) -> f32 {
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting rounds to an integer
+    let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
+    let n = (t + ROUND) - ROUND;
+    let f = (t - n) * std::f32::consts::LN_2;
+    let p = 1.0 + f * (1.0 + f * (0.5 + f * (1.0 / 6.0 + f * (1.0 / 24.0 + f * (1.0 / 120.0 + f * (1.0 / 720.0))))));
+    f32::from_bits(((n as i32 + 127) as u32) << 23) * p
+}
 
 /// A row-major (or transposed, through the strides) matrix view for `gemm_into`.
 struct MatRef<'a, T> {
@@ -208,17 +221,26 @@ impl Geom {
     }
 }
 
-/// col (C_in*k*k, OH*OW) from one input frame x (C_in, H, W); row index (c, ky, kx).
-fn im2col<T: Elem>(g: &Geom, x: &[T], col: &mut [T]) {
-    let (k, s, ow, ohw) = (g.spec.k, g.spec.stride, g.ow, g.ohw());
+/// Output rows per im2col tile: the column tile (C_in*k*k, rows*OW) stays near 1 MiB, so
+/// it is written and read by the gemm while still in L2.
+fn tile_rows(g: &Geom) -> usize {
+    const TILE_ELEMS: usize = 1 << 18;
+    (TILE_ELEMS / (g.ckk() * g.ow).max(1)).clamp(1, g.oh)
+}
+
+/// The column tile (C_in*k*k, (oy1-oy0)*OW) of output rows [oy0, oy1) from one input
+/// frame x (C_in, H, W); row index (c, ky, kx).
+fn im2col<T: Elem>(g: &Geom, x: &[T], col: &mut [T], (oy0, oy1): (usize, usize)) {
+    let (k, s, ow) = (g.spec.k, g.spec.stride, g.ow);
+    let tn = (oy1 - oy0) * ow;
     for ci in 0..g.c_in {
         let plane = &x[ci * g.hw()..(ci + 1) * g.hw()];
         for ky in 0..k {
             for kx in 0..k {
-                let row = &mut col[((ci * k + ky) * k + kx) * ohw..][..ohw];
+                let row = &mut col[((ci * k + ky) * k + kx) * tn..][..tn];
                 let (lo, hi, src0) = g.valid_cols(kx);
-                for oy in 0..g.oh {
-                    let dst = &mut row[oy * ow..(oy + 1) * ow];
+                for oy in oy0..oy1 {
+                    let dst = &mut row[(oy - oy0) * ow..(oy - oy0 + 1) * ow];
                     let Some(iy) = g.in_row(oy, ky) else {
                         dst.fill(T::ZERO);
                         continue;
@@ -244,18 +266,19 @@ fn im2col<T: Elem>(g: &Geom, x: &[T], col: &mut [T]) {
     }
 }
 
-/// The adjoint of `im2col`: scatter-add col (C_in*k*k, OH*OW) into gx (C_in, H, W).
-fn col2im<T: Elem>(g: &Geom, col: &[T], gx: &mut [T]) {
-    let (k, s, ow, ohw) = (g.spec.k, g.spec.stride, g.ow, g.ohw());
+/// The adjoint of `im2col`: scatter-add a column tile into gx (C_in, H, W).
+fn col2im<T: Elem>(g: &Geom, col: &[T], gx: &mut [T], (oy0, oy1): (usize, usize)) {
+    let (k, s, ow) = (g.spec.k, g.spec.stride, g.ow);
+    let tn = (oy1 - oy0) * ow;
     for ci in 0..g.c_in {
         let plane = &mut gx[ci * g.hw()..(ci + 1) * g.hw()];
         for ky in 0..k {
             for kx in 0..k {
-                let row = &col[((ci * k + ky) * k + kx) * ohw..][..ohw];
+                let row = &col[((ci * k + ky) * k + kx) * tn..][..tn];
                 let (lo, hi, src0) = g.valid_cols(kx);
-                for oy in 0..g.oh {
+                for oy in oy0..oy1 {
                     let Some(iy) = g.in_row(oy, ky) else { continue };
-                    let src = &row[oy * ow..(oy + 1) * ow];
+                    let src = &row[(oy - oy0) * ow..(oy - oy0 + 1) * ow];
                     let dst = &mut plane[iy * g.w..(iy + 1) * g.w];
                     if s == 1 {
                         if hi > lo {
@@ -276,7 +299,13 @@ fn col2im<T: Elem>(g: &Geom, col: &[T], gx: &mut [T]) {
     }
 }
 
-/// y (N, C_out, OH*OW): per frame y_f = b + W (C_out, C_in*k*k) * col_f.
+/// Output row ranges [oy0, oy1) of the im2col tiles of a frame.
+fn tiles(g: &Geom) -> impl Iterator<Item = (usize, usize)> {
+    let (rows, oh) = (tile_rows(g), g.oh);
+    (0..oh.div_ceil(rows)).map(move |i| (i * rows, ((i + 1) * rows).min(oh)))
+}
+
+/// y (N, C_out, OH*OW): per frame y_f = b + W (C_out, C_in*k*k) * col_f, tile by tile.
 fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: &[T]) -> Vec<T> {
     let (ckk, ohw, fx) = (g.ckk(), g.ohw(), g.c_in * g.hw());
     let mut y = vec![T::ZERO; g.n * g.c_out * ohw];
@@ -286,18 +315,19 @@ fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: &[T]) -> Vec<T> {
             row.fill(bv);
         }
         let xf = &x[f * fx..(f + 1) * fx];
-        let buf;
-        let col: &[T] = if g.pointwise() {
-            xf
-        } else {
-            let mut b = vec![T::ZERO; ckk * ohw];
-            im2col(g, xf, &mut b);
-            buf = b;
-            &buf
-        };
-        let lhs = MatRef { data: w, rs: ckk, cs: 1 };
-        let rhs = MatRef { data: col, rs: ohw, cs: 1 };
-        gemm_into((g.c_out, ohw, ckk), yf, ohw, lhs, rhs, true, par);
+        let lhs = || MatRef { data: w, rs: ckk, cs: 1 };
+        if g.pointwise() {
+            let rhs = MatRef { data: xf, rs: ohw, cs: 1 };
+            gemm_into((g.c_out, ohw, ckk), yf, ohw, lhs(), rhs, true, par);
+            return;
+        }
+        let mut col = vec![T::ZERO; ckk * tile_rows(g) * g.ow];
+        for (oy0, oy1) in tiles(g) {
+            let tn = (oy1 - oy0) * g.ow;
+            im2col(g, xf, &mut col, (oy0, oy1));
+            let rhs = MatRef { data: &col[..ckk * tn], rs: tn, cs: 1 };
+            gemm_into((g.c_out, tn, ckk), &mut yf[oy0 * g.ow..], ohw, lhs(), rhs, true, par);
+        }
     };
     if par_frames {
         y.par_chunks_mut(g.c_out * ohw).enumerate().for_each(frame);
@@ -307,21 +337,25 @@ fn conv_fwd<T: Elem>(g: &Geom, x: &[T], w: &[T], b: &[T]) -> Vec<T> {
     y
 }
 
-/// gx (N, C_in, H, W): per frame col2im(W^T * gy_f).
+/// gx (N, C_in, H, W): per frame and tile, col2im(W^T * gy_tile).
 fn conv_bwd_input<T: Elem>(g: &Geom, gy: &[T], w: &[T]) -> Vec<T> {
     let (ckk, ohw, fx) = (g.ckk(), g.ohw(), g.c_in * g.hw());
     let mut gx = vec![T::ZERO; g.n * fx];
     let (par_frames, par) = split_frames(g.n);
     let frame = |(f, gxf): (usize, &mut [T])| {
         let gyf = &gy[f * g.c_out * ohw..(f + 1) * g.c_out * ohw];
-        let lhs = MatRef { data: w, rs: 1, cs: ckk };
-        let rhs = MatRef { data: gyf, rs: ohw, cs: 1 };
+        let lhs = || MatRef { data: w, rs: 1, cs: ckk };
         if g.pointwise() {
-            gemm_into((ckk, ohw, g.c_out), gxf, ohw, lhs, rhs, false, par);
-        } else {
-            let mut gcol = vec![T::ZERO; ckk * ohw];
-            gemm_into((ckk, ohw, g.c_out), &mut gcol, ohw, lhs, rhs, false, par);
-            col2im(g, &gcol, gxf);
+            let rhs = MatRef { data: gyf, rs: ohw, cs: 1 };
+            gemm_into((ckk, ohw, g.c_out), gxf, ohw, lhs(), rhs, false, par);
+            return;
+        }
+        let mut gcol = vec![T::ZERO; ckk * tile_rows(g) * g.ow];
+        for (oy0, oy1) in tiles(g) {
+            let tn = (oy1 - oy0) * g.ow;
+            let rhs = MatRef { data: &gyf[oy0 * g.ow..], rs: ohw, cs: 1 };
+            gemm_into((ckk, tn, g.c_out), &mut gcol, tn, lhs(), rhs, false, par);
+            col2im(g, &gcol[..ckk * tn], gxf, (oy0, oy1));
         }
     };
     if par_frames {
@@ -338,35 +372,44 @@ fn conv_bwd_weight<T: Elem>(g: &Geom, x: &[T], gy: &[T]) -> Vec<T> {
     let (par_frames, par) = split_frames(g.n);
     let frame = |mut acc: Vec<T>, f: usize| {
         let xf = &x[f * fx..(f + 1) * fx];
-        let buf;
-        let col: &[T] = if g.pointwise() {
-            xf
-        } else {
-            let mut b = vec![T::ZERO; ckk * ohw];
-            im2col(g, xf, &mut b);
-            buf = b;
-            &buf
-        };
         let gyf = &gy[f * g.c_out * ohw..(f + 1) * g.c_out * ohw];
         let (gw, gb) = acc.split_at_mut(g.c_out * ckk);
-        let lhs = MatRef { data: gyf, rs: ohw, cs: 1 };
-        let rhs = MatRef { data: col, rs: 1, cs: ohw };
-        gemm_into((g.c_out, ckk, ohw), gw, ckk, lhs, rhs, true, par);
         for (b, row) in gb.iter_mut().zip(gyf.chunks(ohw)) {
             *b += T::from_f64(row.iter().map(|v| v.to_f64()).sum::<f64>());
+        }
+        if g.pointwise() {
+            let lhs = MatRef { data: gyf, rs: ohw, cs: 1 };
+            let rhs = MatRef { data: xf, rs: 1, cs: ohw };
+            gemm_into((g.c_out, ckk, ohw), gw, ckk, lhs, rhs, true, par);
+            return acc;
+        }
+        let mut col = vec![T::ZERO; ckk * tile_rows(g) * g.ow];
+        for (oy0, oy1) in tiles(g) {
+            let tn = (oy1 - oy0) * g.ow;
+            im2col(g, xf, &mut col, (oy0, oy1));
+            let lhs = MatRef { data: &gyf[oy0 * g.ow..], rs: ohw, cs: 1 };
+            let rhs = MatRef { data: &col[..ckk * tn], rs: 1, cs: tn };
+            gemm_into((g.c_out, ckk, tn), gw, ckk, lhs, rhs, true, par);
         }
         acc
     };
     let zeros = || vec![T::ZERO; g.c_out * (ckk + 1)];
-    let add = |mut a: Vec<T>, b: Vec<T>| {
-        a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
-        a
-    };
-    if par_frames {
-        (0..g.n).into_par_iter().fold(zeros, frame).reduce(zeros, add)
-    } else {
-        (0..g.n).fold(zeros(), frame)
+    if !par_frames {
+        return (0..g.n).fold(zeros(), frame);
     }
+    // Fixed frame chunks, summed in order: the result does not depend on rayon's work
+    // stealing, so training runs (and resumed runs) are bit-for-bit reproducible.
+    let chunks = rayon::current_num_threads().min(g.n);
+    let parts: Vec<Vec<T>> = (0..chunks)
+        .into_par_iter()
+        .map(|c| (c * g.n / chunks..(c + 1) * g.n / chunks).fold(zeros(), frame))
+        .collect();
+    let mut parts = parts.into_iter();
+    let mut acc = parts.next().unwrap_or_else(zeros);
+    for p in parts {
+        acc.iter_mut().zip(p).for_each(|(a, b)| *a += b);
+    }
+    acc
 }
 
 /// The contiguous data of a storage, or an error if the layout is strided.
@@ -558,11 +601,30 @@ impl GnGeom {
     }
 }
 
-/// Mean and 1/std of one group, two-pass in f64.
+/// Sum over zipped slices of f(a_i, b_i): 8 independent accumulators within 256-element
+/// blocks (no add-latency chain; vectorizes), f64 across blocks (no precision loss).
+fn lane_sum<T: Elem>(a: &[T], b: &[T], f: impl Fn(T, T) -> T) -> f64 {
+    let mut total = 0f64;
+    for (ab, bb) in a.chunks(256).zip(b.chunks(256)) {
+        let mut acc = [T::ZERO; 8];
+        let (ac, bc) = (ab.chunks_exact(8), bb.chunks_exact(8));
+        let tail: f64 = ac.remainder().iter().zip(bc.remainder()).map(|(&x, &y)| f(x, y).to_f64()).sum();
+        for (x8, y8) in ac.zip(bc) {
+            for l in 0..8 {
+                acc[l] += f(x8[l], y8[l]);
+            }
+        }
+        total += acc.iter().map(|v| v.to_f64()).sum::<f64>() + tail;
+    }
+    total
+}
+
+/// Mean and 1/std of one group, two-pass.
 fn gn_stats<T: Elem>(xg: &[T], eps: f64) -> (f64, f64) {
     let m = xg.len() as f64;
-    let mean = xg.iter().map(|v| v.to_f64()).sum::<f64>() / m;
-    let var = xg.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / m;
+    let mean = lane_sum(xg, xg, |x, _| x) / m;
+    let mt = T::from_f64(mean);
+    let var = lane_sum(xg, xg, |x, _| (x - mt) * (x - mt)) / m;
     (mean, 1.0 / (var + eps).sqrt())
 }
 
@@ -602,35 +664,37 @@ fn gn_bwd<T: Elem>(p: &GnGeom, x: &[T], gamma: &[T], beta: &[T], gout: &[T]) -> 
         let gog = &gout[ng * len..(ng + 1) * len];
         let (mean, rstd) = gn_stats(xg, p.eps);
         let (mut s1, mut s2) = (0f64, 0f64);
+        let (a, b) = (T::from_f64(rstd), T::from_f64(-mean * rstd));
         for (cl, pc) in partg.iter_mut().enumerate() {
             let ch = (ng % p.groups) * cg + cl;
             let (gam, bet) = (gamma[ch], beta[ch]);
-            let (a, b) = (T::from_f64(rstd), T::from_f64(-mean * rstd));
-            let (mut c1, mut c2) = (0f64, 0f64);
-            for i in cl * hw..(cl + 1) * hw {
-                let xhat = xg[i] * a + b;
-                let dy = if p.silu {
-                    let y = gam * xhat + bet;
-                    let s = sigmoid(y);
-                    gog[i] * s * (T::ONE + y * (T::ONE - s))
+            let (xs, gos) = (&xg[cl * hw..(cl + 1) * hw], &gog[cl * hw..(cl + 1) * hw]);
+            let dys = &mut gxg[cl * hw..(cl + 1) * hw];
+            // dy = d loss / d (gamma * xhat + beta), through the SiLU when fused.
+            for ((dy, &xv), &go) in dys.iter_mut().zip(xs).zip(gos) {
+                *dy = if p.silu {
+                    let y = gam * (xv * a + b) + bet;
+                    let sg = sigmoid(y);
+                    go * sg * (T::ONE + y * (T::ONE - sg))
                 } else {
-                    gog[i]
+                    go
                 };
-                let (dyf, xf) = (dy.to_f64(), xhat.to_f64());
-                c1 += dyf;
-                c2 += dyf * xf;
-                gxg[i] = dy * gam; // dxhat, finished in the second pass
             }
+            let dys = &*dys;
+            let c1 = lane_sum(dys, dys, |d, _| d);
+            let c2 = lane_sum(dys, xs, |d, x| d * (x * a + b));
             *pc = (c1, c2);
             s1 += c1 * gam.to_f64();
             s2 += c2 * gam.to_f64();
         }
         let m = len as f64;
-        let (m1, m2) = (T::from_f64(s1 / m), T::from_f64(s2 / m));
-        let (a, b, r) = (T::from_f64(rstd), T::from_f64(-mean * rstd), T::from_f64(rstd));
-        for (g, &xv) in gxg.iter_mut().zip(xg) {
-            let xhat = xv * a + b;
-            *g = r * (*g - m1 - xhat * m2);
+        let (m1, m2, r) = (T::from_f64(s1 / m), T::from_f64(s2 / m), T::from_f64(rstd));
+        for cl in 0..cg {
+            let gam = gamma[(ng % p.groups) * cg + cl];
+            let xs = &xg[cl * hw..(cl + 1) * hw];
+            for (g, &xv) in gxg[cl * hw..(cl + 1) * hw].iter_mut().zip(xs) {
+                *g = r * (*g * gam - m1 - (xv * a + b) * m2);
+            }
         }
     });
     let (ggamma, gbeta) = gparams.split_at_mut(p.c);
@@ -858,12 +922,31 @@ mod tests {
     }
 
     #[test]
+    fn conv_multi_tile_matches_candle() -> anyhow::Result<()> {
+        // Enough channels that a frame spans several im2col tiles (see `tile_rows`).
+        for (spec, c, hw) in [(SPECS[0], 64, 30), (SPECS[2], 256, 31)] {
+            let x = var(&[2, c, hw, hw], 1.0, 60)?;
+            let w = var(&[3, c, 3, 3], 0.1, 61)?;
+            let b = var(&[3], 0.5, 62)?;
+            let g = Geom::new(spec, (2, c, hw, hw), 3)?;
+            assert!(tiles(&g).count() > 1, "{spec:?} should need several tiles");
+            let (ours, theirs) = (conv2d(&x, &w, &b, spec)?, reference(&x, &w, &b, spec)?);
+            assert!(max_diff(&ours, &theirs) < 1e-10);
+            let (g1, g2) = (project(&ours, 3)?.backward()?, project(&theirs, 3)?.backward()?);
+            for t in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
+                assert!(max_diff(g1.get(t).unwrap(), g2.get(t).unwrap()) < 1e-9, "{spec:?}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
     fn conv_gradients_match_finite_differences() -> anyhow::Result<()> {
         for (i, spec) in SPECS.iter().enumerate() {
             let x = var(&[2, 3, 6, 5], 1.0, 20 + i as u64)?;
             let w = var(&[2, 3, spec.k, spec.k], 0.5, 30 + i as u64)?;
             let b = var(&[2], 0.5, 35 + i as u64)?;
-            let f = || Ok(project(&conv2d(&x, &w, &b, *spec)?, 4)?);
+            let f = || project(&conv2d(&x, &w, &b, *spec)?, 4);
             check_grads(&format!("conv {spec:?}"), &[&x, &w, &b], &f, 40)?;
         }
         Ok(())
@@ -897,6 +980,41 @@ mod tests {
     }
 
     #[test]
+    fn fast_exp_is_accurate() {
+        for i in -2000..=2000 {
+            let x = i as f32 * 0.04;
+            let (fast, exact) = (exp_f32(x) as f64, (x as f64).exp());
+            // Polynomial error ~2e-7, plus the f32 rounding of x * log2(e), which grows with |x|.
+            let tol = (3e-7 + 1e-7 * x.abs() as f64) * exact;
+            assert!((fast - exact).abs() <= tol, "exp({x}) = {fast}, want {exact}");
+        }
+        assert!(exp_f32(-200.0) >= 0.0 && exp_f32(200.0).is_finite());
+    }
+
+    #[test]
+    fn group_norm_f32_matches_f64() -> anyhow::Result<()> {
+        // The f32 path uses the polynomial exp inside SiLU; the f64 path (checked against
+        // finite differences below) uses libm.
+        let x = var(&[2, 8, 5, 7], 3.0, 43)?;
+        let (g, b) = (var(&[8], 1.0, 44)?, var(&[8], 1.0, 45)?);
+        let y64 = group_norm(&x, &g, &b, 4, 1e-6, true)?;
+        let grads64 = project(&y64, 46)?.backward()?;
+        let (x32, g32, b32) = (
+            candle_core::Var::from_tensor(&x.to_dtype(DType::F32)?)?,
+            candle_core::Var::from_tensor(&g.to_dtype(DType::F32)?)?,
+            candle_core::Var::from_tensor(&b.to_dtype(DType::F32)?)?,
+        );
+        let y32 = group_norm(&x32, &g32, &b32, 4, 1e-6, true)?;
+        assert!(max_diff(&y64, &y32.to_dtype(DType::F64)?) < 1e-5);
+        let grads32 = project(&y32, 46)?.backward()?;
+        for (t64, t32) in [(&x, &x32), (&g, &g32), (&b, &b32)] {
+            let d = max_diff(grads64.get(t64).unwrap(), &grads32.get(t32).unwrap().to_dtype(DType::F64)?);
+            assert!(d < 1e-4, "f32 group norm gradient differs by {d}");
+        }
+        Ok(())
+    }
+
+    #[test]
     fn group_norm_matches_reference_and_finite_differences() -> anyhow::Result<()> {
         for silu in [false, true] {
             let x = var(&[2, 6, 3, 4], 2.0, 40)?;
@@ -914,52 +1032,8 @@ mod tests {
                 .broadcast_add(&beta.reshape((1, 6, 1, 1))?)?;
             let r = if silu { r.silu()? } else { r };
             assert!(max_diff(&ours, &r) < 1e-12);
-            let f = || Ok(project(&group_norm(&x, &gamma, &beta, 3, 1e-6, silu)?, 5)?);
+            let f = || project(&group_norm(&x, &gamma, &beta, 3, 1e-6, silu)?, 5);
             check_grads(&format!("group norm silu={silu}"), &[&x, &gamma, &beta], &f, 40)?;
-        }
-        Ok(())
-    }
-}
-
-#[cfg(test)]
-mod probe {
-    use super::*;
-    use candle_core::{Device, Var};
-    use std::time::Instant;
-
-    fn t<F: FnMut() -> Result<()>>(name: &str, n: usize, mut f: F) -> Result<()> {
-        f()?;
-        let s = Instant::now();
-        for _ in 0..n {
-            f()?;
-        }
-        println!("{name}: {:.1} ms", s.elapsed().as_secs_f64() * 1e3 / n as f64);
-        Ok(())
-    }
-
-    #[test]
-    #[ignore]
-    fn probe_speed() -> Result<()> {
-        let dev = Device::Cpu;
-        for &(b, c, h, w) in &[(8usize, 32usize, 64usize, 128usize), (8, 64, 32, 64), (8, 128, 16, 32), (1, 32, 64, 128)] {
-            let x = Var::from_tensor(&Tensor::randn(0f32, 1., (b, c, h, w), &dev)?)?;
-            let k = Var::from_tensor(&Tensor::randn(0f32, 0.1, (c, c, 3, 3), &dev)?)?;
-            let gy = Tensor::randn(0f32, 1., (b, c, h, w), &dev)?;
-            let flops = 2.0 * 9.0 * (c * c * b * h * w) as f64;
-            println!("shape {b}x{c}x{h}x{w}: {:.2} GFLOP per conv", flops / 1e9);
-            t("candle fwd", 3, || { x.as_tensor().conv2d(&k, 1, 1, 1, 1)?; Ok(()) })?;
-            t("candle fwd+bwd", 3, || { let y = x.as_tensor().conv2d(&k, 1, 1, 1, 1)?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
-            let bias = Var::from_tensor(&Tensor::zeros(c, DType::F32, &dev)?)?;
-            t("ours fwd", 3, || { conv2d(&x, &k, &bias, ConvSpec::same(3))?; Ok(()) })?;
-            t("ours fwd+bwd", 3, || { let y = conv2d(&x, &k, &bias, ConvSpec::same(3))?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
-            let g = Var::from_tensor(&Tensor::ones(c, DType::F32, &dev)?)?;
-            let be = Var::from_tensor(&Tensor::zeros(c, DType::F32, &dev)?)?;
-            let gn = candle_nn::GroupNorm::new(g.as_tensor().clone(), be.as_tensor().clone(), c, 8, 1e-6)?;
-            use candle_core::Module;
-            t("candle gn+silu fwd", 3, || { gn.forward(&x)?.silu()?; Ok(()) })?;
-            t("candle gn+silu fwd+bwd", 3, || { let y = gn.forward(&x)?.silu()?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
-            t("ours gn+silu fwd", 3, || { group_norm(&x, &g, &be, 8, 1e-6, true)?; Ok(()) })?;
-            t("ours gn+silu fwd+bwd", 3, || { let y = group_norm(&x, &g, &be, 8, 1e-6, true)?; (y * &gy)?.sum_all()?.backward()?; Ok(()) })?;
         }
         Ok(())
     }

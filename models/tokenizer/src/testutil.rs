@@ -33,8 +33,21 @@ pub fn project(y: &Tensor, seed: u64) -> Result<Tensor> {
 /// Compares the backward-pass gradient of the scalar `f()` w.r.t. each var with central
 /// differences at up to `samples` random entries per var. All vars must be f64.
 pub fn check_grads(name: &str, vars: &[&Var], f: &dyn Fn() -> Result<Tensor>, samples: usize) -> Result<()> {
+    check_grads_against(name, vars, f, f, samples)
+}
+
+/// Like `check_grads`, but the backward pass runs through `analytic` and the finite
+/// differences through `numeric`: for estimators such as straight-through, whose
+/// gradient is by design the derivative of a surrogate, not of the forward value.
+pub fn check_grads_against(
+    name: &str,
+    vars: &[&Var],
+    analytic: &dyn Fn() -> Result<Tensor>,
+    f: &dyn Fn() -> Result<Tensor>,
+    samples: usize,
+) -> Result<()> {
     let eps = 1e-5;
-    let grads = f()?.backward()?;
+    let grads = analytic()?.backward()?;
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     for (vi, v) in vars.iter().enumerate() {
         if v.dtype() != DType::F64 {
@@ -72,4 +85,20 @@ pub fn check_grads(name: &str, vars: &[&Var], f: &dyn Fn() -> Result<Tensor>, sa
         eprintln!("{name}: var {vi} {:?} ok, worst relative error {worst:.1e}", v.dims());
     }
     Ok(())
+}
+
+/// All variables of a var map, sorted by name (stable test output).
+pub fn vars_of(vm: &candle_nn::VarMap) -> Vec<(String, Var)> {
+    let data = vm.data().lock().expect("varmap lock");
+    let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// Gradient check of every variable in `vm` plus any extra inputs, `samples` entries each.
+pub fn check_module(name: &str, vm: &candle_nn::VarMap, extra: &[&Var], f: &dyn Fn() -> Result<Tensor>, samples: usize) -> Result<()> {
+    let vars = vars_of(vm);
+    let mut all: Vec<&Var> = extra.to_vec();
+    all.extend(vars.iter().map(|(_, v)| v));
+    check_grads(name, &all, f, samples)
 }

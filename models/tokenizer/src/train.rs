@@ -69,9 +69,9 @@ impl Default for TrainConfig {
             weight_decay: 0.0,
             grad_clip: 1.0,
             loss: LossConfig::default(),
-            restart_every: 100,
+            restart_every: 50,
             restart_until: 0.8,
-            usage_decay: 0.99,
+            usage_decay: 0.98,
             dead_fraction: 0.03,
             seed: 0,
         }
@@ -109,7 +109,11 @@ pub struct StepStats {
     pub active_codes: f64,
     /// Codes restarted after this step.
     pub restarted: usize,
+    /// Wall time of the whole step and of its parts (forward includes the losses).
     pub ms: f64,
+    pub forward_ms: f64,
+    pub backward_ms: f64,
+    pub optimizer_ms: f64,
 }
 
 struct AdamParam {
@@ -208,6 +212,35 @@ impl AdamW {
     }
 }
 
+/// Reconstruction quality and code usage of a tokenizer on held-out clips.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalStats {
+    /// Mean per-frame PSNR (dB) of decode(encode(x)), the inference path.
+    pub psnr: f64,
+    /// Mean SSIM (11-tap Gaussian window).
+    pub ssim: f64,
+    /// Usage of the codebook over all clips together.
+    pub usage: CodeUsage,
+}
+
+/// Evaluates `model` on clips (B, T, 3, H, W) in [-1, 1].
+pub fn evaluate(model: &VideoTokenizer, clips: &[Tensor]) -> Result<EvalStats> {
+    if clips.is_empty() {
+        bail!("evaluate needs at least one clip");
+    }
+    let mut usage = CodeUsage::new(model.config().codebook_size);
+    let (mut p, mut s) = (0.0, 0.0);
+    for clip in clips {
+        let codes = model.encode(clip)?.codes;
+        usage.add(&codes)?;
+        let recon = model.decode_codes(&codes)?.clamp(-1f32, 1f32)?;
+        p += psnr(&recon, clip)?;
+        s += crate::loss::ssim(&recon, clip, 11, 1.5)?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+    }
+    let n = clips.len() as f64;
+    Ok(EvalStats { psnr: p / n, ssim: s / n, usage })
+}
+
 /// The small JSON part of a training checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct TrainerState {
@@ -276,19 +309,10 @@ impl Trainer {
     /// Fraction of codes whose running usage is above the dead threshold.
     pub fn active_codes(&self) -> f64 {
         if self.usage_ema.is_empty() {
-            return 1.0;
+            return 0.0;
         }
-        let th = self.dead_threshold();
+        let th = self.train.dead_fraction;
         self.usage_ema.iter().filter(|&&u| u >= th).count() as f64 / self.usage_ema.len() as f64
-    }
-
-    fn tokens_per_step(&self, frames: usize) -> f64 {
-        (frames * self.cfg.num_tokens_per_frame()) as f64
-    }
-
-    fn dead_threshold(&self) -> f64 {
-        // usage_ema is kept in units of the uniform rate, see `track_usage`.
-        self.train.dead_fraction
     }
 
     /// One optimisation step on frames (B, T, 3, H, W) in [-1, 1].
@@ -296,7 +320,9 @@ impl Trainer {
         let start = Instant::now();
         let out = self.model.forward_train(frames)?;
         let loss = TokenizerLoss::compute(&out, frames, &self.train.loss)?;
+        let t_fwd = start.elapsed().as_secs_f64() * 1e3;
         let grads = loss.total.backward()?;
+        let t_bwd = start.elapsed().as_secs_f64() * 1e3;
         let grad_norm = self.opt.grad_norm(&grads)?;
         if !grad_norm.is_finite() {
             bail!("step {}: gradient norm is {grad_norm}; loss {:?}", self.step, loss.values()?);
@@ -307,6 +333,7 @@ impl Trainer {
         };
         let lr = self.train.lr_at(self.step);
         self.opt.step(&grads, lr, scale, &self.train)?;
+        let t_opt = start.elapsed().as_secs_f64() * 1e3;
         self.step += 1;
 
         let usage = CodeUsage::from_codes(&out.codes, self.cfg.codebook_size)?;
@@ -330,15 +357,20 @@ impl Trainer {
             active_codes: self.active_codes(),
             restarted,
             ms: start.elapsed().as_secs_f64() * 1e3,
+            forward_ms: t_fwd,
+            backward_ms: t_bwd - t_fwd,
+            optimizer_ms: t_opt - t_bwd,
         })
     }
 
     /// Updates the running usage, in units of the uniform rate (1.0 = used as often as
     /// if all codes were equally likely), so the dead threshold is batch-size independent.
+    /// It starts at 0: codes the encoder has not reached by the first check get restarted
+    /// onto data, a data-driven codebook init.
     fn track_usage(&mut self, usage: &CodeUsage, frames: usize) {
-        let uniform = self.tokens_per_step(frames) / self.cfg.codebook_size as f64;
+        let uniform = (frames * self.cfg.num_tokens_per_frame()) as f64 / self.cfg.codebook_size as f64;
         if self.usage_ema.is_empty() {
-            self.usage_ema = vec![1.0; self.cfg.codebook_size];
+            self.usage_ema = vec![0.0; self.cfg.codebook_size];
         }
         let d = self.train.usage_decay;
         for (e, &c) in self.usage_ema.iter_mut().zip(&usage.counts) {
@@ -352,7 +384,7 @@ impl Trainer {
     /// moments are cleared and its usage reset to the uniform rate (a grace period).
     /// Returns the number of codes restarted.
     pub fn restart_dead_codes(&mut self, latents: &Tensor) -> Result<usize> {
-        let th = self.dead_threshold();
+        let th = self.train.dead_fraction;
         let dead: Vec<usize> = (0..self.usage_ema.len()).filter(|&i| self.usage_ema[i] < th).collect();
         if dead.is_empty() {
             return Ok(0);
@@ -428,5 +460,138 @@ impl Trainer {
     /// Writes the weights for shipping (e.g. `DType::F16`), loadable with `checkpoint::load`.
     pub fn export(&self, path: &Path, dtype: DType) -> Result<()> {
         checkpoint::save_varmap(path, &self.varmap, &self.cfg, dtype)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic;
+
+    fn tiny_train() -> TrainConfig {
+        TrainConfig {
+            warmup_steps: 5,
+            total_steps: 100,
+            loss: LossConfig { ssim_window: 7, ..Default::default() },
+            restart_every: 0,
+            ..Default::default()
+        }
+    }
+
+    fn clip(seed: u64) -> Result<Tensor> {
+        synthetic::clips(seed, 2, 2, 0, (16, 32), &Device::Cpu)
+    }
+
+    #[test]
+    fn lr_schedule_warms_up_then_decays() {
+        let tc = TrainConfig { lr: 1e-3, min_lr: 1e-4, warmup_steps: 10, total_steps: 110, ..Default::default() };
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(tc.lr_at(0), 1e-4) && close(tc.lr_at(9), 1e-3) && close(tc.lr_at(10), 1e-3));
+        assert!(close(tc.lr_at(60), 5.5e-4), "halfway through the cosine: {}", tc.lr_at(60));
+        assert!(close(tc.lr_at(110), 1e-4) && close(tc.lr_at(10_000), 1e-4));
+        assert!(tc.lr_at(30) > tc.lr_at(31));
+    }
+
+    #[test]
+    fn overfits_a_fixed_batch() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let mut tr = Trainer::new(&cfg, &TrainConfig { lr: 2e-3, ..tiny_train() }, &Device::Cpu)?;
+        let x = clip(3)?;
+        let first = tr.step(&x)?;
+        let mut last = first.clone();
+        for _ in 0..40 {
+            last = tr.step(&x)?;
+        }
+        assert!(last.loss.total < 0.6 * first.loss.total, "loss {} -> {}", first.loss.total, last.loss.total);
+        assert!(last.psnr > first.psnr + 3.0, "psnr {} -> {}", first.psnr, last.psnr);
+        assert!(last.grad_norm.is_finite() && last.step == 41);
+        Ok(())
+    }
+
+    #[test]
+    fn gradient_clipping_bounds_the_update() -> Result<()> {
+        // With a tiny clip norm, Adam's first step is still +-lr per weight (sign of the
+        // gradient), so the check is on the reported norm and on finiteness.
+        let cfg = TokenizerConfig::tiny();
+        let mut tr = Trainer::new(&cfg, &TrainConfig { grad_clip: 1e-3, ..tiny_train() }, &Device::Cpu)?;
+        let s = tr.step(&clip(4)?)?;
+        assert!(s.grad_norm > 1e-3);
+        let w = tr.model().codebook().flatten_all()?.to_vec1::<f32>()?;
+        assert!(w.iter().all(|v| v.is_finite()));
+        Ok(())
+    }
+
+    #[test]
+    fn resume_is_exact() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        // Aggressive restarts, so the resumed run must also replay a restart.
+        let tc = TrainConfig { restart_every: 2, dead_fraction: 0.9, usage_decay: 0.5, ..tiny_train() };
+        let mut a = Trainer::new(&cfg, &tc, &Device::Cpu)?;
+        let batches: Vec<Tensor> = (0..6).map(|i| clip(10 + i)).collect::<Result<_>>()?;
+        for x in &batches[..3] {
+            a.step(x)?;
+        }
+        let dir = std::env::temp_dir().join(format!("dw-tokenizer-test-{}-resume", std::process::id()));
+        a.save(&dir)?;
+        let mut b = Trainer::resume(&dir, &Device::Cpu)?;
+        assert_eq!(b.steps_done(), 3);
+        let mut restarted = 0;
+        for x in &batches[3..] {
+            let (sa, sb) = (a.step(x)?, b.step(x)?);
+            assert_eq!(sa.loss, sb.loss);
+            assert_eq!(sa.restarted, sb.restarted);
+            restarted += sa.restarted;
+        }
+        assert!(restarted > 0, "the test should cover a restart after resuming");
+        let (va, vb) = (crate::testutil::vars_of(&a.varmap), crate::testutil::vars_of(&b.varmap));
+        for ((name, x), (_, y)) in va.iter().zip(&vb) {
+            let d = (x.as_tensor() - y.as_tensor())?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+            assert_eq!(d, 0.0, "{name} differs after resume");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn evaluate_counts_every_token() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let tr = Trainer::new(&cfg, &tiny_train(), &Device::Cpu)?;
+        let clips = [clip(1)?, clip(2)?];
+        let e = evaluate(tr.model(), &clips)?;
+        assert_eq!(e.usage.total(), 2 * 2 * 2 * 128);
+        assert!(e.psnr.is_finite() && e.ssim < 1.0);
+        assert!(evaluate(tr.model(), &[]).is_err());
+        Ok(())
+    }
+
+    #[test]
+    fn dead_codes_restart_onto_batch_latents() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let mut tr = Trainer::new(&cfg, &tiny_train(), &Device::Cpu)?;
+        let x = clip(5)?;
+        tr.step(&x)?;
+        let out = tr.model().forward_train(&x)?;
+        let used = CodeUsage::from_codes(&out.codes, cfg.codebook_size)?;
+        // Declare dead exactly the codes this batch does not use.
+        tr.usage_ema = used.counts.iter().map(|&c| if c > 0 { 1.0 } else { 0.0 }).collect();
+        let dead: Vec<usize> = (0..cfg.codebook_size).filter(|&i| used.counts[i] == 0).collect();
+        assert!(!dead.is_empty());
+        let before = tr.model().codebook().to_vec2::<f32>()?;
+        let n = tr.restart_dead_codes(&out.latents)?;
+        assert_eq!(n, dead.len().min(out.latents.dim(0)?.div_ceil(2)));
+        let after = tr.model().codebook().to_vec2::<f32>()?;
+        let latents = out.latents.to_vec2::<f32>()?;
+        for i in 0..cfg.codebook_size {
+            match dead[..n].contains(&i) {
+                true => assert!(latents.contains(&after[i]), "code {i} was not moved onto a latent"),
+                false => assert_eq!(before[i], after[i], "live code {i} changed"),
+            }
+        }
+        let p = tr.opt.params.iter().find(|p| p.name == CODEBOOK).expect("codebook param");
+        let m = p.m.to_vec2::<f32>()?;
+        assert!(dead[..n].iter().all(|&i| m[i].iter().all(|v| *v == 0.0)), "moments not cleared");
+        assert!(dead[..n].iter().all(|&i| tr.usage_ema[i] == 1.0));
+        let now = CodeUsage::from_codes(&tr.model().forward_train(&x)?.codes, cfg.codebook_size)?;
+        assert!(now.used() > used.used(), "restarted codes should be picked: {} -> {}", used.used(), now.used());
+        Ok(())
     }
 }

@@ -71,3 +71,21 @@ impl CodeUsage {
         h.exp()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counts_perplexity_and_dead_codes() -> Result<()> {
+        let codes = Tensor::new(&[[0u32, 1], [1, 0]], &candle_core::Device::Cpu)?;
+        let mut u = CodeUsage::from_codes(&codes, 4)?;
+        assert_eq!((u.used(), u.dead(), u.usage_fraction()), (2, 2, 0.5));
+        assert!((u.perplexity() - 2.0).abs() < 1e-12);
+        u.add(&Tensor::new(&[2u32, 3, 2, 3], &candle_core::Device::Cpu)?)?;
+        assert!((u.perplexity() - 4.0).abs() < 1e-12 && u.dead() == 0 && u.total() == 8);
+        let e = u.add(&Tensor::new(&[4u32], &candle_core::Device::Cpu)?).unwrap_err().to_string();
+        assert!(e.contains("code 4 is out of range for a codebook of 4"), "{e}");
+        Ok(())
+    }
+}

@@ -1,0 +1,220 @@
+//! The seam between the server and whatever makes frames: a [`Generator`] starts a
+//! rollout from a context clip along one or more branches, and its [`RolloutStream`]
+//! yields one frame per branch per call. The server owns everything else (queueing,
+//! cancellation, PNG encoding, ground truth, PSNR, storage for exports).
+
+use dw_data::{FrameSize, Pose};
+use dw_world::World;
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+/// What a generator is and what it can do; sent to clients in `hello` and `/api/info`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GeneratorInfo {
+    /// Short stable id that requests name (`ground-truth`, `drivingworld`, `tiny`).
+    pub id: String,
+    /// Human-readable name for the UI.
+    pub name: String,
+    /// One line on what it is.
+    pub description: String,
+    /// Content hash of the checkpoint (hex), or `None` when there is no checkpoint.
+    /// Permalinks carry it so a replay can tell that the weights changed.
+    pub checkpoint: Option<String>,
+    /// Size of the frames it makes (and of the context frames it reads).
+    pub frame_size: FrameSize,
+    /// How many context frames it accepts.
+    pub context: ContextLimits,
+    /// The most future frames one rollout may ask for.
+    pub max_frames: usize,
+    /// The most branches one rollout may ask for (paths plus drive-itself).
+    pub max_branches: usize,
+    /// Whether `sampling` and `seed` change the output (false for ground truth).
+    pub stochastic: bool,
+    /// Whether it needs a scene of the bundled world (ground truth does; a model does not).
+    pub needs_world: bool,
+    /// Whether it can choose its own path (`BranchSpec::DriveItself`).
+    pub supports_drive_itself: bool,
+    /// The attention maps it can return, or `None` when it returns none.
+    pub attention: Option<AttentionInfo>,
+}
+
+/// Accepted numbers of context frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ContextLimits {
+    pub min: usize,
+    pub max: usize,
+    /// What the UI and requests without `context_frames` use.
+    pub default: usize,
+}
+
+/// The attention maps a generator can expose (per layer and head).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AttentionInfo {
+    /// Which attention blocks: temporal (across frames), fusion (pose/image), internal (within a frame).
+    pub kinds: Vec<AttentionKind>,
+    pub layers: u32,
+    pub heads: u32,
+}
+
+/// The attention blocks of DrivingWorld that a map can come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AttentionKind {
+    /// Next-frame module: attention across time (to past frames).
+    Temporal,
+    /// Fusion of pose and image tokens.
+    Fusion,
+    /// Internal-frame module: attention among the tokens of the frame being made.
+    Internal,
+}
+
+/// The context a rollout continues: the first K frames of a drive, with their poses.
+#[derive(Debug, Clone)]
+pub struct Context {
+    /// K frames at the generator's frame size, oldest first.
+    pub frames: Vec<RgbImage>,
+    /// One world pose per context frame.
+    pub poses: Vec<Pose>,
+    /// Frames per second (10 for the bundled world).
+    pub fps: f64,
+    /// World time of context frame 0, seconds (traffic in the bundled world depends on it).
+    pub start_time: f64,
+    /// The bundled world the scene lives in, when it has one (not for real data).
+    pub world: Option<Arc<World>>,
+    /// What the recorded drive (the data policy, or the dataset clip) did after the
+    /// context, as world poses, one per future frame; `None` when unknown.
+    pub recorded_future: Option<Vec<Pose>>,
+}
+
+impl Context {
+    /// The pose of the last context frame: future paths are given in its ego frame.
+    pub fn last_pose(&self) -> Pose {
+        *self.poses.last().expect("a context has at least one frame")
+    }
+
+    /// World time of future frame `k` (0 = the first frame after the context).
+    pub fn future_time(&self, k: usize) -> f64 {
+        self.start_time + (self.poses.len() + k) as f64 / self.fps
+    }
+}
+
+/// One branch of a rollout.
+#[derive(Debug, Clone, PartialEq)]
+pub enum BranchSpec {
+    /// Follow these world poses, one per future frame (exactly `frames` of them).
+    Path { name: String, poses: Vec<Pose> },
+    /// Let the generator choose the path (it reports the poses it predicted).
+    DriveItself { name: String },
+}
+
+impl BranchSpec {
+    /// The branch's display name.
+    pub fn name(&self) -> &str {
+        match self {
+            BranchSpec::Path { name, .. } | BranchSpec::DriveItself { name } => name,
+        }
+    }
+}
+
+/// Sampling settings of the world model's token sampler.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Sampling {
+    /// Softmax temperature; 0 means greedy (argmax).
+    pub temperature: f64,
+    /// Keep only the k most likely tokens; 0 turns it off.
+    pub top_k: u32,
+    /// Keep the smallest set of tokens whose probability reaches p; 1 turns it off.
+    pub top_p: f64,
+}
+
+impl Default for Sampling {
+    fn default() -> Self {
+        Sampling { temperature: 1.0, top_k: 0, top_p: 1.0 }
+    }
+}
+
+/// A flag the server sets when the client cancels or goes away.
+#[derive(Debug, Clone, Default)]
+pub struct CancelToken(Arc<AtomicBool>);
+
+impl CancelToken {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn cancel(&self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+
+    pub fn is_cancelled(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// Everything a generator needs to start a rollout (validated by the server).
+#[derive(Debug, Clone)]
+pub struct RolloutRequest {
+    pub context: Arc<Context>,
+    /// At least one; at most `GeneratorInfo::max_branches`.
+    pub branches: Vec<BranchSpec>,
+    /// Future frames per branch: 1..=`GeneratorInfo::max_frames`.
+    pub frames: usize,
+    pub sampling: Sampling,
+    pub seed: u64,
+    /// Whether the client wants attention maps (only when `GeneratorInfo::attention` is set).
+    pub attention: bool,
+    /// The server checks it between frames; a long `start` (prefill) may poll it too.
+    pub cancel: CancelToken,
+}
+
+/// Where a frame's pose came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PoseSource {
+    /// The pose of the requested path.
+    Given,
+    /// The pose the generator chose (drive-itself).
+    Predicted,
+}
+
+/// One attention map: `values` is row-major `rows x cols` (any non-negative scale; the
+/// server normalises it for display).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AttentionMap {
+    pub kind: AttentionKind,
+    pub layer: u32,
+    pub head: u32,
+    pub rows: u32,
+    pub cols: u32,
+    pub values: Vec<f32>,
+}
+
+/// One frame of one branch.
+#[derive(Debug, Clone)]
+pub struct BranchFrame {
+    /// At `GeneratorInfo::frame_size`.
+    pub image: RgbImage,
+    /// The world pose of this frame: the given one, or the predicted one.
+    pub pose: Pose,
+    pub pose_source: PoseSource,
+    /// Empty unless the request asked for attention and the generator supports it.
+    pub attention: Vec<AttentionMap>,
+}
+
+/// Makes frames. Implementations must be cheap to share (`Arc<dyn Generator>`); the
+/// server calls them from its worker threads, never from the async runtime.
+pub trait Generator: Send + Sync {
+    fn info(&self) -> GeneratorInfo;
+
+    /// Start a rollout (the context is already at `info().frame_size`).
+    fn start(&self, req: &RolloutRequest) -> anyhow::Result<Box<dyn RolloutStream>>;
+}
+
+/// A running rollout: each call of `next_frame` yields one frame per branch, in the
+/// order of `RolloutRequest::branches`; `None` when done.
+pub trait RolloutStream: Send {
+    fn next_frame(&mut self) -> anyhow::Result<Option<Vec<BranchFrame>>>;
+}

@@ -1,0 +1,276 @@
+//! Speed helpers for the CLI `bench` (never called by tests): training step time, rollout
+//! frames/s and time to first frame, and per-frame time / cache size against context
+//! length for DrivingWorld and the GPT-2 baseline (paper Fig. 6).
+//!
+//! Thread count: candle's CPU matmul reads `RAYON_NUM_THREADS` on every call, so
+//! [`set_matmul_threads`] switches it between runs (small decode matmuls are often faster
+//! on one thread).
+
+use std::time::Instant;
+
+use anyhow::{bail, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::WorldModelConfig;
+use crate::gpt2::Gpt2Baseline;
+use crate::init::seeded_var_builder;
+use crate::model::DrivingWorld;
+use crate::rollout::{Rollout, RolloutConfig};
+use crate::sampler::{Sampler, SamplerConfig};
+use crate::tokens::PoseTokens;
+use crate::train::{TrainConfig, Trainer, WorldModel};
+
+/// Sets the number of threads candle's matmuls use from now on (`RAYON_NUM_THREADS`).
+/// Call it from the main thread before other threads run candle ops.
+pub fn set_matmul_threads(n: usize) {
+    // SAFETY-free in edition 2021; racy only if another thread reads the environment now.
+    std::env::set_var("RAYON_NUM_THREADS", n.max(1).to_string());
+}
+
+/// CPU time of this process in ms (all threads). On a shared machine it is a steadier
+/// measure of our own work than wall time; with one thread it approximates the wall time
+/// of an idle machine.
+pub fn process_cpu_ms() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime only writes the timespec we pass.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 / 1e6
+}
+
+/// Wall and CPU time of a closure, in ms.
+fn timed<R>(f: impl FnOnce() -> Result<R>) -> Result<(R, f64, f64)> {
+    let (wall, cpu) = (Instant::now(), process_cpu_ms());
+    let r = f()?;
+    Ok((r, wall.elapsed().as_secs_f64() * 1e3, process_cpu_ms() - cpu))
+}
+
+/// Threads candle's matmuls currently use.
+pub fn matmul_threads() -> usize {
+    candle_core::utils::get_num_threads()
+}
+
+/// Uniformly random valid (B, T, S) tokens (speed does not depend on the ids).
+pub fn random_tokens(cfg: &WorldModelConfig, b: usize, t: usize, seed: u64, device: &Device) -> Result<Tensor> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let s = cfg.frame_tokens();
+    let ids: Vec<u32> = (0..b * t * s).map(|i| rng.random_range(0..cfg.slot_vocab(i % s) as u32)).collect();
+    Ok(Tensor::from_vec(ids, (b, t, s), device)?)
+}
+
+/// A randomly initialised model for speed runs.
+pub fn random_model<M: WorldModel>(cfg: &WorldModelConfig, seed: u64, device: &Device) -> Result<M> {
+    let varmap = VarMap::new();
+    M::build(cfg, seeded_var_builder(&varmap, seed, DType::F32, device))
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(|a, b| a.total_cmp(b));
+    xs[xs.len() / 2]
+}
+
+/// Training-step speed at one batch shape.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrainBench {
+    /// Sequences per step.
+    pub batch: usize,
+    /// Frames per sequence.
+    pub frames: usize,
+    /// Median wall time of forward + backward + AdamW.
+    pub ms_per_step: f64,
+    /// Median process CPU time per step (all threads).
+    pub cpu_ms_per_step: f64,
+    /// Input tokens (B * T * S) per second at that median.
+    pub tokens_per_s: f64,
+    /// Timed steps (after one warm-up step).
+    pub steps: usize,
+    /// Parameters of the model.
+    pub params: usize,
+    /// Matmul threads.
+    pub threads: usize,
+}
+
+/// Times `steps` training steps of model type `M` on random (batch, frames, S) batches.
+pub fn bench_train_step<M: WorldModel>(cfg: &WorldModelConfig, batch: usize, frames: usize, steps: usize, device: &Device) -> Result<TrainBench> {
+    if steps == 0 {
+        bail!("bench_train_step needs steps >= 1");
+    }
+    let mut trainer = Trainer::<M>::new(cfg, TrainConfig { warmup_steps: 1, ..TrainConfig::default() }, device)?;
+    let tokens = random_tokens(cfg, batch, frames, 0, device)?;
+    trainer.step(&tokens)?; // warm-up: allocations, page faults
+    let times = (0..steps).map(|_| timed(|| trainer.step(&tokens))).collect::<Result<Vec<_>>>()?;
+    let ms = median(times.iter().map(|t| t.1).collect());
+    let cpu = median(times.iter().map(|t| t.2).collect());
+    Ok(TrainBench {
+        batch,
+        frames,
+        ms_per_step: ms,
+        cpu_ms_per_step: cpu,
+        tokens_per_s: (batch * frames * cfg.frame_tokens()) as f64 / (ms / 1e3),
+        steps,
+        params: M::param_count(cfg),
+        threads: matmul_threads(),
+    })
+}
+
+/// Rollout speed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RolloutBench {
+    /// Branches decoded together.
+    pub branches: usize,
+    /// Context frames prefilled.
+    pub context: usize,
+    /// Frames generated per branch (the first included).
+    pub frames: usize,
+    /// Context prefill + first frame.
+    pub first_frame_ms: f64,
+    /// Mean time of one call after the first (one frame for every branch).
+    pub per_frame_ms: f64,
+    /// Process CPU ms of the first frame (prefill included) and per later frame.
+    pub first_frame_cpu_ms: f64,
+    pub per_frame_cpu_ms: f64,
+    /// Calls per second after the first, i.e. frames/s of each stream.
+    pub frames_per_s: f64,
+    /// Frames per second summed over branches.
+    pub total_frames_per_s: f64,
+    /// KV cache bytes (constant over the rollout).
+    pub cache_bytes: usize,
+    /// Model followed given poses (true) or drove itself.
+    pub follow_path: bool,
+    /// Matmul threads.
+    pub threads: usize,
+}
+
+/// Times a rollout of `frames` frames for `branches` branches after `context` frames.
+pub fn bench_rollout(model: &DrivingWorld, context: usize, branches: usize, frames: usize, follow_path: bool) -> Result<RolloutBench> {
+    let cfg = model.config();
+    if frames < 2 || context == 0 {
+        bail!("bench_rollout needs frames >= 2 and context >= 1");
+    }
+    let tokens = random_tokens(cfg, 1, context, 1, model.device())?;
+    let poses = vec![PoseTokens { phi: (cfg.phi_vocab / 2) as u32, v: (cfg.v_vocab / 2) as u32 }; branches];
+    let poses = follow_path.then_some(poses.as_slice());
+    let (mut rollout, first, first_cpu) = timed(|| {
+        let mut rollout = Rollout::branches(model, &tokens, branches, RolloutConfig::default())?;
+        rollout.next_frame(poses)?;
+        Ok(rollout)
+    })?;
+    let ((), rest, rest_cpu) = timed(|| {
+        for _ in 1..frames {
+            rollout.next_frame(poses)?;
+        }
+        Ok(())
+    })?;
+    let per_frame = rest / (frames - 1) as f64;
+    Ok(RolloutBench {
+        branches,
+        context,
+        frames,
+        first_frame_ms: first,
+        per_frame_ms: per_frame,
+        first_frame_cpu_ms: first_cpu,
+        per_frame_cpu_ms: rest_cpu / (frames - 1) as f64,
+        frames_per_s: 1e3 / per_frame,
+        total_frames_per_s: 1e3 * branches as f64 / per_frame,
+        cache_bytes: rollout.cache_bytes(),
+        follow_path,
+        threads: matmul_threads(),
+    })
+}
+
+/// [`bench_rollout`] once per matmul thread count (e.g. `&[1, 2]`); leaves the last count set.
+pub fn bench_rollout_threads(
+    model: &DrivingWorld,
+    context: usize,
+    branches: usize,
+    frames: usize,
+    follow_path: bool,
+    threads: &[usize],
+) -> Result<Vec<RolloutBench>> {
+    threads
+        .iter()
+        .map(|&t| {
+            set_matmul_threads(t);
+            bench_rollout(model, context, branches, frames, follow_path)
+        })
+        .collect()
+}
+
+/// Cost of one new frame at one context length, for both models.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ContextPoint {
+    /// Context frames.
+    pub context: usize,
+    /// DrivingWorld: mean ms per frame with a window of `context` frames.
+    pub ours_ms: f64,
+    /// DrivingWorld: mean process CPU ms per frame.
+    pub ours_cpu_ms: f64,
+    /// DrivingWorld: KV cache bytes (temporal ring + in-frame cache).
+    pub ours_cache_bytes: usize,
+    /// GPT-2: ms to generate the frame after `context` frames (cached prefix).
+    pub gpt2_ms: f64,
+    /// GPT-2: process CPU ms for that frame.
+    pub gpt2_cpu_ms: f64,
+    /// GPT-2: KV cache bytes once the frame is generated.
+    pub gpt2_cache_bytes: usize,
+}
+
+/// Per-frame time and cache size against context length (paper Fig. 6), following a path.
+pub fn bench_context_sweep(model: &DrivingWorld, gpt2: &Gpt2Baseline, contexts: &[usize], frames: usize) -> Result<Vec<ContextPoint>> {
+    let cfg = model.config();
+    let poses = vec![PoseTokens { phi: 0, v: 0 }];
+    let mut out = Vec::new();
+    for &c in contexts {
+        if c == 0 || c > cfg.context_frames {
+            bail!("context {c} must be in 1..={}", cfg.context_frames);
+        }
+        let tokens = random_tokens(cfg, 1, c, 2, model.device())?;
+        // Ours: steady state with a full window of c frames.
+        let rcfg = RolloutConfig { window: Some(c), ..RolloutConfig::default() };
+        let mut rollout = Rollout::new(model, &tokens, rcfg)?;
+        rollout.next_frame(Some(&poses))?;
+        let n = frames.max(1);
+        let ((), ours_ms, ours_cpu) = timed(|| {
+            for _ in 0..n {
+                rollout.next_frame(Some(&poses))?;
+            }
+            Ok(())
+        })?;
+        // GPT-2: a cached prefix of c frames, then one frame token by token.
+        let (mut wall, mut cpu) = (0.0, 0.0);
+        let mut gpt2_bytes = 0;
+        for _ in 0..n {
+            let mut stream = gpt2.start(&tokens, c + 1)?;
+            let mut sampler = Sampler::new(SamplerConfig::default(), 1)?;
+            let mut choose = |_slot: usize, logits: &Tensor| sampler.sample(logits);
+            let (_, w, c) = timed(|| gpt2.next_frame(&mut stream, Some(&poses), &mut choose))?;
+            wall += w;
+            cpu += c;
+            gpt2_bytes = stream.cache().used_bytes();
+        }
+        out.push(ContextPoint {
+            context: c,
+            ours_ms: ours_ms / n as f64,
+            ours_cpu_ms: ours_cpu / n as f64,
+            ours_cache_bytes: rollout.cache_bytes(),
+            gpt2_ms: wall / n as f64,
+            gpt2_cpu_ms: cpu / n as f64,
+            gpt2_cache_bytes: gpt2_bytes,
+        });
+    }
+    Ok(out)
+}
+
+/// Convenience: DrivingWorld and GPT-2 training-step speed at the same shape.
+pub fn bench_train_both(cfg: &WorldModelConfig, batch: usize, frames: usize, steps: usize, device: &Device) -> Result<(TrainBench, TrainBench)> {
+    Ok((
+        bench_train_step::<DrivingWorld>(cfg, batch, frames, steps, device)?,
+        bench_train_step::<Gpt2Baseline>(cfg, batch, frames, steps, device)?,
+    ))
+}

@@ -1,0 +1,229 @@
+//! Streaming rollouts (paper sec. 3.3 and 4.3): a context of past frames, then one frame
+//! per call, following a given path or driving itself, over any number of branches, with a
+//! sliding window of the last `window` frames and memory that does not grow.
+//!
+//! `Rollout::new` prefills the temporal cache with the context; each `next_frame` first
+//! feeds the previous output frame through the next-frame module (one cached step), then
+//! decodes the new frame with the internal-frame module. A server can send each `FrameOut`
+//! as it comes and stop between calls.
+
+use std::collections::VecDeque;
+
+use anyhow::{bail, Result};
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::attention::{AttentionKind, AttentionRequest};
+use crate::cache::{FrameCache, TemporalCache};
+use crate::model::DrivingWorld;
+use crate::sampler::{Sampler, SamplerConfig};
+use crate::tokens::{check_tokens, FrameTokens, PoseTokens};
+
+/// What happens to the temporal cache once the window is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WindowMode {
+    /// The new frame overwrites the oldest cached frame: one next-frame step per frame.
+    /// Equal to an uncached forward over the whole history with the temporal attention
+    /// banded to `window` frames ([`DrivingWorld::logits_windowed`]); deeper layers thus
+    /// see (indirectly) frames older than the window, as in sliding-window LLMs.
+    Rolling,
+    /// Re-encode the last `window` frames from their tokens for every new frame: exactly what
+    /// the model saw in training (no information from older frames), about `window` times
+    /// the next-frame cost.
+    Reencode,
+}
+
+/// Settings of a rollout.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RolloutConfig {
+    /// Token sampling.
+    pub sampler: SamplerConfig,
+    /// Frames in the sliding window (None: the model's context_frames).
+    pub window: Option<usize>,
+    /// Cache policy once the window is full.
+    pub window_mode: WindowMode,
+    /// Attention weights to return with every frame (None: nothing is captured).
+    pub capture: Option<AttentionRequest>,
+}
+
+impl Default for RolloutConfig {
+    fn default() -> Self {
+        Self { sampler: SamplerConfig::default(), window: None, window_mode: WindowMode::Rolling, capture: None }
+    }
+}
+
+/// Attention weights captured for one output frame (head `request.head`, layer `request.layer`).
+#[derive(Debug, Clone)]
+pub struct CapturedAttention {
+    /// What was captured.
+    pub request: AttentionRequest,
+    /// Temporal: (B, S, L) weights of the last input frame's token positions over the L
+    /// window frames, oldest first (the attention that produced this frame's features).
+    /// Fusion: (B, S, S) of that last input frame. Internal: (B, S, S) causal weights inside
+    /// the new frame (query position j predicts slot j).
+    pub weights: Tensor,
+}
+
+/// One generated frame for every branch.
+#[derive(Debug, Clone)]
+pub struct FrameOut {
+    /// 0 for the first frame after the context.
+    pub index: usize,
+    /// One frame per branch (pose tokens and image tokens).
+    pub frames: Vec<FrameTokens>,
+    /// The requested attention, if any.
+    pub attention: Option<CapturedAttention>,
+}
+
+impl FrameOut {
+    /// The pose tokens of every branch.
+    pub fn poses(&self) -> Vec<PoseTokens> {
+        self.frames.iter().map(|f| f.pose).collect()
+    }
+}
+
+/// A streaming rollout over B branches.
+pub struct Rollout {
+    model: DrivingWorld,
+    cfg: RolloutConfig,
+    window: usize,
+    sampler: Sampler,
+    temporal: TemporalCache,
+    frame_cache: FrameCache,
+    /// Tokens of the last `window` frames fed to the next-frame module, (B, 1, S) each.
+    recent: VecDeque<Tensor>,
+    /// The last output frame, not yet fed to the next-frame module, (B, 1, S).
+    pending: Option<Tensor>,
+    /// f of the newest fed frame, (B, S, C).
+    f: Tensor,
+    /// Weights captured while computing `f`.
+    f_weights: Option<Tensor>,
+    produced: usize,
+}
+
+impl Rollout {
+    /// Starts a rollout from (B, T, S) u32 context tokens (B = branches, T >= 1). Only the
+    /// last `window` context frames are used.
+    pub fn new(model: &DrivingWorld, context: &Tensor, cfg: RolloutConfig) -> Result<Self> {
+        let mcfg = model.config();
+        let dims = check_tokens(mcfg, context, 1)?;
+        let window = cfg.window.unwrap_or(mcfg.context_frames);
+        if window == 0 || window > mcfg.context_frames {
+            bail!("rollout window {window} must be in 1..={} (context_frames)", mcfg.context_frames);
+        }
+        if let Some(r) = cfg.capture {
+            let layers = match r.kind {
+                AttentionKind::Temporal | AttentionKind::Fusion => mcfg.n_next_frame_layers,
+                AttentionKind::Internal => mcfg.n_internal_layers,
+                AttentionKind::Gpt2 => bail!("a DrivingWorld rollout cannot capture GPT-2 attention"),
+            };
+            r.check(mcfg, layers)?;
+        }
+        let sampler = Sampler::new(cfg.sampler, dims.b)?;
+        let mut temporal = TemporalCache::new(mcfg, dims.b, window, model.dtype(), model.device())?;
+        let frame_cache = FrameCache::new(mcfg, dims.b, model.dtype(), model.device())?;
+        let keep = dims.t.min(window);
+        let context = context.narrow(1, dims.t - keep, keep)?.to_device(model.device())?;
+        let recent = (0..keep).map(|i| context.narrow(1, i, 1)).collect::<candle_core::Result<VecDeque<_>>>()?;
+        let out = model.prefill(&context, &mut temporal, cfg.capture)?;
+        Ok(Self {
+            model: model.clone(),
+            cfg,
+            window,
+            sampler,
+            temporal,
+            frame_cache,
+            recent,
+            pending: None,
+            f: out.f,
+            f_weights: out.weights,
+            produced: 0,
+        })
+    }
+
+    /// Starts `branches` rollouts from one (1, T, S) or (T, S) context.
+    pub fn branches(model: &DrivingWorld, context: &Tensor, branches: usize, cfg: RolloutConfig) -> Result<Self> {
+        let context = match context.rank() {
+            2 => context.unsqueeze(0)?,
+            3 if context.dim(0)? == 1 => context.clone(),
+            _ => bail!("a shared context must be (T, S) or (1, T, S), got {:?}", context.shape()),
+        };
+        if branches == 0 {
+            bail!("need at least one branch");
+        }
+        let (_, t, s) = context.dims3()?;
+        let context = context.broadcast_as((branches, t, s))?.contiguous()?;
+        Self::new(model, &context, cfg)
+    }
+
+    /// Generates the next frame of every branch. `poses`: one pose per branch to follow a
+    /// given path (only image tokens are sampled), or None to let the model drive itself.
+    pub fn next_frame(&mut self, poses: Option<&[PoseTokens]>) -> Result<FrameOut> {
+        if let Some(frame) = self.pending.take() {
+            self.feed(frame)?;
+        }
+        let capture = self.cfg.capture;
+        let sampler = &mut self.sampler;
+        let mut choose = |_slot: usize, logits: &Tensor| sampler.sample(logits);
+        let decoded = self.model.decode_frame(&self.f, poses, &mut choose, &mut self.frame_cache, capture)?;
+        let rows: Vec<u32> = decoded.frames.iter().flat_map(|f| f.to_row()).collect();
+        let (b, s) = (decoded.frames.len(), self.model.config().frame_tokens());
+        self.pending = Some(Tensor::from_vec(rows, (b, 1, s), self.model.device())?);
+        let attention = match capture {
+            Some(r) if r.kind == AttentionKind::Internal => decoded.internal,
+            Some(_) => self.f_weights.clone(),
+            None => None,
+        }
+        .zip(capture)
+        .map(|(weights, request)| CapturedAttention { request, weights });
+        let index = self.produced;
+        self.produced += 1;
+        Ok(FrameOut { index, frames: decoded.frames, attention })
+    }
+
+    /// Feeds a finished frame (B, 1, S) to the next-frame module.
+    fn feed(&mut self, frame: Tensor) -> Result<()> {
+        if self.recent.len() == self.window {
+            self.recent.pop_front();
+        }
+        self.recent.push_back(frame.clone());
+        let full = self.temporal.len() == self.window;
+        let out = if self.cfg.window_mode == WindowMode::Reencode && full {
+            self.temporal.clear();
+            let frames = Tensor::cat(&self.recent.iter().collect::<Vec<_>>(), 1)?; // (B, window, S)
+            self.model.prefill(&frames, &mut self.temporal, self.cfg.capture)?
+        } else {
+            self.model.advance(&frame, &mut self.temporal, self.cfg.capture)?
+        };
+        self.f = out.f;
+        self.f_weights = out.weights;
+        Ok(())
+    }
+
+    /// Frames generated so far.
+    pub fn frames_generated(&self) -> usize {
+        self.produced
+    }
+
+    /// Frames currently in the temporal window.
+    pub fn window_len(&self) -> usize {
+        self.temporal.len()
+    }
+
+    /// The window size.
+    pub fn window(&self) -> usize {
+        self.window
+    }
+
+    /// Bytes held by the KV caches (constant over the rollout: both are preallocated).
+    pub fn cache_bytes(&self) -> usize {
+        self.temporal.bytes() + self.frame_cache.bytes()
+    }
+
+    /// Branches.
+    pub fn branches_len(&self) -> usize {
+        self.temporal.batch()
+    }
+}

@@ -1,0 +1,162 @@
+//! Rollouts: sampling determinism, both driving modes, long sliding-window rollouts with
+//! bounded memory, batched branches and attention capture.
+
+mod common;
+
+use dw_worldmodel::{
+    AttentionKind, AttentionRequest, BranchNoise, PoseTokens, Rollout, RolloutConfig, SamplerConfig, WindowMode,
+};
+
+fn run(cfg_r: RolloutConfig, frames: usize, poses: Option<Vec<PoseTokens>>) -> Vec<Vec<u32>> {
+    let (cfg, model) = common::tiny();
+    let ctx = common::tokens(&cfg, 1, 3, 1);
+    let mut r = Rollout::new(&model, &ctx, cfg_r).unwrap();
+    (0..frames).map(|_| r.next_frame(poses.as_deref()).unwrap().frames[0].to_row()).collect()
+}
+
+#[test]
+fn same_seed_same_tokens_other_seed_other_tokens() {
+    let a = run(RolloutConfig { sampler: SamplerConfig { seed: 5, ..Default::default() }, ..Default::default() }, 4, None);
+    let b = run(RolloutConfig { sampler: SamplerConfig { seed: 5, ..Default::default() }, ..Default::default() }, 4, None);
+    let c = run(RolloutConfig { sampler: SamplerConfig { seed: 6, ..Default::default() }, ..Default::default() }, 4, None);
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+}
+
+#[test]
+fn top_k_one_is_greedy_and_greedy_ignores_the_seed() {
+    let greedy = |seed| RolloutConfig { sampler: SamplerConfig { seed, ..SamplerConfig::greedy() }, ..Default::default() };
+    let top1 = RolloutConfig { sampler: SamplerConfig { top_k: Some(1), seed: 9, ..Default::default() }, ..Default::default() };
+    let tiny_p = RolloutConfig { sampler: SamplerConfig { top_k: None, top_p: Some(1e-6), seed: 3, ..Default::default() }, ..Default::default() };
+    let g = run(greedy(1), 3, None);
+    assert_eq!(g, run(greedy(2), 3, None));
+    assert_eq!(g, run(top1, 3, None));
+    assert_eq!(g, run(tiny_p, 3, None));
+}
+
+#[test]
+fn follow_path_uses_the_given_poses_and_drive_itself_samples_valid_ones() {
+    let (cfg, model) = common::tiny();
+    let ctx = common::tokens(&cfg, 1, 2, 2);
+    let mut r = Rollout::new(&model, &ctx, RolloutConfig::default()).unwrap();
+    for i in 0..3u32 {
+        let pose = PoseTokens { phi: i, v: 2 * i };
+        let out = r.next_frame(Some(&[pose])).unwrap();
+        assert_eq!(out.index, 2 * i as usize);
+        assert_eq!(out.poses(), vec![pose]);
+        assert_eq!(out.frames[0].image.len(), cfg.image_tokens());
+        assert!(out.frames[0].image.iter().all(|&q| (q as usize) < cfg.codebook_size));
+        let own = r.next_frame(None).unwrap();
+        let p = own.poses()[0];
+        assert!((p.phi as usize) < cfg.phi_vocab && (p.v as usize) < cfg.v_vocab);
+    }
+}
+
+#[test]
+fn long_rollout_with_small_window_has_bounded_memory() {
+    let (cfg, model) = common::tiny();
+    assert!(cfg.context_frames >= 5);
+    for mode in [WindowMode::Rolling, WindowMode::Reencode] {
+        let ctx = common::tokens(&cfg, 1, 8, 3); // longer than the window: truncated
+        let rcfg = RolloutConfig { window: Some(5), window_mode: mode, ..Default::default() };
+        let mut r = Rollout::new(&model, &ctx, rcfg).unwrap();
+        assert_eq!(r.window_len(), 5);
+        let bytes = r.cache_bytes();
+        for i in 0..40 {
+            let poses = if i % 2 == 0 { Some(vec![PoseTokens { phi: 1, v: 1 }]) } else { None };
+            let out = r.next_frame(poses.as_deref()).unwrap();
+            assert_eq!(out.index, i);
+            assert_eq!(r.cache_bytes(), bytes, "cache size must not grow ({mode:?})");
+            assert!(r.window_len() <= 5);
+        }
+        assert_eq!(r.frames_generated(), 40);
+    }
+}
+
+#[test]
+fn rollout_of_640_frames_keeps_its_cache_size() {
+    let (cfg, model) = common::tiny();
+    let ctx = common::tokens(&cfg, 1, cfg.context_frames, 8);
+    let mut r = Rollout::new(&model, &ctx, RolloutConfig::default()).unwrap();
+    let bytes = r.cache_bytes();
+    let straight = [PoseTokens { phi: 5, v: 6 }];
+    for i in 0..640 {
+        let out = r.next_frame(Some(&straight)).unwrap();
+        assert_eq!(out.index, i);
+    }
+    assert_eq!((r.cache_bytes(), r.window_len()), (bytes, cfg.context_frames));
+}
+
+#[test]
+fn branches_in_one_call_match_separate_rollouts() {
+    let (cfg, model) = common::tiny();
+    let ctx = common::tokens(&cfg, 1, 3, 4);
+    let straight = PoseTokens { phi: (cfg.phi_vocab / 2) as u32, v: 3 };
+    let curved = PoseTokens { phi: 0, v: 7 };
+    // Shared noise: each branch sees the same random numbers as a lone rollout would.
+    let rcfg = RolloutConfig { sampler: SamplerConfig { seed: 11, branch_noise: BranchNoise::Shared, ..Default::default() }, ..Default::default() };
+    let mut both = Rollout::branches(&model, &ctx, 2, rcfg).unwrap();
+    let mut lone: Vec<Rollout> = (0..2).map(|_| Rollout::new(&model, &ctx, rcfg).unwrap()).collect();
+    for _ in 0..3 {
+        let out = both.next_frame(Some(&[straight, curved])).unwrap();
+        let a = lone[0].next_frame(Some(&[straight])).unwrap();
+        let b = lone[1].next_frame(Some(&[curved])).unwrap();
+        assert_eq!(out.frames[0], a.frames[0]);
+        assert_eq!(out.frames[1], b.frames[0]);
+    }
+    // Same path in both branches with shared noise: identical frames; independent: not.
+    let mut same = Rollout::branches(&model, &ctx, 2, rcfg).unwrap();
+    let out = same.next_frame(Some(&[straight, straight])).unwrap();
+    assert_eq!(out.frames[0], out.frames[1]);
+    let icfg = RolloutConfig { sampler: SamplerConfig { branch_noise: BranchNoise::Independent, ..rcfg.sampler }, ..rcfg };
+    let mut diverse = Rollout::branches(&model, &ctx, 2, icfg).unwrap();
+    let out = diverse.next_frame(Some(&[straight, straight])).unwrap();
+    assert_ne!(out.frames[0], out.frames[1]);
+}
+
+#[test]
+fn attention_capture_only_when_asked_with_normalised_rows() {
+    let (cfg, model) = common::tiny();
+    let s = cfg.frame_tokens();
+    let ctx = common::tokens(&cfg, 2, 3, 5);
+    let mut plain = Rollout::new(&model, &ctx, RolloutConfig::default()).unwrap();
+    assert!(plain.next_frame(None).unwrap().attention.is_none());
+    for (kind, layer) in [(AttentionKind::Temporal, 1), (AttentionKind::Fusion, 0), (AttentionKind::Internal, 0)] {
+        let request = AttentionRequest { kind, layer, head: 2 };
+        let mut r = Rollout::new(&model, &ctx, RolloutConfig { capture: Some(request), ..Default::default() }).unwrap();
+        for frame in 0..3 {
+            let out = r.next_frame(None).unwrap();
+            let att = out.attention.expect("requested attention");
+            assert_eq!(att.request, request);
+            let w = att.weights.to_vec3::<f32>().unwrap();
+            let expect_cols = match kind {
+                AttentionKind::Temporal => 3 + frame.min(2), // window = context_frames (5): 3 context + fed frames
+                _ => s,
+            };
+            assert_eq!((w.len(), w[0].len(), w[0][0].len()), (2, s, expect_cols), "{kind:?}");
+            for (qi, row) in w[0].iter().enumerate() {
+                let sum: f32 = row.iter().sum();
+                assert!((sum - 1.0).abs() < 1e-4, "{kind:?} row {qi} sums to {sum}");
+                if kind == AttentionKind::Internal {
+                    assert!(row[qi + 1..].iter().all(|&x| x == 0.0), "internal attention is causal");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn model_attention_maps_have_documented_shapes() {
+    let (cfg, model) = common::tiny();
+    let s = cfg.frame_tokens();
+    let tokens = common::tokens(&cfg, 2, 4, 6);
+    let t = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Temporal, layer: 0, head: 0 }).unwrap();
+    assert_eq!(t.dims(), &[2, s, 3, 3]);
+    // Causal in time: frame 0 attends only to itself.
+    let row0 = t.get(0).unwrap().get(s - 1).unwrap().get(0).unwrap().to_vec1::<f32>().unwrap();
+    assert!((row0[0] - 1.0).abs() < 1e-5 && row0[1] == 0.0 && row0[2] == 0.0);
+    let f = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Fusion, layer: 1, head: 3 }).unwrap();
+    assert_eq!(f.dims(), &[2, 3, s, s]);
+    let i = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Internal, layer: 0, head: 1 }).unwrap();
+    assert_eq!(i.dims(), &[2, 3, s, s]);
+}

@@ -1,0 +1,181 @@
+//! Training: the loss falls on a tiny overfit set, the schedule, RMS, AdamW agreement with
+//! candle_nn, exact resume from a checkpoint, f16 export, and the parameter counts.
+
+mod common;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Optimizer, VarMap};
+use dw_worldmodel::{
+    load_model, load_weights, random_mask, AdamW, AdamWConfig, DrivingWorld, Gpt2Baseline, RmsConfig, TrainConfig, Trainer,
+    WorldModelConfig,
+};
+use rand::SeedableRng;
+
+fn quick() -> TrainConfig {
+    TrainConfig { lr: 3e-3, min_lr: 3e-4, warmup_steps: 5, total_steps: 60, ..TrainConfig::default() }
+}
+
+#[test]
+fn loss_goes_down_on_a_tiny_overfit_set() {
+    let cfg = WorldModelConfig { rms: RmsConfig { enabled: false, ..RmsConfig::default() }, ..WorldModelConfig::tiny() };
+    let batch = common::tokens(&cfg, 2, 4, 7);
+    let mut trainer = Trainer::<DrivingWorld>::new(&cfg, quick(), &Device::Cpu).unwrap();
+    let first = trainer.step(&batch).unwrap();
+    let mut last = first;
+    for _ in 0..40 {
+        last = trainer.step(&batch).unwrap();
+        assert!(last.loss.is_finite() && last.grad_norm.is_finite() && last.tokens_per_s > 0.0);
+    }
+    assert!(last.loss < 0.5 * first.loss, "loss {} -> {}", first.loss, last.loss);
+    assert!(last.pose_loss < first.pose_loss && last.image_loss < first.image_loss);
+    let eval = trainer.eval(&batch).unwrap();
+    assert!((eval.loss - last.loss).abs() < 0.5 * first.loss);
+    assert_eq!(trainer.steps_done(), 41);
+}
+
+#[test]
+fn gpt2_baseline_trains_too() {
+    let cfg = WorldModelConfig { rms: RmsConfig { enabled: false, ..RmsConfig::default() }, ..WorldModelConfig::tiny() };
+    let batch = common::tokens(&cfg, 2, 3, 7);
+    let mut trainer = Trainer::<Gpt2Baseline>::new(&cfg, quick(), &Device::Cpu).unwrap();
+    let first = trainer.step(&batch).unwrap().loss;
+    let last = (0..30).map(|_| trainer.step(&batch).unwrap().loss).last().unwrap();
+    assert!(last < 0.6 * first, "gpt2 loss {first} -> {last}");
+}
+
+#[test]
+fn schedule_warms_up_then_decays_to_min() {
+    let c = TrainConfig { lr: 1.0, min_lr: 0.1, warmup_steps: 10, total_steps: 110, ..TrainConfig::default() };
+    assert!((c.lr_at(0) - 0.1).abs() < 1e-12 && (c.lr_at(9) - 1.0).abs() < 1e-12);
+    assert!((c.lr_at(60) - 0.55).abs() < 1e-9, "cosine midpoint");
+    assert!((c.lr_at(110) - 0.1).abs() < 1e-12 && (c.lr_at(10_000) - 0.1).abs() < 1e-12);
+    assert!((1..110).all(|s| s < 10 || c.lr_at(s) <= c.lr_at(s - 1) + 1e-12));
+}
+
+#[test]
+fn random_masking_corrupts_inputs_within_each_vocab() {
+    let cfg = WorldModelConfig::tiny();
+    let tokens = common::tokens(&cfg, 64, 3, 1);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let off = RmsConfig { enabled: false, ..RmsConfig::default() };
+    let same = random_mask(&cfg, &off, &tokens, &mut rng).unwrap();
+    assert_eq!(same.stats.sequences, 0);
+    assert_eq!(common::max_diff(&same.inputs.to_dtype(DType::F32).unwrap(), &tokens.to_dtype(DType::F32).unwrap()), 0.0);
+    let paper = random_mask(&cfg, &RmsConfig::default(), &tokens, &mut rng).unwrap();
+    let per_seq = 3 * cfg.frame_tokens();
+    // About half the sequences, about 30% of their tokens.
+    assert!((16..=48).contains(&paper.stats.sequences), "{} sequences", paper.stats.sequences);
+    let frac = paper.stats.tokens as f64 / (paper.stats.sequences * per_seq) as f64;
+    assert!((0.2..0.4).contains(&frac), "{frac} of tokens re-drawn");
+    let all = RmsConfig { enabled: true, epsilon: 1.0, eta: 1.0 };
+    let m = random_mask(&cfg, &all, &tokens, &mut rng).unwrap();
+    assert_eq!(m.stats.tokens, 64 * per_seq);
+    // Re-drawn ids stay in their own vocabulary (the model accepts them).
+    let ids = m.inputs.flatten_all().unwrap().to_vec1::<u32>().unwrap();
+    assert!(ids.iter().enumerate().all(|(i, &id)| (id as usize) < cfg.slot_vocab(i % cfg.frame_tokens())));
+}
+
+#[test]
+fn our_adamw_matches_candle_nn_adamw() {
+    let init = Tensor::new(&[[0.5f32, -1.0, 2.0], [0.1, 0.0, -0.3]], &Device::Cpu).unwrap();
+    let varmap = VarMap::new();
+    let ours_var = varmap.get((2, 3), "w", candle_nn::Init::Const(0.0), DType::F32, &Device::Cpu).unwrap();
+    let ours_var = {
+        let data = varmap.data().lock().unwrap();
+        data["w"].set(&init).unwrap();
+        let _ = ours_var;
+        data["w"].clone()
+    };
+    let theirs_var = Var::from_tensor(&init).unwrap();
+    let p = AdamWConfig { beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
+    let mut ours = AdamW::new(&varmap, p).unwrap();
+    let params = candle_nn::ParamsAdamW { lr: 0.01, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
+    let mut theirs = candle_nn::AdamW::new(vec![theirs_var.clone()], params).unwrap();
+    for step in 0..5 {
+        let target = Tensor::new(&[[1f32, 2.0, 3.0], [step as f32, 0.0, 1.0]], &Device::Cpu).unwrap();
+        let lo = (ours_var.as_tensor() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
+        ours.step(&lo.backward().unwrap(), 0.01, 1.0).unwrap();
+        let lt = (theirs_var.as_tensor() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
+        theirs.backward_step(&lt).unwrap();
+        assert!(common::max_diff(ours_var.as_tensor(), theirs_var.as_tensor()) < 1e-7, "step {step}");
+    }
+}
+
+#[test]
+fn checkpoint_resume_is_exact_and_exports_load_back() {
+    let cfg = WorldModelConfig::tiny();
+    let dir = std::env::temp_dir().join(format!("dw-wm-ckpt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let batches: Vec<Tensor> = (0..5).map(|i| common::tokens(&cfg, 2, 3, 100 + i)).collect();
+    let mut a = Trainer::<DrivingWorld>::new(&cfg, quick(), &Device::Cpu).unwrap();
+    for b in &batches[..3] {
+        a.step(b).unwrap();
+    }
+    a.save(&dir).unwrap();
+    let mut b = Trainer::<DrivingWorld>::resume(&dir, &Device::Cpu).unwrap();
+    assert_eq!(b.steps_done(), 3);
+    for batch in &batches[3..] {
+        let (sa, sb) = (a.step(batch).unwrap(), b.step(batch).unwrap());
+        assert_eq!(sa.masked_sequences, sb.masked_sequences, "same RMS draws");
+        assert!((sa.loss - sb.loss).abs() < 1e-6 && (sa.lr - sb.lr).abs() < 1e-15, "{sa:?} vs {sb:?}");
+    }
+    // Weights-only loading gives the saved model; the f16 export is close to it.
+    let saved: DrivingWorld = load_model(&dir, &Device::Cpu).unwrap();
+    let probe = common::tokens(&cfg, 1, 3, 9);
+    let reference = Trainer::<DrivingWorld>::resume(&dir, &Device::Cpu).unwrap();
+    let l0 = reference.model().logits(&probe).unwrap().image;
+    assert_eq!(common::max_diff(&saved.logits(&probe).unwrap().image, &l0), 0.0);
+    let f16_path = dir.join("model-f16.safetensors");
+    reference.export_f16(&f16_path).unwrap();
+    let f32_len = std::fs::metadata(dir.join("model.safetensors")).unwrap().len();
+    assert!(std::fs::metadata(&f16_path).unwrap().len() < f32_len * 6 / 10);
+    let half: DrivingWorld = load_model(&f16_path, &Device::Cpu).unwrap();
+    assert!(common::max_diff(&half.logits(&probe).unwrap().image, &l0) < 2e-2);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_checkpoints_give_clear_errors() {
+    let cfg = WorldModelConfig::tiny();
+    let dir = std::env::temp_dir().join(format!("dw-wm-bad-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let trainer = Trainer::<DrivingWorld>::new(&cfg, quick(), &Device::Cpu).unwrap();
+    trainer.save(&dir).unwrap();
+    let weights = dir.join("model.safetensors");
+    // Config vs tensor shapes.
+    let wide = WorldModelConfig { n_embd: 48, ..cfg.clone() };
+    let err = load_weights::<DrivingWorld>(&weights, &wide, &Device::Cpu).unwrap_err().to_string();
+    assert!(err.contains("different model"), "{err}");
+    let plain = dir.join("plain.safetensors");
+    candle_core::safetensors::save(&candle_core::safetensors::load(&weights, &Device::Cpu).unwrap(), &plain).unwrap();
+    let err = load_weights::<DrivingWorld>(&plain, &wide, &Device::Cpu).unwrap_err().to_string();
+    assert!(err.contains("shape") && err.contains("48"), "{err}");
+    assert!(load_weights::<DrivingWorld>(&plain, &cfg, &Device::Cpu).is_ok());
+    // Wrong architecture.
+    let err = load_model::<Gpt2Baseline>(&dir, &Device::Cpu).unwrap_err().to_string();
+    assert!(err.contains("drivingworld"), "{err}");
+    // Truncated and garbage files.
+    let bytes = std::fs::read(&weights).unwrap();
+    std::fs::write(&weights, &bytes[..bytes.len() / 2]).unwrap();
+    let err = load_model::<DrivingWorld>(&dir, &Device::Cpu).unwrap_err().to_string();
+    assert!(err.contains("truncated"), "{err}");
+    std::fs::write(&weights, b"not a safetensors file").unwrap();
+    assert!(load_model::<DrivingWorld>(&dir, &Device::Cpu).is_err());
+    assert!(Trainer::<DrivingWorld>::resume(&dir, &Device::Cpu).is_err());
+    assert!(load_model::<DrivingWorld>(dir.join("missing"), &Device::Cpu).is_err());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn parameter_counts_match_the_built_models() {
+    for cfg in [WorldModelConfig::tiny(), WorldModelConfig::small()] {
+        let count = |vm: &VarMap| vm.all_vars().iter().map(|v| v.elem_count()).sum::<usize>();
+        let t = Trainer::<DrivingWorld>::new(&cfg, quick(), &Device::Cpu).unwrap();
+        assert_eq!(count(t.varmap()), cfg.param_count().total);
+        let g = Trainer::<Gpt2Baseline>::new(&cfg, quick(), &Device::Cpu).unwrap();
+        assert_eq!(count(g.varmap()), Gpt2Baseline::param_count(&cfg));
+    }
+    let paper = WorldModelConfig::paper().param_count();
+    println!("paper preset: {paper:?}");
+    assert!((600_000_000..1_200_000_000).contains(&paper.total), "{paper:?}");
+}

@@ -1,0 +1,204 @@
+//! The explorer in a real browser (headless Chromium over the DevTools protocol):
+//! draw paths with synthesised mouse and touch events, generate, check that frames
+//! arrive and are drawn, compare two branches, export a GIF, replay a permalink, and
+//! take screenshots at 1280x800 and 390x844.
+//!
+//! Skipped, with a message, when /usr/bin/chromium is missing (CI installs it and sets
+//! DW_REQUIRE_BROWSER=1 so that a missing browser fails instead).
+
+mod support;
+
+use anyhow::{ensure, Context as _, Result};
+use drivingworld::{spawn, Limits};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+use support::cdp::{find_chromium, Browser, Page};
+
+fn screenshot_dir() -> PathBuf {
+    std::env::var_os("DW_SCREENSHOTS").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_TARGET_TMPDIR")).join("screenshots"))
+}
+
+/// A cheap fingerprint of a canvas's pixels (changes when it is redrawn with other content).
+fn canvas_hash(selector: &str) -> String {
+    format!(
+        "(() => {{ const c = document.querySelector({}); if (!c) return null; const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let h = 2166136261; for (let i = 0; i < d.length; i += 7) {{ h = Math.imul(h ^ d[i], 16777619) >>> 0; }} return h; }})()",
+        serde_json::to_string(selector).unwrap()
+    )
+}
+
+/// Viewport points of a path drawn on the map: from the car, forward and to the right.
+async fn map_stroke(page: &Page<'_>, bend: f64) -> Result<Vec<(f64, f64)>> {
+    let (l, t, w, h) = page.rect("#map").await?;
+    // The ego sits at (320, 480) of the 640 x 640 map.
+    let (x0, y0) = (l + w * 0.5, t + h * 0.75);
+    Ok((0..=24).map(|i| {
+        let s = i as f64 / 24.0;
+        (x0 + bend * w * 0.25 * s * s, y0 - h * 0.55 * s)
+    })
+    .collect())
+}
+
+async fn frames_drawn(page: &Page<'_>, selector: &str, what: &str) -> Result<()> {
+    // Pixels change over time while it plays.
+    // From the first future frame when there is a rollout, else from the context's start.
+    page.eval("(() => { const p = window.__dw.player; p.follow = false; p.index = p.rollout ? p.K : 0; p.play(); return true; })()").await?;
+    tokio::time::sleep(Duration::from_millis(120)).await; // let it draw
+    let a = page.eval(&canvas_hash(selector)).await?;
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    let b = page.eval(&canvas_hash(selector)).await?;
+    ensure!(!a.is_null() && a != b, "{what}: the canvas did not change while playing ({a} -> {b})");
+    Ok(())
+}
+
+async fn run(chromium: &Path) -> Result<()> {
+    let server = spawn(support::gt_config(Limits::default()), "127.0.0.1:0").await?;
+    let base = server.url();
+    let shots = screenshot_dir();
+    let browser = Browser::launch(chromium).await?;
+    let downloads = tempfile::tempdir()?;
+    browser.allow_downloads(downloads.path()).await?;
+    let page = browser.new_page().await?;
+    page.viewport(1280, 800, false).await?;
+
+    // Gallery.
+    page.goto(&format!("{base}/")).await?;
+    page.wait_for("[...document.images].length >= 8 && [...document.images].every(i => i.complete && i.naturalWidth > 0)", Duration::from_secs(60), "gallery thumbnails").await?;
+    page.screenshot(&shots.join("gallery-1280x800.png")).await?;
+
+    // A scene: the context plays before anything is generated.
+    page.goto(&format!("{base}/scene/w3-c0")).await?;
+    page.wait_for("window.__dw && window.__dw.ready", Duration::from_secs(60), "the scene to load").await?;
+    frames_drawn(&page, "#views canvas", "context clip").await?;
+
+    // Draw a path with the mouse and one with a finger (both pointer events).
+    page.mouse_drag(&map_stroke(&page, 0.0).await?).await?;
+    page.wait_for("window.__dw.state.paths.length === 1", Duration::from_secs(5), "a drawn path").await?;
+    page.touch_drag(&map_stroke(&page, 1.0).await?).await?;
+    page.wait_for("window.__dw.state.paths.length === 2", Duration::from_secs(5), "a touch-drawn path").await?;
+    let npts = page.eval("window.__dw.state.paths.map(p => p.points.length)").await?;
+    ensure!(npts == serde_json::json!([40, 40]), "drawn paths resample to the horizon: {npts}");
+    let bent = page.eval("(() => { const p = window.__dw.state.paths[1].points; return p[p.length - 1].y; })()").await?;
+    ensure!(bent.as_f64().unwrap_or(0.0) < -0.5, "the touch path bends right (negative y), got {bent}");
+
+    // Generate: frames stream in and are drawn.
+    page.click("#generate").await?;
+    page.wait_for("window.__dw.stats.done && window.__dw.stats.done.status === 'complete'", Duration::from_secs(120), "the rollout to finish").await?;
+    let got = page.eval("window.__dw.stats.frames").await?;
+    ensure!(got.as_u64() == Some(80), "2 branches x 40 frames arrived: {got}");
+    let tiles = page.eval("document.querySelectorAll('#views .tile canvas').length").await?;
+    ensure!(tiles.as_u64() == Some(4), "two generated and two ground-truth views: {tiles}");
+    frames_drawn(&page, "#views .tile:nth-child(1) canvas", "branch 1").await?;
+    frames_drawn(&page, "#views .tile:nth-child(2) canvas", "branch 2").await?;
+    let psnr = page.eval("document.querySelector('#views .tile:nth-child(3) .metric').textContent").await?;
+    ensure!(psnr.as_str().unwrap_or("").contains("∞"), "ground truth vs itself shows an infinite PSNR: {psnr}");
+    page.eval("window.__dw.player.pause(); window.__dw.player.seek(window.__dw.player.K + 30); window.scrollTo(0, 0); document.querySelector('.side').scrollTop = 0; true").await?;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    page.screenshot(&shots.join("scene-1280x800.png")).await?;
+
+    // Keyboard: space toggles playback, arrows step.
+    let i0 = page.eval("window.__dw.player.index").await?.as_i64().unwrap_or(0);
+    page.key("ArrowRight").await?;
+    let i1 = page.eval("window.__dw.player.index").await?.as_i64().unwrap_or(0);
+    ensure!(i1 == i0 + 1, "ArrowRight steps one frame ({i0} -> {i1})");
+    let before = page.eval("window.__dw.player.playing").await?;
+    page.key(" ").await?;
+    let after = page.eval("window.__dw.player.playing").await?;
+    ensure!(before != after, "space toggles play/pause");
+
+    // Wipe and difference views draw.
+    for mode in ["wipe", "diff"] {
+        page.click(&format!("[data-mode={mode}]")).await?;
+        let d0 = page.eval("window.__dw.player.draws").await?.as_u64().unwrap_or(0);
+        page.eval("window.__dw.player.play(); true").await?;
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        let d1 = page.eval("window.__dw.player.draws").await?.as_u64().unwrap_or(0);
+        ensure!(d1 > d0, "{mode} view draws");
+        if mode == "wipe" {
+            page.eval("window.scrollTo(0, 0); document.querySelector('.side').scrollTop = 0; true").await?;
+            page.screenshot(&shots.join("scene-wipe-1280x800.png")).await?;
+        }
+    }
+    page.eval("window.__dw.player.pause(); window.__dw.player.seek(window.__dw.player.K + 25); window.scrollTo(0, 0); true").await?;
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    page.screenshot(&shots.join("scene-diff-1280x800.png")).await?;
+    page.click("[data-mode=grid]").await?;
+
+    // Export the side-by-side GIF: a real download.
+    page.click("#export-sbs").await?;
+    let gif = wait_for_download(downloads.path(), "gif").await?;
+    let bytes = std::fs::read(&gif)?;
+    ensure!(bytes.starts_with(b"GIF89a"), "{} is not a GIF", gif.display());
+    let n = image::AnimationDecoder::into_frames(image::codecs::gif::GifDecoder::new(std::io::Cursor::new(&bytes))?).count();
+    ensure!(n == 10 + 40, "the GIF has the context and every future frame: {n}");
+
+    // Straight vs curve in one click: two branches that differ.
+    page.click("#straight-vs-curve").await?;
+    page.wait_for("window.__dw.stats.done && window.__dw.stats.started && window.__dw.stats.started.branches[1].name === 'Curve left' && window.__dw.stats.done.id === window.__dw.stats.started.id", Duration::from_secs(120), "straight vs curve").await?;
+    let differ = page
+        .eval(&format!("(() => {{ window.__dw.player.pause(); window.__dw.player.seek(window.__dw.player.K + 39); return {} !== {}; }})()", canvas_hash("#views .tile:nth-child(1) canvas"), canvas_hash("#views .tile:nth-child(2) canvas")))
+        .await?;
+    ensure!(differ == Value::Bool(true), "straight and curve branches show different frames at the end");
+
+    // The permalink replays the same rollout in a fresh tab.
+    let href = page.eval("location.href").await?.as_str().context("no href")?.to_string();
+    ensure!(href.contains("#r="), "the URL is a permalink: {href}");
+    let replay = browser.new_page().await?;
+    replay.viewport(1280, 800, false).await?;
+    replay.goto(&href).await?;
+    replay.wait_for("window.__dw && window.__dw.stats.done && window.__dw.stats.done.status === 'complete'", Duration::from_secs(120), "the replay").await?;
+    let names = replay.eval("window.__dw.stats.started.branches.map(b => b.name)").await?;
+    ensure!(names == serde_json::json!(["Straight", "Curve left"]), "replayed branches: {names}");
+
+    // A phone: the same page in one column, drawn with touch.
+    let phone = browser.new_page().await?;
+    phone.viewport(390, 844, true).await?;
+    phone.goto(&format!("{base}/scene/w3-c0")).await?;
+    phone.wait_for("window.__dw && window.__dw.ready", Duration::from_secs(60), "the scene on a phone").await?;
+    phone.eval("document.querySelector('[data-preset=left]').click(); document.querySelector('[data-preset=straight]').click(); true").await?;
+    phone.click("#generate").await?;
+    phone.wait_for("window.__dw.stats.done && window.__dw.stats.done.status === 'complete'", Duration::from_secs(120), "the phone rollout").await?;
+    phone.eval("window.__dw.player.pause(); window.__dw.player.seek(window.__dw.player.K + 30); window.scrollTo(0, 0); true").await?;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    phone.screenshot(&shots.join("scene-390x844.png")).await?;
+    let fits = phone.eval("document.documentElement.scrollWidth <= window.innerWidth + 1").await?;
+    ensure!(fits == Value::Bool(true), "the scene page scrolls sideways on a phone");
+    phone.eval("document.querySelector('.map-card').scrollIntoView(); true").await?;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    phone.screenshot(&shots.join("scene-map-390x844.png")).await?;
+    phone.goto(&format!("{base}/")).await?;
+    phone.wait_for("[...document.images].slice(0, 2).every(i => i.complete && i.naturalWidth > 0)", Duration::from_secs(60), "gallery on a phone").await?;
+    phone.screenshot(&shots.join("gallery-390x844.png")).await?;
+    let wide = phone.eval("document.documentElement.scrollWidth <= window.innerWidth + 1").await?;
+    ensure!(wide == Value::Bool(true), "no horizontal scrolling on a phone");
+
+    let errors = browser.page_errors();
+    ensure!(errors.is_empty(), "the pages logged errors: {errors:#?}");
+    server.stop().await?;
+    println!("screenshots in {}", shots.display());
+    Ok(())
+}
+
+async fn wait_for_download(dir: &Path, ext: &str) -> Result<PathBuf> {
+    for _ in 0..600 {
+        for e in std::fs::read_dir(dir)? {
+            let p = e?.path();
+            if p.extension().and_then(|e| e.to_str()) == Some(ext) {
+                return Ok(p);
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    anyhow::bail!("no .{ext} download in {} after 60 s", dir.display())
+}
+
+#[test]
+fn the_explorer_works_in_a_real_browser() {
+    let Some(chromium) = find_chromium() else {
+        let msg = "SKIPPED the_explorer_works_in_a_real_browser: no /usr/bin/chromium (apt-get install chromium, or set DW_CHROMIUM)";
+        assert!(std::env::var_os("DW_REQUIRE_BROWSER").is_none(), "{msg}, and DW_REQUIRE_BROWSER is set");
+        eprintln!("{msg}");
+        return;
+    };
+    support::runtime().block_on(run(&chromium)).unwrap();
+}

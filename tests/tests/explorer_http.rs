@@ -1,0 +1,113 @@
+//! The explorer's pages and JSON API, called on the router without a socket.
+
+mod support;
+
+use axum::body::Body;
+use axum::http::{Request, StatusCode};
+use drivingworld::{app, AppState, Limits};
+use std::sync::Arc;
+use tower::ServiceExt;
+
+async fn call(state: &Arc<AppState>, method: &str, uri: &str, body: Option<&str>) -> (StatusCode, String, Vec<u8>) {
+    let mut req = Request::builder().method(method).uri(uri);
+    if body.is_some() {
+        req = req.header("content-type", "application/json");
+    }
+    let req = req.body(body.map_or_else(Body::empty, |b| Body::from(b.to_string()))).unwrap();
+    let res = app(state.clone()).oneshot(req).await.unwrap();
+    let status = res.status();
+    let ctype = res.headers().get("content-type").map(|v| v.to_str().unwrap().to_string()).unwrap_or_default();
+    let bytes = axum::body::to_bytes(res.into_body(), 64 << 20).await.unwrap().to_vec();
+    (status, ctype, bytes)
+}
+
+fn json(b: &[u8]) -> serde_json::Value {
+    serde_json::from_slice(b).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(b)))
+}
+
+#[test]
+fn pages_api_maps_and_path_checks() {
+    support::runtime().block_on(async {
+        let state = AppState::new(support::gt_config(Limits::default())).unwrap();
+
+        let (st, _, b) = call(&state, "GET", "/healthz", None).await;
+        assert_eq!(st, StatusCode::OK);
+        let h = json(&b);
+        assert_eq!((h["status"].as_str(), h["queue"]["workers"].as_u64()), (Some("ok"), Some(2)));
+
+        let (st, _, b) = call(&state, "GET", "/api/info", None).await;
+        assert_eq!(st, StatusCode::OK);
+        let info = json(&b);
+        assert_eq!(info["generators"][0]["id"], "ground-truth");
+        assert_eq!(info["generators"][0]["supports_drive_itself"], true);
+        assert!(info["generators"][0]["attention"].is_null());
+
+        let (st, ctype, b) = call(&state, "GET", "/", None).await;
+        assert_eq!(st, StatusCode::OK);
+        assert!(ctype.starts_with("text/html"), "{ctype}");
+        let html = String::from_utf8(b).unwrap();
+        assert!(html.contains("/scene/w0-c0") && html.contains("--data DIR"), "gallery lists worlds and explains --data");
+
+        let (st, _, b) = call(&state, "GET", "/scene/w12-c3", None).await;
+        assert_eq!(st, StatusCode::OK);
+        let html = String::from_utf8(b).unwrap();
+        assert!(html.contains(r#"data-scene="w12-c3""#) && html.contains("/ui/js/scene.js"));
+
+        let (st, ctype, b) = call(&state, "GET", "/scene/bogus", None).await;
+        assert_eq!(st, StatusCode::NOT_FOUND);
+        assert!(ctype.starts_with("text/html") && String::from_utf8_lossy(&b).contains("not of the form"));
+        let (st, ctype, _) = call(&state, "GET", "/api/nowhere", None).await;
+        assert_eq!((st, ctype.as_str()), (StatusCode::NOT_FOUND, "application/json"));
+
+        let (st, ctype, b) = call(&state, "GET", "/ui/js/scene.js", None).await;
+        assert_eq!(st, StatusCode::OK);
+        assert!(ctype.contains("javascript") && String::from_utf8_lossy(&b).contains("new Client"));
+        let (st, _, _) = call(&state, "GET", "/static/logo.svg", None).await;
+        assert_eq!(st, StatusCode::OK);
+
+        let (st, _, b) = call(&state, "GET", "/api/scenes/w1-c2?context=8", None).await;
+        assert_eq!(st, StatusCode::OK, "{}", String::from_utf8_lossy(&b));
+        let scene = json(&b);
+        assert_eq!((scene["context_frames"].as_u64(), scene["has_world"].as_bool()), (Some(8), Some(true)));
+        assert_eq!(scene["past"].as_array().unwrap().len(), 8);
+        let last = &scene["past"][7];
+        assert!(last["x"].as_f64().unwrap().abs() < 1e-9 && last["y"].as_f64().unwrap().abs() < 1e-9, "the past ends at the ego");
+        let future = scene["recorded_future"].as_array().unwrap();
+        assert_eq!(future.len(), drivingworld::scenes::SCENE_FRAMES - 8);
+        assert_eq!(scene["map"]["width"], 640);
+
+        let (st, ctype, b) = call(&state, "GET", "/api/scenes/w1-c2/context.png?context=8", None).await;
+        assert_eq!((st, ctype.as_str()), (StatusCode::OK, "image/png"));
+        let strip = image::load_from_memory(&b).unwrap();
+        assert_eq!((strip.width(), strip.height()), (128, 8 * 64));
+        let (st, _, b) = call(&state, "GET", "/api/scenes/w1-c2/map.png?context=8", None).await;
+        assert_eq!(st, StatusCode::OK);
+        let map = image::load_from_memory(&b).unwrap();
+        assert_eq!((map.width(), map.height()), (640, 640));
+        let (st, _, _) = call(&state, "GET", "/api/scenes/w1-c2/thumb.png", None).await;
+        assert_eq!(st, StatusCode::OK);
+        let (st, _, b) = call(&state, "GET", "/api/scenes/w1-c2?context=999", None).await;
+        assert_eq!(st, StatusCode::BAD_REQUEST, "{}", String::from_utf8_lossy(&b));
+        let (st, _, _) = call(&state, "GET", "/api/scenes/d-val-0", None).await;
+        assert_eq!(st, StatusCode::NOT_FOUND, "no dataset loaded");
+
+        // The recorded drive is on the road; veering 30 m to the left is not.
+        let on: Vec<_> = future.iter().take(20).map(|p| serde_json::json!({ "x": p["x"], "y": p["y"] })).collect();
+        let body = serde_json::json!({ "context_frames": 8, "points": on }).to_string();
+        let (st, _, b) = call(&state, "POST", "/api/scenes/w1-c2/check", Some(&body)).await;
+        assert_eq!(st, StatusCode::OK, "{}", String::from_utf8_lossy(&b));
+        let r = json(&b);
+        assert_eq!((r["available"].as_bool(), r["off_road"].as_array().unwrap().len()), (Some(true), 0), "{r}");
+        let off: Vec<_> = (1..=20).map(|k| serde_json::json!({ "x": k as f64 * 0.5, "y": k as f64 * 1.5 })).collect();
+        let body = serde_json::json!({ "context_frames": 8, "points": off }).to_string();
+        let (_, _, b) = call(&state, "POST", "/api/scenes/w1-c2/check", Some(&body)).await;
+        assert!(!json(&b)["off_road"].as_array().unwrap().is_empty());
+        let (st, _, b) = call(&state, "POST", "/api/scenes/w1-c2/check", Some(r#"{"points":[],"extra":1}"#)).await;
+        assert_eq!(st, StatusCode::BAD_REQUEST);
+        assert!(String::from_utf8_lossy(&b).contains("unknown field `extra`"));
+
+        let (st, _, _) = call(&state, "GET", "/api/rollouts/nope/export.gif", None).await;
+        assert_eq!(st, StatusCode::GONE);
+        state.begin_shutdown();
+    });
+}
