@@ -34,6 +34,7 @@ pub fn set_matmul_threads(n: usize) {
 /// CPU time of this process in ms (all threads). On a shared machine it is a steadier
 /// measure of our own work than wall time; with one thread it approximates the wall time
 /// of an idle machine.
+#[cfg(unix)]
 pub fn process_cpu_ms() -> f64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: clock_gettime only writes the timespec we pass.
@@ -42,6 +43,12 @@ pub fn process_cpu_ms() -> f64 {
         return f64::NAN;
     }
     ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 / 1e6
+}
+
+/// CPU time is not measured off unix (NaN).
+#[cfg(not(unix))]
+pub fn process_cpu_ms() -> f64 {
+    f64::NAN
 }
 
 /// Wall and CPU time of a closure, in ms.
@@ -273,4 +280,62 @@ pub fn bench_train_both(cfg: &WorldModelConfig, batch: usize, frames: usize, ste
         bench_train_step::<DrivingWorld>(cfg, batch, frames, steps, device)?,
         bench_train_step::<Gpt2Baseline>(cfg, batch, frames, steps, device)?,
     ))
+}
+
+/// What [`run_bench`] measures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct BenchOptions {
+    /// Training batch (sequences of `context_frames + 1` frames).
+    pub train_batch: usize,
+    /// Timed training steps per model.
+    pub train_steps: usize,
+    /// Frames per rollout measurement.
+    pub rollout_frames: usize,
+    /// Matmul thread counts to try for rollouts.
+    pub threads: Vec<usize>,
+    /// Context lengths of the sweep (empty: 1..=context_frames).
+    pub contexts: Vec<usize>,
+    /// Also time a GPT-2 training step (slow: full attention over all frames).
+    pub gpt2_train: bool,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self { train_batch: 4, train_steps: 3, rollout_frames: 20, threads: vec![1, 2], contexts: Vec::new(), gpt2_train: true }
+    }
+}
+
+/// Everything the CLI `bench` prints (serialisable as JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BenchReport {
+    /// The config measured.
+    pub config: WorldModelConfig,
+    /// DrivingWorld training step.
+    pub train: TrainBench,
+    /// GPT-2 training step at the same shape, if asked for.
+    pub gpt2_train: Option<TrainBench>,
+    /// Rollouts: one stream and two branches, each thread count, following a path.
+    pub rollouts: Vec<RolloutBench>,
+    /// Per-frame cost against context length, ours vs GPT-2 (at the last thread count).
+    pub sweep: Vec<ContextPoint>,
+}
+
+/// Runs the whole benchmark for a config on randomly initialised weights.
+pub fn run_bench(cfg: &WorldModelConfig, opts: &BenchOptions, device: &Device) -> Result<BenchReport> {
+    let frames = cfg.context_frames + 1;
+    let train = bench_train_step::<DrivingWorld>(cfg, opts.train_batch, frames, opts.train_steps, device)?;
+    let gpt2_train = match opts.gpt2_train {
+        true => Some(bench_train_step::<Gpt2Baseline>(cfg, opts.train_batch, frames, opts.train_steps, device)?),
+        false => None,
+    };
+    let model: DrivingWorld = random_model(cfg, 0, device)?;
+    let gpt2: Gpt2Baseline = random_model(cfg, 0, device)?;
+    let mut rollouts = Vec::new();
+    for branches in [1, 2] {
+        rollouts.extend(bench_rollout_threads(&model, cfg.context_frames, branches, opts.rollout_frames, true, &opts.threads)?);
+    }
+    let contexts: Vec<usize> = if opts.contexts.is_empty() { (1..=cfg.context_frames).collect() } else { opts.contexts.clone() };
+    let sweep = bench_context_sweep(&model, &gpt2, &contexts, 2)?;
+    Ok(BenchReport { config: cfg.clone(), train, gpt2_train, rollouts, sweep })
 }

@@ -1,5 +1,56 @@
 //! The DrivingWorld world model (Hu et al., "DrivingWorld: Constructing World Model for
-//! Autonomous Driving via Video GPT", arXiv 2412.19505, sec. 3.3) in candle.
+//! Autonomous Driving via Video GPT", arXiv 2412.19505, sec. 3.3) in candle, plus the
+//! GPT-2 next-token baseline it is compared with (Fig. 3, Fig. 6).
+//!
+//! A frame is the token row `[phi_t, v_t, q_t^1 .. q_t^n]` (n = h * w image tokens in
+//! raster order); a batch is a (B, T, n+2) u32 tensor. Where each paper piece lives:
+//!
+//! | piece | module |
+//! |---|---|
+//! | config, presets, parameter counts | [`config`] |
+//! | next-frame AR module (causal temporal + multimodal fusion attention) | `next_frame` |
+//! | internal-frame AR module (causal attention inside frame t+1) | `internal_frame` |
+//! | balanced attention (eq. 6), masks, QK-norm attention | [`attention`] |
+//! | random masking strategy (RMS) | [`masking`] |
+//! | model, loss (eq. 7) | [`model`] |
+//! | temporal ring KV cache, in-frame KV cache | [`cache`] |
+//! | top-k / top-p / temperature sampling | [`sampler`] |
+//! | streaming rollouts, branches, sliding window, attention capture | [`rollout`] |
+//! | GPT-2 baseline | [`gpt2`] |
+//! | trainer, AdamW with resumable moments, checkpoints | [`train`], [`optim`], [`checkpoint`] |
+//! | speed measurements for the CLI | [`bench`] |
+//!
+//! Choices the paper leaves open or that differ from the authors' release:
+//! - Positions: learned slot embeddings for phi / v and learned factorised 2D embeddings
+//!   (row + column) for image tokens, added to the input, instead of 2D RoPE. The grid is
+//!   fixed by the config, so RoPE's resolution transfer buys nothing here, and additive
+//!   embeddings keep every attention (temporal per position, fusion, internal) and both
+//!   caches free of position bookkeeping and of candle ops whose backward is unverified.
+//! - Time: a learned per-head bias of the frame distance inside the temporal attention
+//!   instead of an absolute temporal embedding, so cached keys stay valid when the window
+//!   slides (see [`cache`]).
+//! - Balanced attention counts m = 3 modalities (phi, v, image); in the internal-frame
+//!   layers key j carries token j-1 of the new frame, so the new pose tokens get the large
+//!   bias and [sos] none.
+//! - Block linears have no bias and store weights as (in, out); training uses our fused
+//!   LayerNorm / RMSNorm / softmax / GELU / cross-entropy kernels with a backward, since
+//!   candle 0.11.1's fused ones have none (`ops`, checked by finite differences).
+//!
+//! ```
+//! use candle_core::{DType, Device};
+//! use dw_worldmodel::{seeded_var_builder, DrivingWorld, PoseTokens, Rollout, RolloutConfig, WorldModelConfig};
+//!
+//! let cfg = WorldModelConfig::tiny();
+//! let varmap = candle_nn::VarMap::new();
+//! let model = DrivingWorld::new(&cfg, seeded_var_builder(&varmap, 0, DType::F32, &Device::Cpu))?;
+//! let context = dw_worldmodel::bench::random_tokens(&cfg, 1, 3, 0, &Device::Cpu)?; // (1, 3, n+2)
+//! let mut rollout = Rollout::new(&model, &context, RolloutConfig::default())?;
+//! let followed = rollout.next_frame(Some(&[PoseTokens { phi: 5, v: 6 }]))?; // follow a path
+//! let driven = rollout.next_frame(None)?; // or let the model choose its pose
+//! assert_eq!(followed.frames[0].image.len(), cfg.image_tokens());
+//! # let _ = driven;
+//! # Ok::<(), anyhow::Error>(())
+//! ```
 
 pub mod attention;
 pub mod bench;

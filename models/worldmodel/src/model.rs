@@ -108,11 +108,6 @@ impl TokenEmbedding {
     }
 }
 
-/// Weights captured by a teacher-forced forward.
-struct Captured {
-    weights: Option<Tensor>,
-}
-
 /// The DrivingWorld world model.
 #[derive(Debug, Clone)]
 pub struct DrivingWorld {
@@ -182,20 +177,21 @@ impl DrivingWorld {
     }
 
     /// Teacher-forced forward: (B, T, S) inputs -> final hidden states (B, T-1, S, C) of
-    /// the internal-frame module (after ln_f), predicting frames 1..T-1.
-    fn hidden(&self, inputs: &Tensor, window: usize, pass: Pass, capture: Option<AttentionRequest>) -> Result<(Tensor, Captured)> {
+    /// the internal-frame module (after ln_f), predicting frames 1..T-1, and the weights of
+    /// the requested attention, if any.
+    fn hidden(&self, inputs: &Tensor, window: usize, pass: Pass, capture: Option<AttentionRequest>) -> Result<(Tensor, Option<Tensor>)> {
         let (b, t, s) = inputs.dims3()?;
         let c = self.cfg.n_embd;
         let emb = self.embed.tokens(inputs)?; // (B, T, S, C)
         let x = emb.narrow(1, 0, t - 1)?.broadcast_add(&self.embed.positions()?)?; // context frames
-        let mut captured = Captured { weights: None };
+        let mut captured = None;
 
         // Next-frame AR module: f_t for every context frame t.
         let mut f = x;
         for (i, block) in self.next_frame.iter().enumerate() {
             let want = want_for(capture, i);
             let out = block.forward(&f, window, &self.fusion_bias, pass, want)?;
-            captured.weights = captured.weights.or(out.temporal).or(out.fusion);
+            captured = captured.or(out.temporal).or(out.fusion);
             f = out.x;
         }
 
@@ -207,7 +203,7 @@ impl DrivingWorld {
         for (i, block) in self.internal.iter().enumerate() {
             let want = matches!(capture, Some(r) if r.kind == AttentionKind::Internal && r.layer == i);
             let out = block.forward(&h, &self.internal_bias, pass, want)?;
-            captured.weights = captured.weights.or(out.weights);
+            captured = captured.or(out.weights);
             h = out.x;
         }
         let h = self.ln_f.forward(&h, pass)?.reshape((b, t - 1, s, c))?;
@@ -279,7 +275,7 @@ impl DrivingWorld {
         };
         request.check(&self.cfg, layers)?;
         let (_h, captured) = self.hidden(tokens, self.cfg.context_frames, Pass::Infer, Some(request))?;
-        let w = captured.weights.ok_or_else(|| anyhow::anyhow!("attention {request:?} was not captured"))?;
+        let w = captured.ok_or_else(|| anyhow::anyhow!("attention {request:?} was not captured"))?;
         let w = w.i((.., request.head))?; // (N, Lq, Lk)
         let (s, t) = (self.cfg.frame_tokens(), dims.t - 1);
         Ok(match request.kind {
@@ -359,7 +355,7 @@ impl DrivingWorld {
                 let w = w.i((.., r.head, 0))?.contiguous()?.index_select(&order, 1)?; // (B*S, L)
                 Some(w.reshape((b, self.cfg.frame_tokens(), dist.len()))?)
             }
-            (Some(_), Some(w)) => Some(w.i((.., capture.map(|r| r.head).unwrap_or(0)))?), // (B, S, S)
+            (Some(r), Some(w)) => Some(w.i((.., r.head))?), // fusion: (B, S, S)
             _ => None,
         };
         Ok(StepOut { f, weights })

@@ -19,28 +19,29 @@ trait Real: WithDType {
     fn erf(self) -> Self;
 }
 
-/// e^x in f32 to ~1e-7 relative error, branch-free so the row loops vectorise (libm's
-/// expf was a sixth of a prefill). Inputs below -87 (blocked keys are -inf) give exactly 0.
+/// e^x in f32 to ~1e-7 relative error, written without branches or libm calls so the
+/// row loops vectorise (libm's expf was a sixth of a prefill). Inputs below -87 (blocked
+/// keys are -inf) give exactly 0.
 #[inline(always)]
 fn exp_f32(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    // Round to nearest with the 1.5 * 2^23 trick: `f32::round` is a libm call on the
-    // baseline x86-64 target (no SSE4.1) and would block vectorisation.
+    // Adding 1.5 * 2^23 rounds to an integer held in the low mantissa bits (`f32::round`
+    // is a libm call on the baseline x86-64 target and blocks vectorisation).
     const MAGIC: f32 = 12_582_912.0;
-    let xc = x.clamp(-87.0, 88.0);
-    let k = (xc * LOG2E + MAGIC) - MAGIC;
+    #[allow(clippy::manual_clamp)] // max/min lower to vector min/max; NaN is masked below
+    let xc = x.max(-87.0).min(88.0);
+    let kf = xc * LOG2E + MAGIC;
+    let k = kf - MAGIC;
     let r = xc - k * LN2_HI - k * LN2_LO; // |r| <= ln2 / 2
     // Taylor to r^7: error < 1e-8 on |r| <= 0.35.
     let p = 1.0
         + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0))))));
-    let scale = f32::from_bits((((k as i32) + 127) << 23) as u32);
-    if x < -87.0 {
-        0.0
-    } else {
-        p * scale
-    }
+    let ki = (kf.to_bits() as i32).wrapping_sub(0x4B40_0000); // k as an integer
+    let y = p * f32::from_bits(((ki + 127) << 23) as u32);
+    let keep = ((x >= -87.0) as u32).wrapping_neg(); // all ones, or zero (also for NaN)
+    f32::from_bits(y.to_bits() & keep)
 }
 
 /// erf in f32 (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7), branch-free.
