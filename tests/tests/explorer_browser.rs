@@ -71,6 +71,27 @@ async fn run(chromium: &Path) -> Result<()> {
     page.wait_for("window.__dw && window.__dw.ready", Duration::from_secs(60), "the scene to load").await?;
     frames_drawn(&page, "#views canvas", "context clip").await?;
 
+    // The path geometry and permalink code the page uses.
+    let checks = page
+        .eval(
+            r#"(async () => {
+                const P = await import('/ui/js/paths.js');
+                const L = await import('/ui/js/permalink.js');
+                const r = P.resample([{x: 0, y: 0}, {x: 10, y: 0}], 1, 15);
+                const stop = P.preset('stop', 10, 60);
+                const rt = L.decodeReplay(L.encodeReplay({v: 1, p: [{n: 'Ünïcode ✓'}]}));
+                return {
+                    spacing: r.points[4].x, stopsAt: r.stopsAt, held: r.points[14].x,
+                    stopAt: Math.round(stop[59].x * 1000) / 1000, left: P.preset('left', 10, 40)[39].y > 0, right: P.preset('right', 10, 40)[39].y < 0,
+                    lane: P.preset('lane', 10, 40)[39].y, fast: P.maxSpeed([{x: 1, y: 0}, {x: 9, y: 0}]).at,
+                    name: rt && rt.p[0].n, junk: L.decodeReplay('#r=!!!'),
+                };
+            })()"#,
+        )
+        .await?;
+    let expect = serde_json::json!({ "spacing": 5, "stopsAt": 10, "held": 10, "stopAt": 15, "left": true, "right": true, "lane": 3.5, "fast": 1, "name": "Ünïcode ✓", "junk": null });
+    ensure!(checks == expect, "paths.js / permalink.js: {checks} != {expect}");
+
     // Draw a path with the mouse and one with a finger (both pointer events).
     page.mouse_drag(&map_stroke(&page, 0.0).await?).await?;
     page.wait_for("window.__dw.state.paths.length === 1", Duration::from_secs(5), "a drawn path").await?;

@@ -174,11 +174,9 @@ pub async fn gif(State(state): State<Arc<AppState>>, Path(key): Path<String>, Qu
         let which = if branches.len() == 1 { format!("b{}", branches[0]) } else { "side-by-side".into() };
         format!("{}-{}-{which}.gif", r.scene, sanitize(&r.id))
     };
-    let bytes = heavy(&state, move || {
-        let r = rec.lock().unwrap();
-        gif_bytes(&r, &spec).map_err(|e| AppError::bad_request(format!("{e:#}")))
-    })
-    .await?;
+    // Encode from a snapshot: a rollout still streaming must not wait for the encoder.
+    let snapshot = rec.lock().unwrap().clone();
+    let bytes = heavy(&state, move || gif_bytes(&snapshot, &spec).map_err(|e| AppError::bad_request(format!("{e:#}")))).await?;
     Ok((
         [(header::CONTENT_TYPE, "image/gif".to_string()), (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{name}\""))],
         bytes,

@@ -17,8 +17,8 @@ pub struct StoredFrame {
     pub truth: Option<(FrameHeader, Bytes)>,
 }
 
-/// Everything about one rollout that exports need.
-#[derive(Debug)]
+/// Everything about one rollout that exports need (cheap to clone: frames are `Bytes`).
+#[derive(Debug, Clone)]
 pub struct RolloutRecord {
     pub key: String,
     pub id: String,

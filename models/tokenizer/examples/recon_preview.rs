@@ -12,7 +12,14 @@ fn main() -> anyhow::Result<()> {
     let model = load_with_stored_config(model.as_ref(), &Device::Cpu)?;
     let (h, w) = (model.config().image_height, model.config().image_width);
     let clip = synthetic::clips(1_000_000, 1, 4, 40, (h, w), &Device::Cpu)?;
-    let recon = model.decode_codes(&model.encode(&clip)?.codes)?.clamp(-1f32, 1f32)?;
+    let enc = model.encode(&clip)?;
+    let recon = model.decode_codes(&enc.codes)?.clamp(-1f32, 1f32)?;
+    let unquantized = model.decode_vectors(&enc.latents)?.clamp(-1f32, 1f32)?;
+    println!(
+        "psnr {:.2} dB with codes, {:.2} dB from the unquantized latents",
+        dw_tokenizer::psnr(&recon, &clip)?,
+        dw_tokenizer::psnr(&unquantized, &clip)?
+    );
     let mut sheet = vec![0u8; 2 * h * 4 * w * 3];
     for (row, frames) in [clip, recon].iter().enumerate() {
         for t in 0..4 {

@@ -607,10 +607,19 @@ impl VideoTokenizer {
     /// Codes (B, T, h, w) -> frames (B, T, 3, H, W).
     pub fn decode_codes(&self, codes: &Tensor) -> Result<Tensor> {
         let codes = self.check_codes(codes)?;
-        let (b, t, lh, lw) = codes.dims4()?;
-        let zq = self.quantizer.lookup(&codes)?.permute((0, 1, 4, 2, 3))?; // (B, T, D, h, w)
-        let zq = zq.reshape((b * t, self.cfg.code_dim, lh, lw))?;
-        let recon = self.decoder.forward(&self.pre_decoder(&zq, b, t)?)?;
+        self.decode_vectors(&self.quantizer.lookup(&codes)?.permute((0, 1, 4, 2, 3))?)
+    }
+
+    /// Code-space vectors (B, T, D, h, w) -> frames (B, T, 3, H, W). With `Encoded::latents`
+    /// this decodes without quantization: the gap to `decode_codes` is the quantization loss.
+    pub fn decode_vectors(&self, z: &Tensor) -> Result<Tensor> {
+        let (lh, lw) = self.cfg.latent_hw();
+        let (b, t) = match *z.dims() {
+            [b, t, d, zh, zw] if d == self.cfg.code_dim && zh == lh && zw == lw => (b, t),
+            _ => bail!("expected code vectors (B, T, {}, {lh}, {lw}), got shape {:?}", self.cfg.code_dim, z.dims()),
+        };
+        let z = z.reshape((b * t, self.cfg.code_dim, lh, lw))?;
+        let recon = self.decoder.forward(&self.pre_decoder(&z, b, t)?)?;
         Ok(recon.reshape((b, t, 3, self.cfg.image_height, self.cfg.image_width))?)
     }
 
@@ -882,6 +891,12 @@ mod tests {
         assert!(err.contains("code 64 is out of range for a codebook of 64"), "{err}");
         let err = m.decode_codes(&bad.reshape((1, 8, 16))?).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(err.contains("expected codes (B, T, 8, 16)"), "{err}");
+        // Decoding the codebook vectors themselves is exactly decode_codes.
+        let enc = m.encode(&frames(2, 41)?)?;
+        assert_eq!(max_diff(&m.decode_vectors(&enc.quantized)?, &m.decode_codes(&enc.codes)?)?, 0.0);
+        assert_eq!(m.decode_vectors(&enc.latents)?.dims(), &[1, 2, 3, 16, 32]);
+        let err = m.decode_vectors(&enc.codes).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(err.contains("expected code vectors (B, T, 8, 8, 16)"), "{err}");
         Ok(())
     }
 

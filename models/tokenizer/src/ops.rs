@@ -1,11 +1,14 @@
-//! CPU kernels with hand-written backward passes, for the two places where candle 0.11.1
-//! is too slow for training on a 2-core machine: conv2d (its input gradient runs through a
-//! direct-loop conv_transpose2d at ~14 GFLOP/s) and group norm (a chain of ~10 elementwise
-//! passes each way).
+//! CPU kernels with hand-written backward passes, where candle 0.11.1 is too slow or
+//! wrong for training on a 2-core machine (one measurement each, [8, 32, 64, 128] f32,
+//! fwd+bwd, AVX-512, shared machine):
+//! - conv2d + bias as tiled im2col + gemm, the input gradient as gemm + col2im: 80 ms vs
+//!   432 ms for candle, whose input gradient is a direct-loop conv_transpose2d;
+//! - group norm fused with SiLU: 39 ms vs 197 ms for candle's chain of element-wise ops;
+//! - nearest 2x upsampling: candle's upsample_nearest2d overwrites accumulated gradients.
 //!
-//! Both ops fall back to candle's own (correct, slower) implementations on other devices
-//! and dtypes, so CUDA/Metal users still get a working model. Every kernel here is checked
-//! against finite differences and against the candle reference in the tests at the bottom.
+//! All fall back to candle's own ops on other devices and dtypes (f32/f64 on CPU only), so
+//! CUDA/Metal users still get a working, if slower, model. Each kernel is checked against
+//! finite differences and against candle in the tests at the bottom.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
