@@ -29,18 +29,214 @@ pub enum Command {
     Bench(BenchArgs),
     /// The explorer: web UI and websocket streaming of generated frames.
     Serve(crate::server::ServeArgs),
+    /// Generate a video with the world model from a bundled-world context along a path.
+    Generate(GenerateArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct GenerateArgs {
+    /// World seed: the context is the start of drive --clip of this bundled world.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Which drive of the world gives the context.
+    #[arg(long, default_value_t = 0)]
+    pub clip: u64,
+    /// The future path: a preset (straight, left, right, lane, stop), `drive` (the model
+    /// picks its own path), or a JSON file of ego-frame points [{"x","y"[,"yaw"]}] (metres
+    /// forward / left of the last context pose, one per frame), {"world": [poses]}, or a
+    /// sidecar from an earlier run.
+    #[arg(long, default_value = "straight")]
+    pub path: String,
+    /// Speed of a preset path, m/s (default: the ego's speed at the end of the context).
+    #[arg(long)]
+    pub speed: Option<f64>,
+    /// Future frames to generate (10 per second).
+    #[arg(long, default_value_t = 40)]
+    pub frames: usize,
+    /// Output: an animated GIF (`.gif`: context then generated frames) or a folder
+    /// (`DIR/`: numbered PNGs of the generated frames). A JSON sidecar goes next to it.
+    #[arg(long)]
+    pub out: std::path::PathBuf,
+    /// Checkpoint folder (tokenizer.safetensors + world.safetensors); default: the shipped
+    /// weights in models/weights/, else the tiny random model.
+    #[arg(long)]
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// Context frames (default: 10, at most the model's window).
+    #[arg(long)]
+    pub context: Option<usize>,
+    /// Sampling temperature (0: greedy).
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f64,
+    /// Keep the k most likely tokens (0: all).
+    #[arg(long, default_value_t = 30)]
+    pub top_k: u32,
+    /// Keep the smallest set of tokens with probability >= p (1: all).
+    #[arg(long, default_value_t = 1.0)]
+    pub top_p: f64,
+    /// Seed of the token sampler.
+    #[arg(long, default_value_t = 0)]
+    pub sampling_seed: u64,
 }
 
 #[derive(Debug, Subcommand)]
 pub enum TrainCommand {
     /// The temporal-aware VQ video tokenizer.
     Tokenizer(TrainTokenizerArgs),
+    /// The world model (or its GPT-2 baseline) on a token cache from `data tokenize`.
+    World(TrainWorldArgs),
+    /// The ego-motion estimator that scores path following (frames -> steps).
+    Motion(TrainMotionArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct TrainMotionArgs {
+    /// Dataset folder (from `data make`): trains on `train`, validates on `val`.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Run folder: checkpoint/, log.jsonl, motion-f16.safetensors.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub resume: bool,
+    #[arg(long, default_value_t = 3000)]
+    pub steps: usize,
+    /// Frame pairs per batch.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 2e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 500)]
+    pub val_every: usize,
+    /// Validation clips (the first N of the val split).
+    #[arg(long, default_value_t = 30)]
+    pub val_clips: usize,
+    #[arg(long, default_value_t = 5.0)]
+    pub ckpt_minutes: f64,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalWorldArgs {
+    /// Checkpoint folder (tokenizer + world model; default: the shipped weights, else the
+    /// tiny random model).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Dataset folder whose held-out clips give the contexts.
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Contexts to evaluate (the first N clips of the split).
+    #[arg(long, default_value_t = 30)]
+    pub clips: usize,
+    /// Context frames.
+    #[arg(long, default_value_t = 10)]
+    pub context: usize,
+    /// Future frames per rollout.
+    #[arg(long, default_value_t = 30)]
+    pub frames: usize,
+    /// Path presets (comma-separated).
+    #[arg(long, default_value = "straight,left,right,lane,stop")]
+    pub paths: String,
+    /// Also let the model drive itself and score its plan (L2, collisions).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub planning: bool,
+    /// Motion-estimator weights (from `train motion`).
+    #[arg(long, default_value = "models/weights/motion.safetensors")]
+    pub motion: PathBuf,
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f64,
+    #[arg(long, default_value_t = 0)]
+    pub top_k: u32,
+    #[arg(long, default_value_t = 1.0)]
+    pub top_p: f64,
+    /// Sampling seed of the first context (context i uses seed + i).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Supersampling of the ground-truth renders (match the dataset: 2).
+    #[arg(long, default_value_t = 2)]
+    pub supersample: u32,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalMotionArgs {
+    /// Motion-estimator weights.
+    #[arg(long, default_value = "models/weights/motion.safetensors")]
+    pub weights: PathBuf,
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    #[arg(long, default_value_t = 120)]
+    pub clips: usize,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainWorldArgs {
+    /// Token cache folder (from `data tokenize`): trains on `train`, validates on `val`.
+    #[arg(long)]
+    pub tokens: PathBuf,
+    /// Architecture preset: tiny, small (the shipped default) or paper.
+    #[arg(long, default_value = "small")]
+    pub preset: String,
+    /// drivingworld (next-frame + internal-frame AR) or gpt2 (the flat next-token baseline).
+    #[arg(long, default_value = "drivingworld")]
+    pub arch: String,
+    /// Turn balanced attention off (ablation).
+    #[arg(long)]
+    pub no_balanced_attention: bool,
+    /// Turn the random masking strategy off (ablation).
+    #[arg(long)]
+    pub no_rms: bool,
+    /// Run folder: checkpoint/, run.json, log.jsonl, val.jsonl, loss.png, the f16 export.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue the checkpoint in --out (schedule, seed and config come from it).
+    #[arg(long)]
+    pub resume: bool,
+    /// Total optimisation steps (the cosine schedule's length).
+    #[arg(long, default_value_t = 6_000)]
+    pub steps: usize,
+    /// Sequences per batch.
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// Frames per sequence (at most the preset's context frames + 1).
+    #[arg(long, default_value_t = 16)]
+    pub frames: usize,
+    /// Peak learning rate (cosine decay to a tenth of it).
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Linear warm-up steps.
+    #[arg(long, default_value_t = 200)]
+    pub warmup: usize,
+    /// Seed of the weights, the masking stream and the batch order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Validate every this many steps.
+    #[arg(long, default_value_t = 250)]
+    pub val_every: usize,
+    /// Validation windows (fixed, tiled over the val split).
+    #[arg(long, default_value_t = 32)]
+    pub val_windows: usize,
+    /// Checkpoint at least this often, minutes.
+    #[arg(long, default_value_t = 5.0)]
+    pub ckpt_minutes: f64,
 }
 
 #[derive(Debug, Subcommand)]
 pub enum EvalCommand {
     /// Tokenizer reconstruction: PSNR, SSIM, flicker, code usage per checkpoint.
     Tokenizer(EvalTokenizerArgs),
+    /// The ego-motion estimator on true frames: step errors and integrated path error.
+    Motion(EvalMotionArgs),
+    /// The world model against the bundled world: controllability (PSNR/SSIM to the true
+    /// future per path), path following (motion estimator) and planning (drive itself).
+    World(EvalWorldArgs),
 }
 
 #[derive(Debug, Args)]
@@ -86,6 +282,14 @@ pub struct TrainTokenizerArgs {
     /// Total optimisation steps (the cosine schedule's length).
     #[arg(long, default_value_t = 20_000)]
     pub steps: usize,
+    /// With --resume: end the cosine schedule at this step instead of the stored one
+    /// (the learning rate steps to the new curve; the batch order is unchanged).
+    #[arg(long, requires = "resume")]
+    pub schedule_steps: Option<usize>,
+    /// Stop after this step (with a checkpoint) without changing the schedule: runs
+    /// compared at equal budget, or a run split into parts.
+    #[arg(long)]
+    pub until: Option<usize>,
     /// Clips per batch.
     #[arg(long, default_value_t = 2)]
     pub batch: usize,
@@ -204,6 +408,30 @@ pub enum DataCommand {
     Make(MakeArgs),
     /// Summarise a dataset, a split file or a clip folder, or say what is wrong with it.
     Inspect(InspectArgs),
+    /// Encode every clip once with a tokenizer: the token cache `train world` reads.
+    Tokenize(TokenizeArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct TokenizeArgs {
+    /// Dataset folder (from `data make`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Tokenizer weights (safetensors with its config in the metadata).
+    #[arg(long, default_value = "models/weights/tokenizer.safetensors")]
+    pub tokenizer: PathBuf,
+    /// Output folder of the token cache.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Splits to encode (comma-separated; default: all of the dataset's).
+    #[arg(long)]
+    pub splits: Option<String>,
+    /// Encode only the first N clips of each split (quick runs).
+    #[arg(long)]
+    pub clips: Option<usize>,
+    /// Print a JSON summary.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -247,9 +475,17 @@ pub struct InspectArgs {
 
 #[derive(Debug, Args)]
 pub struct BenchArgs {
-    /// What to measure: render, data (comma-separated), or all.
+    /// What to measure: render, data, tokenizer, world (comma-separated), or all.
     #[arg(long, default_value = "all")]
     pub what: String,
+    /// Tokenizer weights for the tokenizer benchmark (default: the shipped ones if present,
+    /// else a randomly initialised `small` tokenizer, which runs at the same speed).
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
+    /// World-model weights for the world benchmark (default: the shipped ones if present,
+    /// else a randomly initialised `small` model).
+    #[arg(long)]
+    pub world: Option<PathBuf>,
     /// Frames to render for the render benchmark.
     #[arg(long, default_value_t = 200)]
     pub frames: usize,

@@ -5,7 +5,9 @@ mod cli;
 mod commands;
 mod plot;
 mod progress;
-mod server;
+
+// The explorer server is the package's library; the binary uses it from there.
+use drivingworld as server;
 
 use clap::Parser;
 use std::process::ExitCode;

@@ -15,6 +15,8 @@ pub struct Progress {
 struct Plain {
     started: Instant,
     last: Instant,
+    /// Position when the clock started (a resumed run's rate counts only new items).
+    first: u64,
 }
 
 const PLAIN_EVERY: Duration = Duration::from_secs(15);
@@ -27,7 +29,7 @@ impl Progress {
         if let Ok(s) = ProgressStyle::with_template(&style) {
             bar.set_style(s.progress_chars("=> "));
         }
-        let plain = (!std::io::stderr().is_terminal()).then(|| Mutex::new(Plain { started: Instant::now(), last: Instant::now() }));
+        let plain = (!std::io::stderr().is_terminal()).then(|| Mutex::new(Plain { started: Instant::now(), last: Instant::now(), first: 0 }));
         Progress { bar, plain, unit }
     }
 
@@ -40,6 +42,11 @@ impl Progress {
     /// Set the position (e.g. on resume).
     pub fn set_position(&self, pos: u64) {
         self.bar.set_position(pos);
+        if let Some(Ok(mut p)) = self.plain.as_ref().map(|m| m.lock()) {
+            p.first = pos;
+            p.started = Instant::now();
+        }
+        self.bar.reset_eta();
     }
 
     /// Extra text after the bar (losses, rates).
@@ -55,7 +62,7 @@ impl Progress {
         if p.last.elapsed() >= PLAIN_EVERY || pos == len {
             p.last = Instant::now();
             let secs = p.started.elapsed().as_secs_f64();
-            let rate = pos as f64 / secs.max(1e-9);
+            let rate = pos.saturating_sub(p.first) as f64 / secs.max(1e-9);
             let eta = if rate > 0.0 { (len.saturating_sub(pos)) as f64 / rate } else { 0.0 };
             eprintln!("[{secs:>7.0}s] {pos}/{len} {} ({rate:.2}/s, eta {eta:.0}s) {}", self.unit, self.bar.message());
         }

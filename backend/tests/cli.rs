@@ -112,3 +112,145 @@ fn bad_input_gives_a_clear_error_and_exit_code() {
         assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
     }
 }
+
+/// The whole training path at test size: dataset -> tokenizer -> token cache -> world
+/// model, resumed, with the bad inputs of each step.
+#[test]
+fn tokenize_then_train_world_model_and_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let (ds, tok, cache, wm) = (p("ds"), p("tok"), p("cache"), p("wm"));
+    let o = dw(&["data", "make", "--out", &ds, "--clips", "8", "--frames", "6", "--clips-per-world", "2", "--holdout", "0.25", "--supersample", "1", "--height", "16", "--width", "32"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = dw(&["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &tok, "--steps", "2", "--batch", "1", "--frames", "2", "--val-every", "2", "--val-windows", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let weights = format!("{tok}/tokenizer-f16.safetensors");
+    let o = dw(&["data", "tokenize", "--data", &ds, "--tokenizer", &weights, "--out", &cache, "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rep: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let frames: u64 = rep["splits"].as_array().unwrap().iter().map(|s| s["frames"].as_u64().unwrap()).sum();
+    assert_eq!(frames, 48);
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(format!("{cache}/tokens.json")).unwrap()).unwrap();
+    assert_eq!((manifest["image_h"].as_u64(), manifest["image_w"].as_u64(), manifest["codebook_size"].as_u64()), (Some(8), Some(16), Some(64)));
+
+    let train = |steps: &str, extra: &[&str]| {
+        let mut args = vec!["train", "world", "--tokens", &cache, "--preset", "tiny", "--out", &wm, "--steps", steps, "--batch", "2", "--frames", "4", "--val-every", "2", "--val-windows", "2"];
+        args.extend_from_slice(extra);
+        dw(&args)
+    };
+    let o = train("4", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let vals = std::fs::read_to_string(format!("{wm}/val.jsonl")).unwrap();
+    assert_eq!(vals.lines().count(), 2, "{vals}");
+    assert!(Path::new(&format!("{wm}/loss.png")).is_file() && Path::new(&format!("{wm}/world-f16.safetensors")).is_file());
+    // A second fresh run into the same folder is refused; --resume of a finished run
+    // takes no step and leaves the validation log alone.
+    let o = train("4", &[]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
+    let o = train("4", &["--resume"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("resumed") && stderr(&o).contains("at step 4"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(format!("{wm}/val.jsonl")).unwrap(), vals);
+
+    // Bad inputs: wrong frame size for the tokenizer, not a cache, bad arch, bad frames.
+    let big = p("big");
+    let o = dw(&["data", "make", "--out", &big, "--clips", "3", "--frames", "3", "--supersample", "1", "--height", "32", "--width", "64"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (c2, c3, w2, w3, w4, w5) = (p("c2"), p("c3"), p("w2"), p("w3"), p("w4"), p("w5"));
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["data", "tokenize", "--data", &big, "--tokenizer", &weights, "--out", &c2], "32x64 frames but the tokenizer takes 16x32"),
+        (vec!["data", "tokenize", "--data", &ds, "--tokenizer", &ds, "--out", &c3], "ds"),
+        (vec!["train", "world", "--tokens", &ds, "--out", &w2], "not a token cache"),
+        (vec!["train", "world", "--tokens", &cache, "--arch", "lstm", "--out", &w3], "unknown --arch `lstm`"),
+        (vec!["train", "world", "--tokens", &cache, "--preset", "tiny", "--frames", "40", "--out", &w4], "--frames must be in 2..=6"),
+        (vec!["train", "world", "--tokens", &cache, "--preset", "huge", "--out", &w5], "huge"),
+    ];
+    for (args, needle) in cases {
+        let o = dw(&args);
+        assert_eq!(o.status.code(), Some(1), "{args:?} should fail with exit 1");
+        let err = stderr(&o);
+        assert!(err.contains(needle), "{args:?}: `{err}` should mention `{needle}`");
+        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
+    }
+}
+
+/// `generate` with the default model (the tiny random one until weights ship): a GIF plus a
+/// sidecar that replays the run exactly, PNG frames into a folder, and bad inputs named.
+#[test]
+fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let o = dw(&["generate", "--help"]);
+    assert!(o.status.success() && String::from_utf8_lossy(&o.stdout).contains("--sampling-seed"));
+    let gif = p("gen.gif");
+    let o = dw(&["generate", "--seed", "3", "--path", "left", "--frames", "6", "--context", "4", "--sampling-seed", "2", "--out", &gif]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains(&gif), "says where it wrote: {}", String::from_utf8_lossy(&o.stdout));
+    let bytes = std::fs::read(&gif).unwrap();
+    let frames: Vec<_> = image::AnimationDecoder::into_frames(image::codecs::gif::GifDecoder::new(std::io::Cursor::new(&bytes)).unwrap()).collect();
+    assert_eq!(frames.len(), 4 + 6, "context then generated frames");
+    assert_eq!(frames[0].as_ref().unwrap().buffer().dimensions(), (128, 64));
+    let side: serde_json::Value = serde_json::from_slice(&std::fs::read(p("gen.json")).unwrap()).unwrap();
+    assert_eq!((side["format"].as_str(), side["scene"].as_str(), side["context_frames"].as_u64()), (Some("drivingworld-generate"), Some("w3-c0"), Some(4)));
+    assert_eq!(side["checkpoint"].as_str().unwrap().len(), 64);
+    assert_eq!((side["path"]["kind"].as_str(), side["path"]["preset"].as_str()), (Some("preset"), Some("left")));
+    assert_eq!(side["path"]["world"].as_array().unwrap().len(), 6);
+    assert_eq!(side["path"]["tokens"].as_array().unwrap().len(), 6);
+    assert_eq!(side["sampling"]["seed"], 2);
+    assert!(side["command"].as_array().unwrap().iter().any(|a| a == "generate"));
+    assert!(side["ego"][5]["y"].as_f64().unwrap() > 0.0, "the left curve goes left");
+
+    // The sidecar as the path, same seeds: the same frames, byte for byte.
+    let again = p("again.gif");
+    let o = dw(&["generate", "--seed", "3", "--path", &p("gen.json"), "--frames", "6", "--context", "4", "--sampling-seed", "2", "--out", &again]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read(&again).unwrap(), bytes);
+
+    // The model drives itself into a folder of PNGs.
+    let out = format!("{}/", p("frames"));
+    let o = dw(&["generate", "--seed", "1", "--path", "drive", "--frames", "3", "--out", &out]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for k in 0..3 {
+        assert_eq!(image_size(&dir.path().join(format!("frames/{k:06}.png"))), (128, 64));
+    }
+    let side: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("frames/sidecar.json")).unwrap()).unwrap();
+    assert_eq!(side["pose_source"], "predicted");
+
+    // Bad input: exit 1 and a message naming the problem.
+    let nan = p("nan.json");
+    std::fs::write(&nan, r#"[{"x": 1, "y": 0}, {"x": NaN, "y": 0}]"#).unwrap();
+    let fast = p("fast.json");
+    std::fs::write(&fast, r#"[{"x": 1, "y": 0}, {"x": 2, "y": 0}, {"x": 12, "y": 0}]"#).unwrap();
+    let short = p("short.json");
+    std::fs::write(&short, r#"[{"x": 1, "y": 0}]"#).unwrap();
+    let bad = dir.path().join("mismatched");
+    let tok = dw_pipeline::tiny_tokenizer_config();
+    let world = dw_pipeline::WorldModelConfig { image_w: 16, ..dw_pipeline::tiny_world_config(&tok) };
+    dw_pipeline::write_random_checkpoint(&bad, &tok, &world, 0).unwrap();
+    let o_gif = p("o.gif");
+    let base = |extra: &[&str]| -> Vec<String> { ["generate", "--frames", "3", "--out", o_gif.as_str()].iter().chain(extra).map(|s| s.to_string()).collect() };
+    let bad_dir = bad.to_str().unwrap().to_string();
+    let own = |args: &[&str]| -> Vec<String> { args.iter().map(|s| s.to_string()).collect() };
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (base(&["--path", &nan]), "NaN and Infinity are not JSON"),
+        (base(&["--path", &fast]), "point 2 of path 0 implies 100.0 m/s"),
+        (base(&["--path", &short]), "1 points for 3 frames"),
+        (base(&["--path", "zigzag"]), "unknown preset (expected one of straight, left, right, lane, stop"),
+        (base(&["--path", "/nonexistent/p.json"]), "no such file"),
+        (base(&["--speed", "500"]), "--speed must be in 0..=60"),
+        (base(&["--checkpoint", &bad_dir]), "4x8 grid of image tokens per frame, but the world model"),
+        (base(&["--checkpoint", "/nonexistent/weights"]), "does not exist"),
+        (base(&["--context", "99"]), "--context must be in 1..=15"),
+        (own(&["generate", "--frames", "641", "--out", &o_gif]), "--frames must be in 1..=640"),
+        (own(&["generate", "--frames", "3", "--out", "x.mp4"]), "MP4 is not supported"),
+    ];
+    for (args, needle) in cases {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = dw(&args);
+        assert_eq!(o.status.code(), Some(1), "{args:?} should fail with exit 1");
+        let err = stderr(&o);
+        assert!(err.contains(needle), "{args:?}: `{err}` should mention `{needle}`");
+        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
+    }
+}

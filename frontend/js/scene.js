@@ -222,7 +222,7 @@ function updateWarning() {
 async function loadScene() {
   const g = gen();
   setStatus("Loading scene…", "busy");
-  const k = state.context || (state.replay && state.replay.c) || g.context.default;
+  const k = Math.min(g.context.max, state.context || (state.replay && state.replay.c) || g.context.default);
   const res = await fetch(`/api/scenes/${encodeURIComponent(sceneId)}?context=${k}&generator=${encodeURIComponent(g.id)}`);
   const scene = await res.json();
   if (!res.ok) { setStatus(scene.error || `HTTP ${res.status}`, "error"); return; }
@@ -287,17 +287,31 @@ function applyGeneratorUi() {
   $("attention-badge").textContent = att ? "available" : "not available";
   $("attention-badge").className = `soon${att ? " on" : ""}`;
   $("attention-note").textContent = att
-    ? `Pick a block, layer and head; maps are overlaid on the generated frames.`
+    ? `Pick a block, layer and head, tick Overlay, then Generate: each frame carries that map over the image-token grid (temporal: how far back each token looks; fusion: attention each image token receives; internal: how much each new token attends to the pose).`
     : `${g.name} does not expose attention. With a world model that does, pick a block, layer and head to overlay its map on the generated frames.`;
-  for (const b of document.querySelectorAll("#attention-kinds button")) b.disabled = !att || !att.kinds.includes(b.dataset.kind);
-  for (const [id, n] of [["attention-layer", att ? att.layers : 0], ["attention-head", att ? att.heads : 0]]) {
-    const s = $(id);
-    s.replaceChildren(...Array.from({ length: n }, (_, i) => new Option(String(i), String(i))));
-    s.disabled = !att;
+  if (att && !att.kinds.includes(player.attention.kind)) player.attention.kind = att.kinds[0];
+  for (const b of document.querySelectorAll("#attention-kinds button")) {
+    b.disabled = !att || !att.kinds.includes(b.dataset.kind);
+    b.classList.toggle("active", !!att && b.dataset.kind === player.attention.kind);
   }
+  fillAttentionSelects();
   $("attention-on").disabled = !att;
   $("context").min = String(g.context.min);
   $("horizon").max = String(Math.min(200, g.max_frames, state.limits.max_frames || 640));
+}
+
+/** Layer and head choices for the chosen block (internal maps have their own layer count). */
+function fillAttentionSelects() {
+  const att = gen() && gen().attention;
+  const a = player.attention;
+  const layers = !att ? 0 : a.kind === "internal" ? (att.internal_layers ?? att.layers) : att.layers;
+  for (const [id, n, key] of [["attention-layer", layers, "layer"], ["attention-head", att ? att.heads : 0, "head"]]) {
+    const s = $(id);
+    s.replaceChildren(...Array.from({ length: n }, (_, i) => new Option(String(i), String(i))));
+    s.disabled = !att;
+    if (a[key] >= n) a[key] = 0;
+    s.value = String(a[key]);
+  }
 }
 
 // ---------- rollouts ----------
@@ -317,6 +331,7 @@ function buildRequest() {
     sampling: { temperature: +$("temperature").value, top_k: Math.floor(+$("top-k").value), top_p: +$("top-p").value },
     seed: Math.floor(+$("seed").value) || 0,
     attention: $("attention-on").checked,
+    ...($("attention-on").checked ? { attention_map: { kind: player.attention.kind, layer: player.attention.layer, head: player.attention.head } } : {}),
     ground_truth: true,
   };
 }
@@ -542,6 +557,7 @@ for (const b of document.querySelectorAll("#attention-kinds button")) {
   b.addEventListener("click", () => {
     for (const o of document.querySelectorAll("#attention-kinds button")) o.classList.toggle("active", o === b);
     player.attention.kind = b.dataset.kind;
+    fillAttentionSelects();
   });
 }
 $("attention-layer").addEventListener("change", (e) => { player.attention.layer = +e.target.value; });

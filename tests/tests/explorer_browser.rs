@@ -1,7 +1,7 @@
 //! The explorer in a real browser (headless Chromium over the DevTools protocol):
 //! draw paths with synthesised mouse and touch events, generate, check that frames
-//! arrive and are drawn, compare two branches, export a GIF, replay a permalink, and
-//! take screenshots at 1280x800 and 390x844.
+//! arrive and are drawn, compare two branches, export a GIF, replay a permalink, overlay
+//! the tiny world model's attention maps, and take screenshots at 1280x800 and 390x844.
 //!
 //! Skipped, with a message, when /usr/bin/chromium is missing (CI installs it and sets
 //! DW_REQUIRE_BROWSER=1 so that a missing browser fails instead).
@@ -193,10 +193,61 @@ async fn run(chromium: &Path) -> Result<()> {
     let wide = phone.eval("document.documentElement.scrollWidth <= window.innerWidth + 1").await?;
     ensure!(wide == Value::Bool(true), "no horizontal scrolling on a phone");
 
+    server.stop().await?;
+    model_attention(&browser, &shots).await?;
+
     let errors = browser.page_errors();
     ensure!(errors.is_empty(), "the pages logged errors: {errors:#?}");
-    server.stop().await?;
     println!("screenshots in {}", shots.display());
+    Ok(())
+}
+
+/// The tiny world model as the default generator: pick an attention block, layer and head,
+/// generate, and the chosen map arrives with every frame and is laid over it.
+async fn model_attention(browser: &Browser, shots: &Path) -> Result<()> {
+    let mut cfg = support::gt_config(Limits::default());
+    cfg.generators.insert(0, std::sync::Arc::new(drivingworld::ModelGenerator::tiny(0, 640)?));
+    let server = spawn(cfg, "127.0.0.1:0").await?;
+    let page = browser.new_page().await?;
+    page.viewport(1280, 800, false).await?;
+    page.goto(&format!("{}/scene/w3-c0", server.url())).await?;
+    page.wait_for("window.__dw && window.__dw.ready", Duration::from_secs(60), "the scene with the tiny model").await?;
+    let ui = page
+        .eval(
+            r#"(() => {
+                document.querySelector('#attention-panel').open = true;
+                document.querySelector('[data-kind=internal]').click();
+                const layers = document.querySelectorAll('#attention-layer option').length;
+                const s = document.querySelector('#attention-head'); s.value = '2'; s.dispatchEvent(new Event('change'));
+                document.querySelector('#attention-on').click();
+                document.querySelector('[data-preset=straight]').click();
+                document.querySelector('#drive-itself').click();
+                return { generator: document.querySelector('#generator').value, layers, heads: s.options.length, on: document.querySelector('#attention-on').checked };
+            })()"#,
+        )
+        .await?;
+    ensure!(ui == serde_json::json!({ "generator": "tiny", "layers": 1, "heads": 4, "on": true }), "attention controls for the tiny model: {ui}");
+    page.click("#generate").await?;
+    page.wait_for("window.__dw.stats.done && window.__dw.stats.done.status === 'complete'", Duration::from_secs(120), "the model rollout").await?;
+    let got = page
+        .eval(
+            r#"(() => {
+                const r = window.__dw.player.rollout;
+                const hs = r.genH.flat();
+                return { frames: hs.length, maps: hs.filter(h => h._attention && h._attention['internal/0/2']).length,
+                         predicted: r.genH[1].every(h => h.pose_source === 'predicted'), given: r.genH[0].every(h => h.pose_source === 'given') };
+            })()"#,
+        )
+        .await?;
+    ensure!(got == serde_json::json!({ "frames": 80, "maps": 80, "predicted": true, "given": true }), "model frames with attention maps: {got}");
+    // The overlay changes the drawn pixels of a generated frame.
+    let tile = "#views .tile:nth-child(1) canvas";
+    let with = page.eval(&format!("(() => {{ const p = window.__dw.player; p.pause(); p.seek(p.K + 20); return {}; }})()", canvas_hash(tile))).await?;
+    page.eval("document.querySelector('#attention-panel').scrollIntoView(); true").await?;
+    page.screenshot(&shots.join("scene-attention-1280x800.png")).await?;
+    let without = page.eval(&format!("(() => {{ const p = window.__dw.player; p.attention.on = false; p.seek(p.K + 20); return {}; }})()", canvas_hash(tile))).await?;
+    ensure!(!with.is_null() && with != without, "the attention overlay changes the frame ({with} vs {without})");
+    server.stop().await?;
     Ok(())
 }
 

@@ -111,3 +111,31 @@ fn pages_api_maps_and_path_checks() {
         state.begin_shutdown();
     });
 }
+
+#[test]
+fn the_tiny_model_is_listed_with_its_attention_and_context_limits() {
+    support::runtime().block_on(async {
+        let mut cfg = support::gt_config(Limits::default());
+        cfg.generators.insert(0, Arc::new(drivingworld::ModelGenerator::tiny(0, 640).unwrap()));
+        let state = AppState::new(cfg).unwrap();
+        let (st, _, b) = call(&state, "GET", "/api/info", None).await;
+        assert_eq!(st, StatusCode::OK);
+        let info = json(&b);
+        let g = &info["generators"][0];
+        assert_eq!((g["id"].as_str(), info["generators"][1]["id"].as_str()), (Some("tiny"), Some("ground-truth")));
+        assert_eq!(g["attention"], serde_json::json!({ "kinds": ["temporal", "fusion", "internal"], "layers": 2, "internal_layers": 1, "heads": 4 }));
+        assert_eq!(g["context"], serde_json::json!({ "min": 1, "max": 15, "default": 10 }));
+        assert_eq!((g["needs_world"].as_bool(), g["stochastic"].as_bool()), (Some(false), Some(true)));
+        assert_eq!(g["frame_size"], serde_json::json!({ "height": 64, "width": 128 }));
+
+        // The scene page defaults to the first generator; its context limit applies.
+        let (st, _, b) = call(&state, "GET", "/scene/w1-c0", None).await;
+        assert_eq!(st, StatusCode::OK);
+        assert!(String::from_utf8_lossy(&b).contains(r#"data-generator="tiny""#));
+        let (st, _, b) = call(&state, "GET", "/api/scenes/w1-c0?generator=tiny", None).await;
+        assert_eq!(st, StatusCode::OK, "{}", String::from_utf8_lossy(&b));
+        let scene = json(&b);
+        assert_eq!((scene["context_frames"].as_u64(), scene["max_context"].as_u64()), (Some(10), Some(15)));
+        state.begin_shutdown();
+    });
+}

@@ -202,7 +202,7 @@ impl Generator for Slow {
             stochastic: true,
             needs_world: false,
             supports_drive_itself: false,
-            attention: Some(AttentionInfo { kinds: vec![AttentionKind::Temporal], layers: 2, heads: 1 }),
+            attention: Some(AttentionInfo { kinds: vec![AttentionKind::Temporal], layers: 2, internal_layers: 0, heads: 1 }),
         }
     }
 
@@ -443,5 +443,162 @@ fn shutdown_closes_open_websockets_and_stops_running_rollouts() {
                 Err(_) => break,
             }
         }
+    });
+}
+
+/// The tiny random world model (first, the default) and the ground truth, fast camera.
+fn tiny_config(limits: Limits) -> drivingworld::ServerConfig {
+    let mut cfg = gt_config(limits.clone());
+    cfg.generators.insert(0, Arc::new(drivingworld::ModelGenerator::tiny(0, limits.max_frames).unwrap()));
+    cfg
+}
+
+#[test]
+fn a_model_rollout_streams_frames_that_follow_the_path_with_truth_to_compare() {
+    runtime().block_on(async {
+        let server = spawn(tiny_config(Limits::default()), "127.0.0.1:0").await.unwrap();
+        let (mut c, hello) = WsClient::connect(&server.ws_url()).await.unwrap();
+        let ServerMessage::Hello { generators, .. } = hello else { unreachable!() };
+        assert_eq!(generators.iter().map(|g| g.id.as_str()).collect::<Vec<_>>(), ["tiny", "ground-truth"]);
+        let tiny = &generators[0];
+        assert!(tiny.stochastic && tiny.supports_drive_itself && tiny.checkpoint.as_ref().is_some_and(|h| h.len() == 64));
+        let att = tiny.attention.as_ref().unwrap();
+        assert_eq!(att.kinds, vec![AttentionKind::Temporal, AttentionKind::Fusion, AttentionKind::Internal]);
+
+        let req = rollout("m", "w2-c0", 6, &[0.0, 0.02]);
+        c.send_json(&req).await.unwrap();
+        let (started, _) = c.until(|m| matches!(m, ServerMessage::Started { .. })).await.unwrap();
+        let ServerMessage::Started { generator, checkpoint, frame_size, branches, .. } = started else { unreachable!() };
+        assert_eq!((generator.as_str(), checkpoint.as_ref(), frame_size.width, frame_size.height, branches.len()), ("tiny", tiny.checkpoint.as_ref(), 128, 64, 2));
+        let (done, got) = c.until(|m| done_status(m).is_some()).await.unwrap();
+        assert_eq!(got.len(), 2 * 2 * 6, "generated + truth, per branch, per frame");
+        for (h, parts) in &got {
+            let img = image::load_from_memory(&parts[0]).unwrap();
+            assert_eq!((img.width(), img.height()), (128, 64));
+            if h.layer == "generated" {
+                // The given path, exactly: point k of the request is the ego pose of frame k.
+                let want = &req["paths"][h.branch]["points"][h.index];
+                assert_eq!(h.pose_source, PoseSource::Given);
+                assert!((h.ego.x - want["x"].as_f64().unwrap()).abs() < 1e-9 && (h.ego.y - want["y"].as_f64().unwrap()).abs() < 1e-9, "{:?} vs {want}", h.ego);
+                assert_eq!(parts.len(), 1, "no attention unless asked");
+            } else {
+                assert!(h.mse.unwrap() > 0.0 && h.psnr_db.unwrap().is_finite(), "a random model is not the truth");
+            }
+        }
+        let ServerMessage::Done { status, frames, frames_per_s, branches, .. } = done else { unreachable!() };
+        assert_eq!((status.as_str(), frames), ("complete", 6));
+        assert!(frames_per_s.unwrap() > 0.0 && branches.iter().all(|b| b.mean_psnr_db.is_some()));
+        server.stop().await.unwrap();
+    });
+}
+
+#[test]
+fn a_model_driving_itself_reports_predicted_poses_that_are_one_token_step_apart() {
+    runtime().block_on(async {
+        let server = spawn(tiny_config(Limits::default()), "127.0.0.1:0").await.unwrap();
+        let (mut c, _) = WsClient::connect(&server.ws_url()).await.unwrap();
+        let mut req = rollout("di", "w1-c0", 8, &[0.0]);
+        req["drive_itself"] = serde_json::json!(true);
+        req["ground_truth"] = serde_json::json!(false);
+        c.send_json(&req).await.unwrap();
+        let (done, got) = c.until(|m| done_status(m).is_some()).await.unwrap();
+        assert_eq!(done_status(&done), Some("complete"));
+        let driven: Vec<_> = got.iter().filter(|(h, _)| h.branch == 1).map(|(h, _)| h).collect();
+        assert_eq!(driven.len(), 8);
+        assert!(got.iter().filter(|(h, _)| h.branch == 0).all(|(h, _)| h.pose_source == PoseSource::Given));
+        // Each predicted pose is the previous one moved by one pose-token step: forward
+        // 0..3.2 m, sideways at most 3.3 cm, turning at most 6.4 degrees (the 10 Hz bins).
+        let mut prev = dw_data::Pose::new(0.0, 0.0, 0.0); // the last context pose, in its ego frame
+        for h in driven {
+            assert_eq!(h.pose_source, PoseSource::Predicted);
+            let now = dw_data::Pose::new(h.ego.x, h.ego.y, h.ego.yaw.unwrap());
+            let (dx, dy, dyaw) = prev.relative(&now);
+            assert!((-1e-9..=3.2).contains(&dx) && dy.abs() <= 0.033 && dyaw.abs().to_degrees() <= 6.4 + 1e-9, "step {dx} {dy} {dyaw}");
+            prev = now;
+        }
+        server.stop().await.unwrap();
+    });
+}
+
+#[test]
+fn a_model_rollout_is_reproducible_by_seed_and_stops_on_cancel() {
+    runtime().block_on(async {
+        let server = spawn(tiny_config(Limits::default()), "127.0.0.1:0").await.unwrap();
+        let stats = &server.state.engine().stats;
+        let (mut c, _) = WsClient::connect(&server.ws_url()).await.unwrap();
+        let run = |id: &str, seed: u64| {
+            let mut r = rollout(id, "w0-c0", 4, &[0.01]);
+            r["seed"] = serde_json::json!(seed);
+            r["ground_truth"] = serde_json::json!(false);
+            r
+        };
+        let mut pngs = Vec::new();
+        for (id, seed) in [("s1", 5), ("s2", 5), ("s3", 6)] {
+            c.send_json(&run(id, seed)).await.unwrap();
+            let (_, got) = c.until(|m| done_status(m).is_some()).await.unwrap();
+            pngs.push(got.into_iter().map(|(_, p)| p[0].clone()).collect::<Vec<_>>());
+        }
+        assert_eq!(pngs[0], pngs[1], "same seed, same frames");
+        assert_ne!(pngs[0], pngs[2], "another seed, other frames");
+
+        c.send_json(&rollout("long", "w0-c0", 400, &[0.0])).await.unwrap();
+        let mut seen = 0;
+        while seen < 3 {
+            if let Got::Frame(..) = c.next().await.unwrap() {
+                seen += 1;
+            }
+        }
+        let at_cancel = stats.frames_generated.load(Ordering::Relaxed);
+        c.send_text(r#"{"type":"cancel","id":"long"}"#).await.unwrap();
+        let (done, _) = c.until(|m| done_status(m).is_some()).await.unwrap();
+        assert_eq!(done_status(&done), Some("cancelled"));
+        assert!(stats.frames_generated.load(Ordering::Relaxed) <= at_cancel + 2, "the model kept generating after the cancel");
+        server.stop().await.unwrap();
+    });
+}
+
+#[test]
+fn model_attention_maps_arrive_for_the_chosen_block_layer_and_head() {
+    runtime().block_on(async {
+        let server = spawn(tiny_config(Limits::default()), "127.0.0.1:0").await.unwrap();
+        let (mut c, _) = WsClient::connect(&server.ws_url()).await.unwrap();
+        for (sel, want) in [
+            (None, (AttentionKind::Temporal, 0, 0)),
+            (Some(serde_json::json!({ "kind": "internal", "layer": 0, "head": 3 })), (AttentionKind::Internal, 0, 3)),
+            (Some(serde_json::json!({ "kind": "fusion", "layer": 1, "head": 2 })), (AttentionKind::Fusion, 1, 2)),
+        ] {
+            let mut req = rollout("att", "w0-c0", 3, &[0.0, 0.02]);
+            req["attention"] = serde_json::json!(true);
+            req["ground_truth"] = serde_json::json!(false);
+            if let Some(s) = sel {
+                req["attention_map"] = s;
+            }
+            c.send_json(&req).await.unwrap();
+            let (done, got) = c.until(|m| done_status(m).is_some()).await.unwrap();
+            assert_eq!(done_status(&done), Some("complete"), "{done:?}");
+            assert_eq!(got.len(), 2 * 3);
+            for (h, parts) in &got {
+                assert_eq!(h.parts.len(), 2, "{:?}", h.parts);
+                let p = &h.parts[1];
+                assert_eq!((p.name.as_str(), p.kind, p.layer, p.head), ("attention", Some(want.0), Some(want.1), Some(want.2)));
+                assert!(p.max.unwrap() > 0.0);
+                let map = image::load_from_memory(&parts[1]).unwrap().to_luma8();
+                assert_eq!((map.width(), map.height()), (8, 4), "one value per image token (4x8 grid)");
+                assert!(map.pixels().any(|px| px.0[0] == 255));
+            }
+        }
+        // Selections the model does not have are errors naming the field.
+        let mut req = rollout("bad", "w0-c0", 2, &[0.0]);
+        req["attention"] = serde_json::json!(true);
+        req["attention_map"] = serde_json::json!({ "kind": "internal", "layer": 1, "head": 0 });
+        c.send_json(&req).await.unwrap();
+        let e = c.error().await.unwrap();
+        assert_eq!((e.code, e.at.as_deref()), (ErrorCode::BadRequest, Some("attention_map.layer")), "{e:?}");
+        assert!(e.message.contains("layers 0..1"), "{e:?}");
+        req["attention_map"] = serde_json::json!({ "kind": "temporal", "layer": 0, "head": 9 });
+        c.send_json(&req).await.unwrap();
+        assert_eq!(c.error().await.unwrap().at.as_deref(), Some("attention_map.head"));
+        c.alive().await.unwrap();
+        server.stop().await.unwrap();
     });
 }

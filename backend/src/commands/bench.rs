@@ -7,6 +7,7 @@ use dw_world::{policy, Camera, Renderer, World};
 use rand::SeedableRng;
 use rayon::prelude::*;
 use serde::Serialize;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(Debug, Serialize)]
@@ -25,7 +26,7 @@ struct RenderBench {
 
 pub fn run(a: BenchArgs) -> Result<()> {
     let what: Vec<&str> = a.what.split(',').map(str::trim).collect();
-    let known = ["all", "render", "data"];
+    let known = ["all", "render", "data", "tokenizer", "world"];
     if let Some(w) = what.iter().find(|w| !known.contains(w)) {
         bail!("unknown benchmark `{w}`; choose from {}", known.join(", "));
     }
@@ -54,10 +55,103 @@ pub fn run(a: BenchArgs) -> Result<()> {
         let v = super::data::bench_read(a.data.as_deref(), !a.json)?;
         report.insert("data".into(), v);
     }
+    if all || what.contains(&"tokenizer") {
+        report.insert("tokenizer".into(), bench_tokenizer(a.tokenizer.as_deref(), !a.json)?);
+    }
+    if all || what.contains(&"world") {
+        report.insert("world".into(), bench_world(a.world.as_deref(), !a.json)?);
+    }
     if a.json {
         super::print_json(&report)?;
     }
     Ok(())
+}
+
+/// The shipped file if no path was given and it exists.
+fn shipped(given: Option<&Path>, name: &str) -> Option<PathBuf> {
+    given.map(Path::to_path_buf).or_else(|| Some(PathBuf::from("models/weights").join(name)).filter(|p| p.is_file()))
+}
+
+#[derive(Debug, Serialize)]
+struct TokenizerBench {
+    weights: String,
+    threads: usize,
+    /// Encoding a 16-frame clip, frames/s.
+    encode_frames_per_s: f64,
+    /// Decoding a 16-frame clip, frames/s.
+    decode_frames_per_s: f64,
+    /// Streaming decode (newest frame of a temporal window), frames/s.
+    decode_last_frames_per_s: f64,
+}
+
+fn bench_tokenizer(path: Option<&Path>, print: bool) -> Result<serde_json::Value> {
+    let device = candle_core::Device::Cpu;
+    let (model, weights) = match shipped(path, "tokenizer.safetensors") {
+        Some(p) => (dw_tokenizer::load_with_stored_config(&p, &device)?, p.display().to_string()),
+        None => {
+            let vm = candle_nn::VarMap::new();
+            let cfg = dw_tokenizer::TokenizerConfig::small();
+            (dw_tokenizer::VideoTokenizer::new(&cfg, dw_tokenizer::seeded_var_builder(&vm, 0, candle_core::DType::F32, &device))?, "random small".into())
+        }
+    };
+    let cfg = model.config().clone();
+    let mut rows = Vec::new();
+    for threads in [1, 2] {
+        dw_worldmodel::bench::set_matmul_threads(threads);
+        let tp = dw_tokenizer::bench::throughput(&model, 1, 16, 3)?;
+        let window = cfg.temporal_window.max(1);
+        let codes = candle_core::Tensor::zeros((1, window, cfg.latent_hw().0, cfg.latent_hw().1), candle_core::DType::U32, &device)?;
+        model.decode_last(&codes)?;
+        let mut best = f64::MAX;
+        for _ in 0..5 {
+            let t = Instant::now();
+            model.decode_last(&codes)?;
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        rows.push(TokenizerBench { weights: weights.clone(), threads, encode_frames_per_s: tp.encode_fps, decode_frames_per_s: tp.decode_fps, decode_last_frames_per_s: 1.0 / best });
+    }
+    if print {
+        println!("tokenizer ({weights}, {}x{} -> {}x{} codes):", cfg.image_height, cfg.image_width, cfg.latent_hw().0, cfg.latent_hw().1);
+        for r in &rows {
+            println!(
+                "  {} thread(s): encode {:.1} frames/s, decode {:.1} frames/s, streaming decode of the newest frame {:.1} frames/s",
+                r.threads, r.encode_frames_per_s, r.decode_frames_per_s, r.decode_last_frames_per_s
+            );
+        }
+    }
+    Ok(serde_json::to_value(rows)?)
+}
+
+fn bench_world(path: Option<&Path>, print: bool) -> Result<serde_json::Value> {
+    let device = candle_core::Device::Cpu;
+    let cfg = match shipped(path, "world.safetensors") {
+        Some(p) => dw_worldmodel::read_meta(&p)?.model,
+        None => dw_worldmodel::WorldModelConfig::small(),
+    };
+    // Speed depends on the architecture, not on the weights' values: measure at the config.
+    let opts = dw_worldmodel::bench::BenchOptions { train_steps: 2, gpt2_train: false, ..Default::default() };
+    let rep = dw_worldmodel::bench::run_bench(&cfg, &opts, &device)?;
+    let one = rep.rollouts.iter().filter(|r| r.branches == 1).max_by(|a, b| a.frames_per_s.total_cmp(&b.frames_per_s));
+    let mut v = serde_json::to_value(&rep)?;
+    if let Some(one) = one {
+        v["frames_per_s"] = one.frames_per_s.into();
+        v["ms_to_first_frame"] = one.first_frame_ms.into();
+    }
+    if print {
+        println!("world model ({} params, context {}):", cfg.param_count().total, cfg.context_frames);
+        println!("  train step {}x{} frames: {:.0} ms ({:.0} tokens/s)", rep.train.batch, rep.train.frames, rep.train.ms_per_step, rep.train.tokens_per_s);
+        for r in &rep.rollouts {
+            println!(
+                "  {} branch(es), {} thread(s): {:.1} frames/s per stream, first frame {:.0} ms (prefill of {} frames), KV cache {:.1} MB",
+                r.branches, r.threads, r.frames_per_s, r.first_frame_ms, r.context, r.cache_bytes as f64 / 1e6
+            );
+        }
+        println!("  per-frame ms vs context (ours / GPT-2 baseline):");
+        for p in &rep.sweep {
+            println!("    {:>2} frames: {:.1} / {:.1} ms, cache {:.2} / {:.2} MB", p.context, p.ours_ms, p.gpt2_ms, p.ours_cache_bytes as f64 / 1e6, p.gpt2_cache_bytes as f64 / 1e6);
+        }
+    }
+    Ok(v)
 }
 
 fn bench_render(height: u32, width: u32, supersample: u32, frames: usize) -> Result<RenderBench> {

@@ -13,6 +13,7 @@ pub fn run(cmd: DataCommand) -> Result<()> {
     match cmd {
         DataCommand::Make(a) => make(a),
         DataCommand::Inspect(a) => inspect_cmd(a),
+        DataCommand::Tokenize(a) => super::tokenize::tokenize(a),
     }
 }
 

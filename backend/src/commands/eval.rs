@@ -15,6 +15,8 @@ use std::path::PathBuf;
 pub fn run(cmd: EvalCommand) -> Result<()> {
     match cmd {
         EvalCommand::Tokenizer(a) => tokenizer(a),
+        EvalCommand::Motion(a) => super::motion::eval(a),
+        EvalCommand::World(a) => super::eval_world::run(a),
     }
 }
 

@@ -4,8 +4,13 @@ mod batches;
 mod bench;
 mod data;
 mod eval;
+mod eval_world;
+mod motion;
+mod generate;
 mod sim;
+mod tokenize;
 mod train;
+mod train_world;
 
 use crate::cli::{CameraArgs, Cli, Command};
 use dw_world::Camera;
@@ -18,6 +23,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(c) => eval::run(c),
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => crate::server::run(a),
+        Command::Generate(a) => generate::run(a),
     }
 }
 

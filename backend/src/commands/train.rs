@@ -18,6 +18,8 @@ use std::time::Instant;
 pub fn run(cmd: TrainCommand) -> Result<()> {
     match cmd {
         TrainCommand::Tokenizer(a) => tokenizer(a),
+        TrainCommand::World(a) => super::train_world::run(a),
+        TrainCommand::Motion(a) => super::motion::train(a),
     }
 }
 
@@ -58,8 +60,12 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
     let ckpt = a.out.join("checkpoint");
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let mut tr = if a.resume && ckpt.join("trainer.json").is_file() {
-        let tr = Trainer::resume(&ckpt, &device)?;
+        let mut tr = Trainer::resume(&ckpt, &device)?;
         eprintln!("resumed {} at step {}", ckpt.display(), tr.steps_done());
+        if let Some(n) = a.schedule_steps {
+            eprintln!("schedule now ends at step {n} (was {})", tr.train_config().total_steps);
+            tr.set_total_steps(n)?;
+        }
         tr
     } else {
         if a.resume {
@@ -97,7 +103,8 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
     let mut val_log = std::fs::OpenOptions::new().create(true).append(true).open(a.out.join("val.jsonl"))?;
     let mut last_ckpt = Instant::now();
     let mut recent = Vec::new();
-    while tr.steps_done() < total {
+    let stop = a.until.map_or(total, |u| u.min(total));
+    while tr.steps_done() < stop {
         let clips = rx.recv().context("batch reader stopped")??;
         let x = batches::frames_tensor(&clips, &device)?;
         let st = tr.step(&x)?;
@@ -111,7 +118,7 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         if st.step % 10 == 0 {
             writeln!(log, "{}", serde_json::to_string(&st)?)?;
         }
-        let done = st.step >= total;
+        let done = st.step >= stop;
         if st.step % a.val_every == 0 || done {
             let (vp, usage) = validate(&tr, &val_split, seed, a.val_windows, a.frames, &device)?;
             let mean = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
@@ -129,6 +136,10 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         }
     }
     bar.finish();
+    if tr.steps_done() < total {
+        eprintln!("stopped at step {} of {total} (--until); continue with --resume", tr.steps_done());
+        return Ok(());
+    }
     let export = a.out.join("tokenizer-f16.safetensors");
     tr.export(&export, DType::F16)?;
     eprintln!("done: {} (f16 weights for shipping)", export.display());
@@ -137,10 +148,15 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
 
 /// Save into a temporary folder, then swap it in, so a kill mid-save keeps the old one.
 fn save_atomically(tr: &Trainer, dir: &Path) -> Result<()> {
+    save_atomically_with(dir, |tmp| tr.save(tmp))
+}
+
+/// [`save_atomically`] for any saver that writes a checkpoint folder.
+pub fn save_atomically_with(dir: &Path, save: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let tmp = dir.with_extension("tmp");
     let old = dir.with_extension("old");
     let _ = std::fs::remove_dir_all(&tmp);
-    tr.save(&tmp)?;
+    save(&tmp)?;
     let _ = std::fs::remove_dir_all(&old);
     if dir.exists() {
         std::fs::rename(dir, &old)?;

@@ -31,11 +31,14 @@ pub struct LoadBenchOptions {
     pub supersample: u32,
     /// Benchmark a running server instead (`ws://host:port/ws`); `None` starts one in-process.
     pub url: Option<String>,
+    /// Generator id to request (`None`: the server's default). In-process, `tiny` serves the
+    /// tiny random world model first; anything else, the ground truth alone.
+    pub generator: Option<String>,
 }
 
 impl Default for LoadBenchOptions {
     fn default() -> Self {
-        LoadBenchOptions { clients: 8, frames: 40, branches: 1, scene: "w0-c0".into(), ground_truth: false, workers: 2, timeout: Duration::from_secs(120), supersample: 2, url: None }
+        LoadBenchOptions { clients: 8, frames: 40, branches: 1, scene: "w0-c0".into(), ground_truth: false, workers: 2, timeout: Duration::from_secs(120), supersample: 2, url: None, generator: None }
     }
 }
 
@@ -130,10 +133,13 @@ fn request(id: &str, o: &LoadBenchOptions) -> String {
             serde_json::json!({ "points": pts })
         })
         .collect();
-    serde_json::json!({
+    let mut req = serde_json::json!({
         "type": "rollout", "id": id, "scene": o.scene, "frames": o.frames, "paths": paths, "ground_truth": o.ground_truth,
-    })
-    .to_string()
+    });
+    if let Some(g) = &o.generator {
+        req["generator"] = serde_json::json!(g);
+    }
+    req.to_string()
 }
 
 async fn one_client(i: usize, url: String, o: LoadBenchOptions, deadline: Instant) -> ClientResult {
@@ -199,6 +205,9 @@ pub async fn load_bench(o: LoadBenchOptions) -> Result<LoadBenchReport> {
         None => {
             let camera = dw_world::Camera { supersample: o.supersample, ..dw_world::Camera::default() };
             let mut cfg = ServerConfig::ground_truth(camera)?;
+            if o.generator.as_deref() == Some(super::ModelGenerator::TINY_ID) {
+                cfg.generators.insert(0, std::sync::Arc::new(super::ModelGenerator::tiny(0, cfg.limits.max_frames)?));
+            }
             cfg.limits.workers = o.workers.max(1);
             cfg.limits.queue_capacity = o.clients.max(16);
             let s = spawn(cfg, "127.0.0.1:0").await?;

@@ -54,8 +54,37 @@ pub struct ContextLimits {
 pub struct AttentionInfo {
     /// Which attention blocks: temporal (across frames), fusion (pose/image), internal (within a frame).
     pub kinds: Vec<AttentionKind>,
+    /// Layers of the temporal and fusion maps (DrivingWorld: the next-frame module's blocks).
     pub layers: u32,
+    /// Layers of the internal maps (the internal-frame module's blocks; 0 without them).
+    #[serde(default)]
+    pub internal_layers: u32,
     pub heads: u32,
+}
+
+impl AttentionInfo {
+    /// Layers a map of `kind` can come from.
+    pub fn layers_of(&self, kind: AttentionKind) -> u32 {
+        match kind {
+            AttentionKind::Internal => self.internal_layers,
+            AttentionKind::Temporal | AttentionKind::Fusion => self.layers,
+        }
+    }
+
+    /// The map a request with `attention: true` and no `attention_map` gets: the first
+    /// kind, layer 0, head 0.
+    pub fn default_select(&self) -> AttentionSelect {
+        AttentionSelect { kind: self.kinds.first().copied().unwrap_or(AttentionKind::Temporal), layer: 0, head: 0 }
+    }
+}
+
+/// Which attention map to return with every frame: block, layer, head (0-based).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AttentionSelect {
+    pub kind: AttentionKind,
+    pub layer: u32,
+    pub head: u32,
 }
 
 /// The attention blocks of DrivingWorld that a map can come from.
@@ -166,6 +195,8 @@ pub struct RolloutRequest {
     pub seed: u64,
     /// Whether the client wants attention maps (only when `GeneratorInfo::attention` is set).
     pub attention: bool,
+    /// Which map, when `attention` is set (validated against `GeneratorInfo::attention`).
+    pub attention_map: Option<AttentionSelect>,
     /// The server checks it between frames; a long `start` (prefill) may poll it too.
     pub cancel: CancelToken,
 }

@@ -302,6 +302,7 @@ fn run_job_inner(engine: &Engine, job: Job) -> Result<(), ProtocolError> {
         sampling: r.sampling,
         seed: r.seed,
         attention: r.attention,
+        attention_map: r.attention_map,
         cancel: job.cancel.clone(),
     };
     let mut stream = generator.start(&req).map_err(|e| ProtocolError::new(ErrorCode::Unsupported, format!("{e:#}")))?;

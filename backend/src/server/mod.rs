@@ -6,32 +6,33 @@
 //! end-to-end tests and benchmarks can start the server in-process with [`spawn`].
 //! Paths inside it are relative (`super::`, `self::`) so it builds as either root.
 //!
-//! Frames come from a [`Generator`]; [`GroundTruth`] (the bundled world's renderer) is
-//! the one that exists today. A model generator plugs in through [`load_generators`].
-
-// main.rs compiles this module a second time as `crate::server` of the binary, where
-// the library's API (tests, benchmarks) looks unused. Drop this once main.rs uses the
-// library instead (`use drivingworld as server;` in place of `mod server;`).
-#![allow(dead_code, unused_imports)]
+//! Frames come from a [`Generator`]: [`ModelGenerator`] (the DrivingWorld pipeline: a
+//! trained checkpoint, or the tiny random model when there is none) and [`GroundTruth`]
+//! (the bundled world's renderer); [`load_generators`] picks them for `serve`.
 
 pub mod bench;
 pub mod export;
 pub mod generator;
 pub mod ground_truth;
 pub mod jobs;
+pub mod model;
 pub mod pages;
+pub mod paths;
 pub mod protocol;
 pub mod routes;
 pub mod scenes;
 pub mod store;
+// User studies (issue #7).
+pub mod study;
 pub mod ws;
 
 pub use self::bench::{load_bench, load_bench_blocking, LoadBenchOptions, LoadBenchReport};
 pub use self::generator::{
-    AttentionInfo, AttentionKind, AttentionMap, BranchFrame, BranchSpec, CancelToken, Context, ContextLimits, Generator,
-    GeneratorInfo, PoseSource, RolloutRequest, RolloutStream, Sampling,
+    AttentionInfo, AttentionKind, AttentionMap, AttentionSelect, BranchFrame, BranchSpec, CancelToken, Context, ContextLimits,
+    Generator, GeneratorInfo, PoseSource, RolloutRequest, RolloutStream, Sampling,
 };
 pub use self::ground_truth::GroundTruth;
+pub use self::model::ModelGenerator;
 pub use self::protocol::Limits;
 pub use self::routes::app;
 
@@ -50,8 +51,9 @@ pub struct ServeArgs {
     /// Address to listen on (port 0 picks a free port; the chosen address is printed).
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: String,
-    /// World-model checkpoint folder (tokenizer + world model). Without it the server
-    /// offers what needs no weights: the ground-truth renderer.
+    /// World-model checkpoint folder (tokenizer.safetensors + world.safetensors). Without
+    /// it: the shipped weights in models/weights/ when both files are there, else the tiny
+    /// random model. The ground-truth renderer is always offered too.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Dataset folder (from `data make`) whose clips become scenes `d-<split>-<index>`.
@@ -75,6 +77,14 @@ pub struct ServeArgs {
     /// Supersamples per pixel of bundled-world renders (contexts and ground truth).
     #[arg(long, default_value_t = 2)]
     pub supersample: u32,
+    // -- user studies (issue #7; docs/study.md)
+    /// File holding the study admin token (created with a fresh one when missing);
+    /// without it a token is made up for this run and printed at start.
+    #[arg(long)]
+    pub admin_token_file: Option<PathBuf>,
+    /// Folder of the user studies: their database and stimuli (default: runs/studies).
+    #[arg(long)]
+    pub study_dir: Option<PathBuf>,
 }
 
 /// Everything needed to build the app (what `serve` resolves its flags into).
@@ -90,6 +100,8 @@ pub struct ServerConfig {
     pub web_root: PathBuf,
     /// Memory for finished rollouts kept for export, bytes.
     pub store_bytes: usize,
+    /// User studies (issue #7): where they live and the admin token; `None` turns them off.
+    pub study: Option<study::StudyOptions>,
 }
 
 impl ServerConfig {
@@ -103,6 +115,7 @@ impl ServerConfig {
             limits,
             web_root: default_web_root(),
             store_bytes: 256 << 20,
+            study: None,
         })
     }
 }
@@ -125,6 +138,8 @@ pub struct AppState {
     /// Source of rollout keys.
     next_key: AtomicU64,
     key_salt: u64,
+    /// User studies (issue #7), when on.
+    pub study: Option<Arc<study::Studies>>,
 }
 
 impl AppState {
@@ -156,6 +171,7 @@ impl AppState {
             shutdown_tx,
             next_key: AtomicU64::new(1),
             key_salt: rand::random(),
+            study: cfg.study.map(study::Studies::open).transpose()?,
         }))
     }
 
@@ -186,15 +202,39 @@ pub fn default_web_root() -> PathBuf {
     }
 }
 
-/// The generators `serve` offers for these flags, the default first.
-pub fn load_generators(a: &ServeArgs, camera: &dw_world::Camera, limits: &Limits) -> Result<Vec<Arc<dyn Generator>>> {
-    let mut out: Vec<Arc<dyn Generator>> = Vec::new();
-    if let Some(dir) = &a.checkpoint {
-        // The world-model generator plugs in here (it implements `Generator`).
-        anyhow::bail!("--checkpoint {}: world-model checkpoints are not supported by this build yet", dir.display());
+/// The shipped weights' folder: `models/weights` of this source tree, else of the
+/// current folder.
+pub fn default_weights_dir() -> PathBuf {
+    let tree = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/weights");
+    if dw_pipeline::files_exist(&tree) {
+        tree
+    } else {
+        PathBuf::from("models/weights")
     }
-    out.push(Arc::new(GroundTruth::new(camera.clone(), limits.max_frames)?));
-    Ok(out)
+}
+
+/// The world model `serve` and `generate` use: `checkpoint` if given, else the shipped
+/// weights when both files exist, else the tiny random model (seed 0).
+pub fn load_model_generator(checkpoint: Option<&Path>, max_frames: usize) -> Result<ModelGenerator> {
+    match checkpoint {
+        Some(dir) => ModelGenerator::load(dir, max_frames).with_context(|| format!("--checkpoint {}", dir.display())),
+        None => {
+            let shipped = default_weights_dir();
+            if dw_pipeline::files_exist(&shipped) {
+                ModelGenerator::load(&shipped, max_frames).with_context(|| format!("the shipped weights in {}", shipped.display()))
+            } else {
+                ModelGenerator::tiny(0, max_frames)
+            }
+        }
+    }
+}
+
+/// The generators `serve` offers for these flags, the default first: the world model
+/// (see [`load_model_generator`]), then the ground-truth renderer.
+pub fn load_generators(a: &ServeArgs, camera: &dw_world::Camera, limits: &Limits) -> Result<Vec<Arc<dyn Generator>>> {
+    // Scenes render their contexts at each generator's frame size, so the sizes may differ.
+    let model = load_model_generator(a.checkpoint.as_deref(), limits.max_frames)?;
+    Ok(vec![Arc::new(model), Arc::new(GroundTruth::new(camera.clone(), limits.max_frames)?)])
 }
 
 /// `drivingworld serve`.
@@ -214,7 +254,8 @@ pub fn run(a: ServeArgs) -> Result<()> {
     let generators = load_generators(&a, &camera, &limits)?;
     let web_root = a.web.clone().unwrap_or_else(default_web_root);
     anyhow::ensure!(web_root.join("frontend").is_dir(), "{} has no frontend/ folder (give --web DIR)", web_root.display());
-    let cfg = ServerConfig { generators, data: a.data.clone(), camera, limits, web_root, store_bytes: 256 << 20 };
+    let study = Some(study::StudyOptions::from_flags(a.study_dir.as_deref(), a.admin_token_file.as_deref())?);
+    let cfg = ServerConfig { generators, data: a.data.clone(), camera, limits, web_root, store_bytes: 256 << 20, study };
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().worker_threads(cores.clamp(1, 4)).build()?;
     rt.block_on(async move {
         let state = AppState::new(cfg)?;
@@ -237,6 +278,8 @@ pub async fn serve(listener: tokio::net::TcpListener, state: Arc<AppState>, shut
         let st2 = st.clone();
         let _ = tokio::task::spawn_blocking(move || st2.begin_shutdown()).await;
     };
+    // User studies: resume unfinished stimuli jobs, print the admin URL.
+    study::start(&state, listener.local_addr()?);
     let server = axum::serve(listener, app(state.clone()).into_make_service()).with_graceful_shutdown(on_shutdown);
     server.await.context("the server failed")?;
     tracing::info!("stopped");

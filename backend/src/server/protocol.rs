@@ -3,7 +3,7 @@
 //! Frames go to the client as one binary message each: a little-endian u32 header
 //! length, the JSON header, then the parts (PNG image, attention maps) it lists.
 
-use super::generator::{BranchSpec, GeneratorInfo, Sampling};
+use super::generator::{AttentionSelect, BranchSpec, GeneratorInfo, Sampling};
 use super::scenes::SceneId;
 use dw_data::Pose;
 use serde::{Deserialize, Serialize};
@@ -99,6 +99,10 @@ pub struct RolloutParams {
     /// Ask for attention maps (generators that have them).
     #[serde(default)]
     pub attention: bool,
+    /// Which map (block, layer, head) with `attention: true`; default: the generator's
+    /// first kind, layer 0, head 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub attention_map: Option<AttentionSelect>,
     /// Also stream the true frames along each branch's poses (bundled-world scenes).
     #[serde(default = "yes")]
     pub ground_truth: bool,
@@ -233,6 +237,8 @@ pub struct ValidRollout {
     pub sampling: Sampling,
     pub seed: u64,
     pub attention: bool,
+    /// The map to return when `attention` is set (resolved and checked).
+    pub attention_map: Option<AttentionSelect>,
     pub ground_truth: bool,
     /// The request as the client sent it (for the sidecar and replays).
     pub params: RolloutParams,
@@ -299,6 +305,23 @@ pub fn validate_rollout(p: RolloutParams, limits: &Limits, generators: &[Generat
     if p.attention && info.attention.is_none() {
         return Err(ProtocolError::at(Unsupported, "attention", format!("generator {} has no attention maps", info.id)));
     }
+    let attention_map = match (&info.attention, p.attention) {
+        (Some(a), true) => {
+            let sel = p.attention_map.unwrap_or_else(|| a.default_select());
+            if !a.kinds.contains(&sel.kind) {
+                return Err(ProtocolError::at(Unsupported, "attention_map.kind", format!("generator {} has no {:?} attention maps", info.id, sel.kind)));
+            }
+            let layers = a.layers_of(sel.kind);
+            if sel.layer >= layers {
+                return Err(bad("attention_map.layer", format!("layer {} out of range: {:?} maps of {} have layers 0..{layers}", sel.layer, sel.kind, info.id)));
+            }
+            if sel.head >= a.heads {
+                return Err(bad("attention_map.head", format!("head {} out of range: {} has heads 0..{}", sel.head, info.id, a.heads)));
+            }
+            Some(sel)
+        }
+        _ => None,
+    };
     let s = &p.sampling;
     if !(s.temperature.is_finite() && (0.0..=10.0).contains(&s.temperature)) {
         return Err(bad("sampling.temperature", format!("temperature must be in 0..=10, got {}", s.temperature)));
@@ -332,6 +355,7 @@ pub fn validate_rollout(p: RolloutParams, limits: &Limits, generators: &[Generat
         sampling: p.sampling,
         seed: p.seed,
         attention: p.attention,
+        attention_map,
         ground_truth: p.ground_truth,
         params: p,
     })

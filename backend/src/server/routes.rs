@@ -43,6 +43,8 @@ pub fn app(state: Arc<AppState>) -> Router {
     let assets = ServeDir::new(state.web_root.join("static"));
     Router::new()
         .merge(http)
+        // User studies (issue #7): admin and participant pages under /study.
+        .merge(super::study::routes::router())
         .route("/ws", get(ws::upgrade))
         .nest_service("/ui", tower::ServiceBuilder::new().layer(no_cache()).service(ui))
         .nest_service("/static", tower::ServiceBuilder::new().layer(no_cache()).service(assets))

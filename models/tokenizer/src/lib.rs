@@ -31,7 +31,9 @@ mod checkpoint;
 mod config;
 mod loss;
 mod model;
-mod ops;
+/// The CPU kernels with backward passes (conv2d, group norm + SiLU, 2x upsampling), public
+/// for the project's other conv nets.
+pub mod ops;
 mod params;
 pub mod synthetic;
 #[cfg(test)]

@@ -18,7 +18,7 @@ use rayon::prelude::*;
 /// Geometry of a square-kernel convolution with possibly asymmetric zero padding
 /// (VQGAN's downsampler pads by (0, 1) before a stride-2 conv).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) struct ConvSpec {
+pub struct ConvSpec {
     pub k: usize,
     pub stride: usize,
     pub pad_lo: usize,
@@ -33,7 +33,7 @@ impl ConvSpec {
 }
 
 /// Conv2d of `x` (N, C_in, H, W) with `w` (C_out, C_in, k, k) plus bias `b` (C_out).
-pub(crate) fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor, spec: ConvSpec) -> Result<Tensor> {
+pub fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor, spec: ConvSpec) -> Result<Tensor> {
     if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
         return x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, Conv2dIm2col { spec });
     }
@@ -51,7 +51,7 @@ pub(crate) fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor, spec: ConvSpec) -> Resu
 /// Nearest-neighbour 2x upsampling (N, C, H, W) -> (N, C, 2H, 2W). candle's
 /// upsample_nearest2d overwrites accumulated gradients instead of adding (candle-notes),
 /// and the broadcast-reshape formulation is correct but ~5x slower than this kernel.
-pub(crate) fn upsample2x(x: &Tensor) -> Result<Tensor> {
+pub fn upsample2x(x: &Tensor) -> Result<Tensor> {
     if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
         return x.contiguous()?.apply_op1(Upsample2x);
     }
@@ -562,7 +562,7 @@ impl CustomOp2 for ConvWeightGrad {
 
 /// Group norm of `x` (N, C, H, W) with per-channel `gamma`, `beta` (C), optionally followed
 /// by SiLU (the VQGAN ResBlock always applies them together).
-pub(crate) fn group_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, groups: usize, eps: f64, silu: bool) -> Result<Tensor> {
+pub fn group_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, groups: usize, eps: f64, silu: bool) -> Result<Tensor> {
     let (_, c, _, _) = x.dims4()?;
     if groups == 0 || c % groups != 0 {
         bail!("group norm: {c} channels do not split into {groups} groups");

@@ -17,6 +17,7 @@
 //! | top-k / top-p / temperature sampling | [`sampler`] |
 //! | streaming rollouts, branches, sliding window, attention capture | [`rollout`] |
 //! | GPT-2 baseline | [`gpt2`] |
+//! | pre-tokenized dataset (codes + pose tokens) | [`token_cache`] |
 //! | trainer, AdamW with resumable moments, checkpoints | [`train`], [`optim`], [`checkpoint`] |
 //! | speed measurements for the CLI | [`bench`] |
 //!
@@ -68,6 +69,7 @@ mod ops;
 pub mod optim;
 pub mod rollout;
 pub mod sampler;
+pub mod token_cache;
 pub mod tokens;
 pub mod train;
 
@@ -82,6 +84,7 @@ pub use model::{DrivingWorld, LossParts, Logits};
 pub use optim::{AdamW, AdamWConfig};
 pub use rollout::{CapturedAttention, FrameOut, Rollout, RolloutConfig, WindowMode};
 pub use sampler::{BranchNoise, Sampler, SamplerConfig};
+pub use token_cache::{CacheManifest, CacheWriter, TokenCache, TokenSplit};
 pub use tokens::{tokens_from_frames, FrameTokens, PoseTokens};
 pub use train::{EvalStats, StepStats, TrainConfig, Trainer, WorldModel};
 

@@ -1,0 +1,317 @@
+//! `drivingworld eval world`: what the world model does with held-out contexts of the
+//! bundled world, measured against the world itself.
+//!
+//! - Controllability: for each context and path (straight, curves, lane change, stop) the
+//!   model's future beside the TRUE future the world renders along the same path; PSNR and
+//!   SSIM per horizon.
+//! - Path following: the ego-motion estimator reads the path each generated video drives;
+//!   its distance from the requested path at 1, 2, 3 s, next to the same estimate on the
+//!   true frames (the estimator's own error under identical conditions).
+//! - Planning (paper Table 2): the model drives itself; L2 of its predicted poses to the
+//!   logged drive at 1, 2, 3 s and the share of rollouts whose path hits a vehicle.
+//!
+//! The model and the ground truth run through the explorer's generators, so the numbers
+//! are about exactly what users see.
+
+use crate::cli::EvalWorldArgs;
+use crate::progress::Progress;
+use crate::server::generator::{BranchFrame, BranchSpec, CancelToken, Context, Generator, RolloutRequest, Sampling};
+use crate::server::protocol::ego_to_world;
+use crate::server::scenes::{SceneCatalog, SceneId};
+use crate::server::{load_model_generator, paths, GroundTruth};
+use anyhow::{bail, ensure, Context as _, Result};
+use candle_core::{Device, Tensor};
+use dw_data::Pose;
+use dw_motion::MotionNet;
+use image::RgbImage;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+/// Horizons of the path errors, frames at 10 Hz (1 s, 2 s, 3 s).
+const HORIZONS: [usize; 3] = [10, 20, 30];
+
+/// Per-horizon means, accumulated.
+#[derive(Debug, Default, Clone)]
+struct Curve {
+    sum: Vec<f64>,
+    count: Vec<usize>,
+}
+
+impl Curve {
+    fn add(&mut self, k: usize, v: f64) {
+        if self.sum.len() <= k {
+            self.sum.resize(k + 1, 0.0);
+            self.count.resize(k + 1, 0);
+        }
+        self.sum[k] += v;
+        self.count[k] += 1;
+    }
+
+    fn means(&self) -> Vec<f64> {
+        self.sum.iter().zip(&self.count).map(|(s, &c)| s / c.max(1) as f64).collect()
+    }
+
+    fn mean(&self) -> f64 {
+        let n: usize = self.count.iter().sum();
+        self.sum.iter().sum::<f64>() / n.max(1) as f64
+    }
+}
+
+/// Controllability and path following of one path kind.
+#[derive(Debug, Serialize)]
+pub struct PathReport {
+    pub rollouts: usize,
+    /// Mean PSNR (dB) of generated vs true frames over all horizons.
+    pub psnr: f64,
+    pub ssim: f64,
+    /// Per future frame 1..N.
+    pub psnr_per_frame: Vec<f64>,
+    pub ssim_per_frame: Vec<f64>,
+    /// Requested vs estimated-from-generated path, metres, at 1/2/3 s.
+    pub path_error_m: BTreeMap<String, f64>,
+    /// Requested vs estimated-from-TRUE-frames path: the estimator's own floor.
+    pub estimator_error_m: BTreeMap<String, f64>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct PlanningReport {
+    pub rollouts: usize,
+    /// L2 of predicted to logged poses, metres, at 1/2/3 s.
+    pub l2_m: BTreeMap<String, f64>,
+    /// Share of rollouts whose predicted path touches a vehicle (world collision query).
+    pub collision_rate: f64,
+    /// The same for the logged drives over the same horizon (the data policy's rate).
+    pub logged_collision_rate: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct WorldReport {
+    pub generator: String,
+    pub checkpoint: Option<String>,
+    pub split: String,
+    pub clips: usize,
+    pub context_frames: usize,
+    pub frames: usize,
+    pub seed: u64,
+    pub sampling: Sampling,
+    pub paths: BTreeMap<String, PathReport>,
+    /// Mean over all paths.
+    pub psnr: f64,
+    pub ssim: f64,
+    pub planning: Option<PlanningReport>,
+}
+
+fn horizon_map(curve: &Curve) -> BTreeMap<String, f64> {
+    let m = curve.means();
+    HORIZONS.iter().filter(|&&h| h <= m.len()).map(|&h| (format!("{:.0}s", h as f64 / 10.0), m[h - 1])).collect()
+}
+
+/// Frames as one (N, 3, H, W) tensor in [-1, 1].
+fn to_tensor(frames: &[&RgbImage]) -> Result<Tensor> {
+    let (h, w) = (frames[0].height() as usize, frames[0].width() as usize);
+    let mut data = Vec::with_capacity(frames.len() * 3 * h * w);
+    for f in frames {
+        for c in 0..3 {
+            data.extend(f.pixels().map(|p| p.0[c] as f32 / 127.5 - 1.0));
+        }
+    }
+    Ok(Tensor::from_vec(data, (frames.len(), 3, h, w), &Device::Cpu)?)
+}
+
+/// PSNR (dB, peak 255) of two 8-bit images.
+pub fn psnr_u8(a: &RgbImage, b: &RgbImage) -> f64 {
+    let n = a.as_raw().len() as f64;
+    let mse = a.as_raw().iter().zip(b.as_raw()).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() / n;
+    10.0 * (255.0f64 * 255.0 / mse.max(1e-10)).log10()
+}
+
+/// Runs one rollout to the end, collecting every branch's frames.
+fn collect(generator: &dyn Generator, req: &RolloutRequest) -> Result<Vec<Vec<BranchFrame>>> {
+    let mut stream = generator.start(req)?;
+    let mut out: Vec<Vec<BranchFrame>> = vec![Vec::new(); req.branches.len()];
+    while let Some(step) = stream.next_frame()? {
+        for (b, f) in step.into_iter().enumerate() {
+            out[b].push(f);
+        }
+    }
+    Ok(out)
+}
+
+fn distance(p: &Pose, q: &Pose) -> f64 {
+    (p.x - q.x).hypot(p.y - q.y)
+}
+
+/// Errors of the path the estimator reads from `frames` (after the last context frame)
+/// against `requested`, at each horizon.
+fn followed_error(motion: &MotionNet, last_frame: &RgbImage, last: Pose, frames: &[&RgbImage], requested: &[Pose], curve: &mut Curve) -> Result<()> {
+    let mut seq: Vec<RgbImage> = Vec::with_capacity(frames.len() + 1);
+    seq.push(last_frame.clone());
+    seq.extend(frames.iter().map(|f| (*f).clone()));
+    let est = dw_motion::integrate(last, &motion.estimate(&seq)?);
+    for &h in &HORIZONS {
+        if h <= est.len() && h <= requested.len() {
+            curve.add(h - 1, distance(&est[h - 1], &requested[h - 1]));
+        }
+    }
+    Ok(())
+}
+
+pub fn run(a: EvalWorldArgs) -> Result<()> {
+    let model = load_model_generator(a.checkpoint.as_deref(), a.frames.max(1))?;
+    let info = model.info();
+    let camera = dw_world::Camera { supersample: a.supersample, ..dw_world::Camera::with_size(info.frame_size.height, info.frame_size.width) };
+    let truth = GroundTruth::new(camera.clone(), a.frames.max(1))?;
+    let motion = MotionNet::load(&a.motion, &Device::Cpu).with_context(|| format!("--motion {} (train one with `train motion`)", a.motion.display()))?;
+    ensure!(
+        motion.config().image_height == info.frame_size.height as usize && motion.config().image_width == info.frame_size.width as usize,
+        "the motion estimator takes {}x{} frames but the model makes {}x{}",
+        motion.config().image_height,
+        motion.config().image_width,
+        info.frame_size.height,
+        info.frame_size.width
+    );
+    ensure!(a.frames >= 1 && a.frames <= info.max_frames, "--frames must be in 1..={}", info.max_frames);
+    ensure!(a.context >= info.context.min && a.context <= info.context.max, "--context must be in {}..={}", info.context.min, info.context.max);
+    let kinds: Vec<String> = a.paths.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
+    for k in &kinds {
+        paths::preset(k, 1.0, 1)?;
+    }
+    let catalog = SceneCatalog::new(Some(&a.data), camera)?;
+    let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p };
+    let clips = a.clips.min(super::train::open_split(&a.data, &a.split)?.len());
+    if clips == 0 {
+        bail!("{}: split `{}` has no clips", a.data.display(), a.split);
+    }
+    let bar = Progress::new(clips as u64, "contexts");
+    let (mut psnr, mut ssim, mut follow, mut floor) = (BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new());
+    let mut counts = BTreeMap::<String, usize>::new();
+    let (mut l2, mut plans, mut hits, mut logged_hits) = (Curve::default(), 0usize, 0usize, 0usize);
+    for c in 0..clips {
+        let id = SceneId::Data { split: a.split.clone(), index: c };
+        let ctx: Arc<Context> = catalog.context(&id, a.context, info.frame_size)?;
+        let Some(world) = ctx.world.clone() else { bail!("clip {c} of split {} is not from the bundled world (no world seed)", a.split) };
+        let last = ctx.last_pose();
+        let speed = paths::default_speed(&ctx.poses, ctx.fps);
+        let mut branches = Vec::new();
+        for k in &kinds {
+            branches.push(BranchSpec::Path { name: k.clone(), poses: ego_to_world(&last, &paths::preset(k, speed, a.frames)?) });
+        }
+        let req = |branches: Vec<BranchSpec>, seed: u64| RolloutRequest {
+            context: ctx.clone(),
+            branches,
+            frames: a.frames,
+            sampling,
+            seed,
+            attention: false,
+            attention_map: None,
+            cancel: CancelToken::new(),
+        };
+        let seed = a.seed.wrapping_add(c as u64);
+        let generated = collect(&model, &req(branches.clone(), seed))?;
+        let true_frames = collect(&truth, &req(branches.clone(), seed))?;
+        let last_frame = ctx.frames.last().context("empty context")?;
+        for (b, spec) in branches.iter().enumerate() {
+            let BranchSpec::Path { name, poses } = spec else { continue };
+            *counts.entry(name.clone()).or_default() += 1;
+            let (gen, tru): (Vec<&RgbImage>, Vec<&RgbImage>) = (generated[b].iter().map(|f| &f.image).collect(), true_frames[b].iter().map(|f| &f.image).collect());
+            for (k, (g, t)) in gen.iter().zip(&tru).enumerate() {
+                psnr.entry(name.clone()).or_default().add(k, psnr_u8(g, t));
+            }
+            for (k, (g, t)) in gen.iter().zip(&tru).enumerate() {
+                let v = dw_tokenizer::ssim(&to_tensor(&[g])?, &to_tensor(&[t])?, 11, 1.5)?.to_scalar::<f32>()? as f64;
+                ssim.entry(name.clone()).or_default().add(k, v);
+            }
+            followed_error(&motion, last_frame, last, &gen, poses, follow.entry(name.clone()).or_default())?;
+            followed_error(&motion, last_frame, last, &tru, poses, floor.entry(name.clone()).or_default())?;
+        }
+        if a.planning && info.supports_drive_itself {
+            let out = collect(&model, &req(vec![BranchSpec::DriveItself { name: "drive".into() }], seed))?;
+            let predicted: Vec<Pose> = out[0].iter().map(|f| f.pose).collect();
+            if let Some(logged) = &ctx.recorded_future {
+                for &h in &HORIZONS {
+                    if h <= predicted.len() && h <= logged.len() {
+                        l2.add(h - 1, distance(&predicted[h - 1], &logged[h - 1]));
+                    }
+                }
+                let hit = |poses: &[Pose]| poses.iter().enumerate().any(|(k, p)| world.collision(p, ctx.future_time(k)).is_some());
+                logged_hits += hit(&logged[..logged.len().min(a.frames)]) as usize;
+            }
+            plans += 1;
+            hits += predicted.iter().enumerate().any(|(k, p)| world.collision(p, ctx.future_time(k)).is_some()) as usize;
+        }
+        bar.inc(1);
+    }
+    bar.finish();
+    let mut paths_out = BTreeMap::new();
+    for k in &kinds {
+        let (p, s) = (&psnr[k], &ssim[k]);
+        paths_out.insert(
+            k.clone(),
+            PathReport {
+                rollouts: counts[k],
+                psnr: p.mean(),
+                ssim: s.mean(),
+                psnr_per_frame: p.means(),
+                ssim_per_frame: s.means(),
+                path_error_m: horizon_map(&follow[k]),
+                estimator_error_m: horizon_map(&floor[k]),
+            },
+        );
+    }
+    let n = paths_out.len().max(1) as f64;
+    let report = WorldReport {
+        generator: info.id.clone(),
+        checkpoint: info.checkpoint.clone(),
+        split: a.split.clone(),
+        clips,
+        context_frames: a.context,
+        frames: a.frames,
+        seed: a.seed,
+        sampling,
+        psnr: paths_out.values().map(|p| p.psnr).sum::<f64>() / n,
+        ssim: paths_out.values().map(|p| p.ssim).sum::<f64>() / n,
+        paths: paths_out,
+        planning: (plans > 0).then(|| PlanningReport {
+            rollouts: plans,
+            l2_m: horizon_map(&l2),
+            collision_rate: hits as f64 / plans as f64,
+            logged_collision_rate: logged_hits as f64 / plans as f64,
+        }),
+    };
+    if a.json {
+        super::print_json(&report)?;
+    } else {
+        print_report(&report);
+    }
+    Ok(())
+}
+
+fn print_report(r: &WorldReport) {
+    println!(
+        "{} ({}) on {} clips of `{}`, context {} frames, {} future frames, seed {}:",
+        r.generator,
+        r.checkpoint.as_deref().unwrap_or("no checkpoint"),
+        r.clips,
+        r.split,
+        r.context_frames,
+        r.frames,
+        r.seed
+    );
+    println!("  path       PSNR dB  SSIM   path error vs requested (m) [estimator on true frames]");
+    for (k, p) in &r.paths {
+        let errs: Vec<String> = p.path_error_m.iter().map(|(h, e)| format!("{h} {e:.2} [{:.2}]", p.estimator_error_m.get(h).copied().unwrap_or(f64::NAN))).collect();
+        println!("  {k:<10} {:>7.2}  {:.3}  {}", p.psnr, p.ssim, errs.join(", "));
+    }
+    println!("  all paths  {:>7.2}  {:.3}", r.psnr, r.ssim);
+    if let Some(pl) = &r.planning {
+        let l2: Vec<String> = pl.l2_m.iter().map(|(h, e)| format!("{h} {e:.2} m")).collect();
+        println!(
+            "  planning (drive itself, {} rollouts): L2 to the logged drive {}; collision rate {:.1}% (logged drives {:.1}%)",
+            pl.rollouts,
+            l2.join(", "),
+            100.0 * pl.collision_rate,
+            100.0 * pl.logged_collision_rate
+        );
+    }
+}

@@ -1,0 +1,193 @@
+//! `drivingworld train world`: train the world model (or the GPT-2 baseline) on a token
+//! cache, resumable, with progress, fixed validation windows, checkpoints and loss curves.
+
+use super::train::save_atomically_with;
+use crate::cli::TrainWorldArgs;
+use crate::plot::{line_plot, Series};
+use crate::progress::Progress;
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use dw_worldmodel::{DrivingWorld, Gpt2Baseline, TokenCache, TokenSplit, TrainConfig, Trainer, WorldModel, WorldModelConfig};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+/// What a run folder says about its data (written once, checked on resume).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct RunInfo {
+    arch: String,
+    preset: String,
+    tokens: String,
+    tokenizer_sha256: String,
+    batch: usize,
+    frames: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct ValRecord {
+    step: usize,
+    loss: f64,
+    pose_loss: f64,
+    image_loss: f64,
+    train_loss: f64,
+}
+
+pub fn run(a: TrainWorldArgs) -> Result<()> {
+    match a.arch.as_str() {
+        "drivingworld" => train::<DrivingWorld>(a),
+        "gpt2" => train::<Gpt2Baseline>(a),
+        other => bail!("unknown --arch `{other}` (expected drivingworld or gpt2)"),
+    }
+}
+
+/// Mean clean-input loss over fixed validation windows.
+fn validate<M: WorldModel>(tr: &Trainer<M>, val: &TokenSplit, windows: &[(usize, usize)], frames: usize, batch: usize, device: &Device) -> Result<(f64, f64, f64)> {
+    let (mut loss, mut pose, mut image) = (0.0, 0.0, 0.0);
+    for chunk in windows.chunks(batch) {
+        let x = val.windows_tensor(chunk, frames, device)?;
+        let st = tr.eval(&x)?;
+        let w = chunk.len() as f64;
+        loss += st.loss * w;
+        pose += st.pose_loss * w;
+        image += st.image_loss * w;
+    }
+    let n = windows.len() as f64;
+    Ok((loss / n, pose / n, image / n))
+}
+
+fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
+    let device = Device::Cpu;
+    let cache = TokenCache::open(&a.tokens)?;
+    let ckpt = a.out.join("checkpoint");
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let info = RunInfo {
+        arch: M::ARCH.to_string(),
+        preset: a.preset.clone(),
+        tokens: a.tokens.display().to_string(),
+        tokenizer_sha256: cache.manifest().tokenizer_sha256.clone(),
+        batch: a.batch,
+        frames: a.frames,
+    };
+    let info_path = a.out.join("run.json");
+    let mut tr: Trainer<M> = if a.resume && ckpt.join("trainer.json").is_file() {
+        if let Ok(text) = std::fs::read_to_string(&info_path) {
+            let old: RunInfo = serde_json::from_str(&text).with_context(|| format!("parsing {}", info_path.display()))?;
+            if old.tokenizer_sha256 != info.tokenizer_sha256 || old.arch != info.arch {
+                bail!("{} was trained by arch {} on tokens of tokenizer {}; --tokens has tokenizer {} and --arch {}", a.out.display(), old.arch, old.tokenizer_sha256, info.tokenizer_sha256, info.arch);
+            }
+        }
+        let tr = Trainer::<M>::resume(&ckpt, &device)?;
+        eprintln!("resumed {} at step {}", ckpt.display(), tr.steps_done());
+        tr
+    } else {
+        if a.resume {
+            eprintln!("no checkpoint in {}: starting fresh", ckpt.display());
+        } else if ckpt.join("trainer.json").is_file() {
+            bail!("{} already holds a checkpoint: pass --resume to continue it, or choose another --out", a.out.display());
+        }
+        // The preset names the architecture; the token cache decides grid and vocabularies.
+        let m = cache.manifest();
+        let mut cfg = WorldModelConfig { image_h: m.image_h, image_w: m.image_w, codebook_size: m.codebook_size, phi_vocab: m.phi_vocab, v_vocab: m.v_vocab, ..WorldModelConfig::preset(&a.preset)? };
+        cfg.balanced_attention = !a.no_balanced_attention;
+        cfg.rms.enabled = !a.no_rms;
+        let train = TrainConfig { lr: a.lr, min_lr: a.lr / 10.0, warmup_steps: a.warmup, total_steps: a.steps, seed: a.seed, ..TrainConfig::default() };
+        Trainer::<M>::new(&cfg, train, &device)?
+    };
+    let cfg = tr.model().config().clone();
+    cache.manifest().check_model(&cfg)?;
+    if a.frames < 2 || a.frames > cfg.context_frames + 1 {
+        bail!("--frames must be in 2..={} (context_frames + 1), got {}", cfg.context_frames + 1, a.frames);
+    }
+    if a.batch == 0 {
+        bail!("--batch must be >= 1");
+    }
+    std::fs::write(&info_path, serde_json::to_string_pretty(&info)?)?;
+    let train_split = cache.split("train")?;
+    let val_split = cache.split("val")?;
+    let val_windows: Vec<(usize, usize)> = val_split.tiled_windows(a.frames).into_iter().take(a.val_windows).collect();
+    if val_windows.is_empty() {
+        bail!("{}: the val split has no window of {} frames", a.tokens.display(), a.frames);
+    }
+    let total = tr.train_config().total_steps;
+    eprintln!(
+        "world model {} ({} params, balanced attention {}, RMS {}): {} -> {} steps, batch {}x{} frames, {} train clips / {} frames",
+        M::ARCH,
+        M::param_count(&cfg),
+        cfg.balanced_attention,
+        cfg.rms.enabled,
+        tr.steps_done(),
+        total,
+        a.batch,
+        a.frames,
+        train_split.len(),
+        train_split.total_frames()
+    );
+    let seed = tr.train_config().seed;
+    let bar = Progress::new(total as u64, "steps");
+    bar.set_position(tr.steps_done() as u64);
+    let open = |name: &str| std::fs::OpenOptions::new().create(true).append(true).open(a.out.join(name));
+    let (mut log, mut val_log) = (open("log.jsonl")?, open("val.jsonl")?);
+    let mut last_ckpt = Instant::now();
+    let mut recent = Vec::new();
+    while tr.steps_done() < total {
+        let x = train_split.batch(seed, tr.steps_done() as u64, a.batch, a.frames, &device)?;
+        let st = tr.step(&x)?;
+        recent.push(st.loss);
+        bar.set_message(format!(
+            "loss {:.3} (pose {:.3} image {:.3}) lr {:.1e} |g| {:.2} {:.0} tokens/s",
+            st.loss, st.pose_loss, st.image_loss, st.lr, st.grad_norm, st.tokens_per_s
+        ));
+        bar.inc(1);
+        if st.step % 10 == 0 {
+            writeln!(log, "{}", serde_json::to_string(&st)?)?;
+        }
+        let done = st.step >= total;
+        if st.step % a.val_every == 0 || done {
+            let (loss, pose_loss, image_loss) = validate(&tr, &val_split, &val_windows, a.frames, a.batch, &device)?;
+            let train_loss = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
+            recent.clear();
+            let rec = ValRecord { step: st.step, loss, pose_loss, image_loss, train_loss };
+            writeln!(val_log, "{}", serde_json::to_string(&rec)?)?;
+            eprintln!("step {}: val loss {loss:.4} (pose {pose_loss:.4}, image {image_loss:.4}), train loss {train_loss:.4}", rec.step);
+            if let Err(e) = plot_curves(&a.out) {
+                eprintln!("warning: no loss curve: {e:#}");
+            }
+        }
+        if last_ckpt.elapsed().as_secs_f64() > a.ckpt_minutes * 60.0 || done {
+            save_atomically_with(&ckpt, |dir| tr.save(dir))?;
+            last_ckpt = Instant::now();
+        }
+    }
+    bar.finish();
+    let export = a.out.join("world-f16.safetensors");
+    tr.export_f16(&export)?;
+    eprintln!("done: {} (f16 weights for shipping)", export.display());
+    Ok(())
+}
+
+/// loss.png: training loss (every 10th step) and validation loss.
+fn plot_curves(out: &Path) -> Result<()> {
+    let read = |name: &str| -> Result<Vec<serde_json::Value>> {
+        let text = std::fs::read_to_string(out.join(name))?;
+        Ok(text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
+    };
+    let pts = |rows: &[serde_json::Value], k: &str| -> Vec<(f64, f64)> {
+        rows.iter().map(|v| (v["step"].as_f64().unwrap_or(0.0), v[k].as_f64().unwrap_or(f64::NAN))).collect()
+    };
+    let (steps, vals) = (read("log.jsonl")?, read("val.jsonl")?);
+    let (train, val, val_pose, val_image) = (pts(&steps, "loss"), pts(&vals, "loss"), pts(&vals, "pose_loss"), pts(&vals, "image_loss"));
+    line_plot(
+        &out.join("loss.png"),
+        "world model loss (cross-entropy, nats)",
+        "step",
+        "loss",
+        &[
+            Series { name: "train", points: &train },
+            Series { name: "val", points: &val },
+            Series { name: "val pose tokens", points: &val_pose },
+            Series { name: "val image tokens", points: &val_image },
+        ],
+        false,
+    )
+}

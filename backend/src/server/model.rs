@@ -1,0 +1,247 @@
+//! The world-model generator: the DrivingWorld pipeline (`dw-pipeline`: video tokenizer +
+//! pose tokenizer + world model) behind the [`Generator`] seam. Paths become pose tokens,
+//! drive-itself branches sample their own, and every frame is decoded as it is made.
+//!
+//! Attention maps are returned as one `h x w` map over the image-token grid per frame and
+//! branch (so the UI can lay it over the frame):
+//! - temporal: how far back in time each token position looks, the attention-weighted mean
+//!   age (in frames) of the window frames it attends to;
+//! - fusion: the attention each image token receives from all tokens of its frame (mean);
+//! - internal: how much each new image token's prediction attends to the new pose tokens
+//!   (phi and v), i.e. how strongly the pose steers that part of the frame.
+
+use super::generator::{
+    AttentionInfo, AttentionKind, AttentionMap, AttentionSelect, BranchFrame, BranchSpec, ContextLimits, Generator,
+    GeneratorInfo, PoseSource, RolloutRequest, RolloutStream, Sampling,
+};
+use anyhow::{Context as _, Result};
+use dw_pipeline::{AttentionRequest, AttentionWeights, BranchPlan, Pipeline, PipelineRollout, PipelineSource, RolloutSettings, SamplerConfig};
+use std::path::Path;
+
+/// The most branches one rollout may ask for (they are batched in one forward pass).
+const MAX_BRANCHES: usize = 8;
+/// Context frames the UI starts with (the paper's 15 at most; the ground truth's 10).
+const DEFAULT_CONTEXT: usize = 10;
+
+/// A world model served as a generator.
+pub struct ModelGenerator {
+    id: String,
+    name: String,
+    description: String,
+    pipeline: Pipeline,
+    max_frames: usize,
+}
+
+impl ModelGenerator {
+    /// The id of a trained checkpoint (`models/weights/` or `--checkpoint DIR`).
+    pub const ID: &'static str = "drivingworld";
+    /// The id of the tiny random model (no weights needed).
+    pub const TINY_ID: &'static str = "tiny";
+
+    /// Loads a checkpoint folder as the `drivingworld` generator.
+    pub fn load(dir: &Path, max_frames: usize) -> Result<Self> {
+        let pipeline = Pipeline::load(dir, &candle_core::Device::Cpu)?;
+        Ok(Self::new(Self::ID, pipeline, max_frames))
+    }
+
+    /// The tiny random pipeline of `seed` as the `tiny` generator.
+    pub fn tiny(seed: u64, max_frames: usize) -> Result<Self> {
+        Ok(Self::new(Self::TINY_ID, Pipeline::tiny_random(seed).context("cannot build the tiny random model")?, max_frames))
+    }
+
+    /// Any pipeline under `id`.
+    pub fn new(id: &str, pipeline: Pipeline, max_frames: usize) -> Self {
+        let info = pipeline.info();
+        let w = &info.world;
+        let size = format!(
+            "{:.2}M-parameter world model ({}+{} blocks, width {}), {}x{} tokens a frame",
+            info.world_params as f64 / 1e6,
+            w.n_next_frame_layers,
+            w.n_internal_layers,
+            w.n_embd,
+            w.image_h,
+            w.image_w
+        );
+        let (name, description) = match &info.source {
+            PipelineSource::TinyRandom { seed } => (
+                "Tiny random model".to_string(),
+                format!("Untrained DrivingWorld pipeline with random weights (seed {seed}): shows the machinery, not a learned world. {size}."),
+            ),
+            PipelineSource::Folder { dir } => {
+                let shown = info.manifest.as_ref().and_then(|m| m.get("description")).and_then(|d| d.as_str()).map(|d| format!("{d} "));
+                let step = info.world_step.map_or(String::new(), |s| format!(", {s} training steps"));
+                ("DrivingWorld".to_string(), format!("{}Trained world model from {}: {size}{step}.", shown.unwrap_or_default(), dir.display()))
+            }
+        };
+        ModelGenerator { id: id.to_string(), name, description, pipeline, max_frames: max_frames.max(1) }
+    }
+
+    /// The pipeline it runs.
+    pub fn pipeline(&self) -> &Pipeline {
+        &self.pipeline
+    }
+}
+
+/// The world model's sampler for the protocol's settings (top-k 0 and top-p 1 mean off).
+pub fn sampler_config(s: &Sampling, seed: u64) -> SamplerConfig {
+    SamplerConfig {
+        temperature: s.temperature,
+        top_k: (s.top_k > 0).then_some(s.top_k as usize),
+        top_p: (s.top_p < 1.0).then_some(s.top_p),
+        seed,
+        ..SamplerConfig::default()
+    }
+}
+
+/// The capture request for a protocol attention selection.
+pub fn attention_request(sel: AttentionSelect) -> AttentionRequest {
+    let kind = match sel.kind {
+        AttentionKind::Temporal => dw_pipeline::AttentionKind::Temporal,
+        AttentionKind::Fusion => dw_pipeline::AttentionKind::Fusion,
+        AttentionKind::Internal => dw_pipeline::AttentionKind::Internal,
+    };
+    AttentionRequest { kind, layer: sel.layer as usize, head: sel.head as usize }
+}
+
+/// One branch's captured weights as an `h x w` map over the image grid (see the module docs).
+pub fn grid_map(sel: AttentionSelect, a: &AttentionWeights, h: usize, w: usize) -> Result<AttentionMap> {
+    let n = h * w;
+    let s = n + 2;
+    anyhow::ensure!(a.rows == s && a.values.len() == a.rows * a.cols, "attention weights {}x{} do not fit a frame of {s} tokens", a.rows, a.cols);
+    let row = |q: usize| &a.values[q * a.cols..(q + 1) * a.cols];
+    let values: Vec<f32> = match sel.kind {
+        AttentionKind::Temporal => (0..n)
+            .map(|i| row(2 + i).iter().enumerate().map(|(l, &p)| p * (a.cols - 1 - l) as f32).sum())
+            .collect(),
+        AttentionKind::Fusion => {
+            anyhow::ensure!(a.cols == s, "fusion weights must be {s}x{s}, got {}x{}", a.rows, a.cols);
+            (0..n).map(|i| (0..s).map(|q| row(q)[2 + i]).sum::<f32>() / s as f32).collect()
+        }
+        AttentionKind::Internal => {
+            anyhow::ensure!(a.cols == s, "internal weights must be {s}x{s}, got {}x{}", a.rows, a.cols);
+            (0..n).map(|i| row(2 + i)[1] + row(2 + i)[2]).collect()
+        }
+    };
+    Ok(AttentionMap { kind: sel.kind, layer: sel.layer, head: sel.head, rows: h as u32, cols: w as u32, values })
+}
+
+impl Generator for ModelGenerator {
+    fn info(&self) -> GeneratorInfo {
+        let w = self.pipeline.world_config();
+        GeneratorInfo {
+            id: self.id.clone(),
+            name: self.name.clone(),
+            description: self.description.clone(),
+            checkpoint: Some(self.pipeline.hash().to_string()),
+            frame_size: self.pipeline.frame_size(),
+            context: ContextLimits { min: 1, max: w.context_frames, default: DEFAULT_CONTEXT.min(w.context_frames) },
+            max_frames: self.max_frames,
+            max_branches: MAX_BRANCHES,
+            stochastic: true,
+            needs_world: false,
+            supports_drive_itself: true,
+            attention: Some(AttentionInfo {
+                kinds: vec![AttentionKind::Temporal, AttentionKind::Fusion, AttentionKind::Internal],
+                layers: w.n_next_frame_layers as u32,
+                internal_layers: w.n_internal_layers as u32,
+                heads: w.n_head as u32,
+            }),
+        }
+    }
+
+    fn start(&self, req: &RolloutRequest) -> Result<Box<dyn RolloutStream>> {
+        let ctx = &req.context;
+        let last = ctx.last_pose();
+        let context = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
+        let mut plans = Vec::with_capacity(req.branches.len());
+        for b in &req.branches {
+            plans.push(match b {
+                BranchSpec::Path { name, poses } => {
+                    anyhow::ensure!(poses.len() >= req.frames, "branch `{name}` has {} poses for {} frames", poses.len(), req.frames);
+                    let poses = poses[..req.frames].to_vec();
+                    let planned = self.pipeline.path_tokens(last, &poses).with_context(|| format!("branch `{name}`"))?;
+                    if !planned.clamped.is_empty() {
+                        tracing::warn!(branch = %name, steps = planned.clamped.len(), first = planned.clamped[0], "path steps outside the pose bins were clamped");
+                    }
+                    BranchPlan::follow(poses, &planned)
+                }
+                BranchSpec::DriveItself { .. } => BranchPlan::DriveItself,
+            });
+        }
+        let select = if req.attention { req.attention_map.or_else(|| self.info().attention.map(|a| a.default_select())) } else { None };
+        let settings = RolloutSettings { sampler: sampler_config(&req.sampling, req.seed), capture: select.map(attention_request), ..RolloutSettings::default() };
+        anyhow::ensure!(!req.cancel.is_cancelled(), "cancelled");
+        let rollout = self.pipeline.rollout(&context, last, plans, req.frames, settings)?;
+        let w = self.pipeline.world_config();
+        Ok(Box::new(ModelStream { rollout, select, grid: (w.image_h, w.image_w) }))
+    }
+}
+
+struct ModelStream {
+    rollout: PipelineRollout,
+    select: Option<AttentionSelect>,
+    grid: (usize, usize),
+}
+
+impl RolloutStream for ModelStream {
+    fn next_frame(&mut self) -> Result<Option<Vec<BranchFrame>>> {
+        let Some(step) = self.rollout.next_frame()? else { return Ok(None) };
+        let (h, w) = self.grid;
+        step.branches
+            .into_iter()
+            .map(|b| {
+                let attention = match (self.select, &b.attention) {
+                    (Some(sel), Some(a)) => vec![grid_map(sel, a, h, w)?],
+                    _ => Vec::new(),
+                };
+                let pose_source = if b.predicted { PoseSource::Predicted } else { PoseSource::Given };
+                Ok(BranchFrame { image: b.image, pose: b.pose, pose_source, attention })
+            })
+            .collect::<Result<Vec<_>>>()
+            .map(Some)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grid_maps_reduce_the_captured_weights_as_documented() {
+        let (h, w) = (1, 2);
+        let s = h * w + 2;
+        let sel = |kind| AttentionSelect { kind, layer: 1, head: 2 };
+        // Temporal: 3 window frames; image token 0 looks only at the oldest (age 2), token 1
+        // half at the newest and half at the middle one (mean age 0.5).
+        let mut t = vec![0f32; s * 3];
+        t[2 * 3] = 1.0;
+        t[3 * 3 + 1] = 0.5;
+        t[3 * 3 + 2] = 0.5;
+        let a = AttentionWeights { request: attention_request(sel(AttentionKind::Temporal)), rows: s, cols: 3, values: t };
+        let m = grid_map(sel(AttentionKind::Temporal), &a, h, w).unwrap();
+        assert_eq!((m.rows, m.cols, m.layer, m.head, m.values.clone()), (1, 2, 1, 2, vec![2.0, 0.5]));
+        // Internal: image token 1's query puts 0.25 + 0.5 on the pose keys.
+        let mut i = vec![0f32; s * s];
+        i[3 * s + 1] = 0.25;
+        i[3 * s + 2] = 0.5;
+        i[3 * s + 3] = 0.25;
+        i[2 * s] = 1.0;
+        let a = AttentionWeights { request: attention_request(sel(AttentionKind::Internal)), rows: s, cols: s, values: i.clone() };
+        assert_eq!(grid_map(sel(AttentionKind::Internal), &a, h, w).unwrap().values, vec![0.0, 0.75]);
+        // Fusion: mean attention received by each image key (keys 2 and 3 here).
+        let a = AttentionWeights { request: attention_request(sel(AttentionKind::Fusion)), rows: s, cols: s, values: i };
+        assert_eq!(grid_map(sel(AttentionKind::Fusion), &a, h, w).unwrap().values, vec![0.5 / 4.0, 0.25 / 4.0]);
+    }
+
+    #[test]
+    fn the_tiny_generator_describes_itself() {
+        let g = ModelGenerator::tiny(0, 640).unwrap();
+        let i = g.info();
+        assert_eq!((i.id.as_str(), i.frame_size.height, i.frame_size.width), ("tiny", 64, 128));
+        assert!(i.stochastic && i.supports_drive_itself && !i.needs_world);
+        let a = i.attention.unwrap();
+        assert_eq!((a.layers, a.internal_layers, a.heads), (2, 1, 4));
+        assert_eq!(i.checkpoint.unwrap().len(), 64);
+        assert_eq!(i.context.max, 15);
+    }
+}

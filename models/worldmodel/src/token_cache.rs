@@ -1,0 +1,412 @@
+//! The pre-tokenized dataset the world model trains on (paper sec. 4.1: the tokenizer is
+//! frozen, so every clip is encoded once). One folder per dataset:
+//!
+//! - `tokens.json`: [`CacheManifest`]: grid, vocabularies, the tokenizer's content hash,
+//!   and per split its file, clip lengths and a CRC-32 of the payload.
+//! - `<split>.tok`: the magic `DWTOK001`, then every frame of every clip, in order, as
+//!   `n + 2` little-endian u16 ids `[phi, v, q^1 .. q^n]` (the row layout of [`crate::tokens`]).
+//!
+//! The first frame of a clip carries the zero pose step (dw-data's `encode_clip`), so a
+//! clip's pose tokens are the motion that led to each frame. A split is loaded whole:
+//! 48k frames of 8x16 tokens are 12.5 MB.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::WorldModelConfig;
+use crate::tokens::{FrameTokens, PoseTokens};
+
+const MAGIC: &[u8; 8] = b"DWTOK001";
+/// Manifest file name inside a cache folder.
+pub const MANIFEST: &str = "tokens.json";
+
+/// What a token cache holds and how it was made.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CacheManifest {
+    /// Layout version (1).
+    pub format: u32,
+    /// Latent grid height h.
+    pub image_h: usize,
+    /// Latent grid width w.
+    pub image_w: usize,
+    pub codebook_size: usize,
+    pub phi_vocab: usize,
+    pub v_vocab: usize,
+    /// Hex SHA-256 of the tokenizer weights file that made the image tokens.
+    pub tokenizer_sha256: String,
+    /// Where the frames came from (dataset folder as given), for the record.
+    pub source: String,
+    /// The pose tokens of the zero step. Training windows start with it, as a rollout's
+    /// context does (its first frame has no known predecessor).
+    #[serde(default)]
+    pub zero_pose: Option<PoseTokens>,
+    pub splits: Vec<CacheSplit>,
+}
+
+/// One split of a cache.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CacheSplit {
+    pub name: String,
+    /// File name inside the cache folder.
+    pub file: String,
+    /// Frames of each clip, in file order.
+    pub clip_frames: Vec<usize>,
+    /// CRC-32 (IEEE) of everything after the magic.
+    pub crc32: u32,
+}
+
+impl CacheManifest {
+    /// Ids per frame (n + 2).
+    pub fn frame_tokens(&self) -> usize {
+        self.image_h * self.image_w + 2
+    }
+
+    /// Checks that `cfg` can train on these tokens: same grid and vocabularies.
+    pub fn check_model(&self, cfg: &WorldModelConfig) -> Result<()> {
+        let pairs = [
+            ("image grid height", self.image_h, cfg.image_h),
+            ("image grid width", self.image_w, cfg.image_w),
+            ("codebook size", self.codebook_size, cfg.codebook_size),
+            ("phi vocabulary", self.phi_vocab, cfg.phi_vocab),
+            ("v vocabulary", self.v_vocab, cfg.v_vocab),
+        ];
+        for (what, cache, model) in pairs {
+            ensure!(cache == model, "the token cache has {what} {cache} but the world model config expects {model}");
+        }
+        Ok(())
+    }
+}
+
+/// Writes the splits of a cache one clip at a time.
+pub struct CacheWriter {
+    dir: PathBuf,
+    manifest: CacheManifest,
+    open: Option<(CacheSplit, std::io::BufWriter<std::fs::File>, crc32fast::Hasher)>,
+}
+
+impl CacheWriter {
+    /// Starts a cache in `dir` (created); `manifest.splits` is filled as splits are written.
+    pub fn create(dir: impl AsRef<Path>, mut manifest: CacheManifest) -> Result<Self> {
+        let dir = dir.as_ref().to_path_buf();
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        ensure!(manifest.image_h * manifest.image_w > 0, "token cache: empty image grid");
+        let largest = manifest.codebook_size.max(manifest.phi_vocab).max(manifest.v_vocab);
+        ensure!(largest <= 1 << 16, "token cache stores u16 ids; vocabulary {largest} is too large");
+        manifest.format = 1;
+        manifest.splits.clear();
+        Ok(Self { dir, manifest, open: None })
+    }
+
+    /// Starts split `name` (finishing the previous one).
+    pub fn begin_split(&mut self, name: &str) -> Result<()> {
+        self.end_split()?;
+        ensure!(!self.manifest.splits.iter().any(|s| s.name == name), "token cache: split `{name}` written twice");
+        let file = format!("{name}.tok");
+        let path = self.dir.join(&file);
+        let f = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let mut w = std::io::BufWriter::new(f);
+        w.write_all(MAGIC)?;
+        let split = CacheSplit { name: name.to_string(), file, clip_frames: Vec::new(), crc32: 0 };
+        self.open = Some((split, w, crc32fast::Hasher::new()));
+        Ok(())
+    }
+
+    /// Appends one clip to the open split, checking every id against its vocabulary.
+    pub fn write_clip(&mut self, frames: &[FrameTokens]) -> Result<()> {
+        let m = &self.manifest;
+        let n = m.image_h * m.image_w;
+        let (split, w, crc) = self.open.as_mut().context("token cache: write_clip before begin_split")?;
+        ensure!(!frames.is_empty(), "token cache: empty clip");
+        let mut bytes = Vec::with_capacity(frames.len() * (n + 2) * 2);
+        for (t, f) in frames.iter().enumerate() {
+            ensure!(f.image.len() == n, "clip frame {t}: {} image tokens, expected {n}", f.image.len());
+            ensure!((f.pose.phi as usize) < m.phi_vocab, "clip frame {t}: phi {} >= vocabulary {}", f.pose.phi, m.phi_vocab);
+            ensure!((f.pose.v as usize) < m.v_vocab, "clip frame {t}: v {} >= vocabulary {}", f.pose.v, m.v_vocab);
+            if let Some(q) = f.image.iter().find(|&&q| q as usize >= m.codebook_size) {
+                bail!("clip frame {t}: image token {q} >= codebook size {}", m.codebook_size);
+            }
+            for id in f.to_row() {
+                bytes.extend_from_slice(&(id as u16).to_le_bytes());
+            }
+        }
+        crc.update(&bytes);
+        w.write_all(&bytes)?;
+        split.clip_frames.push(frames.len());
+        Ok(())
+    }
+
+    fn end_split(&mut self) -> Result<()> {
+        if let Some((mut split, mut w, crc)) = self.open.take() {
+            w.flush()?;
+            w.get_ref().sync_all()?;
+            split.crc32 = crc.finalize();
+            self.manifest.splits.push(split);
+        }
+        Ok(())
+    }
+
+    /// Finishes the last split and writes the manifest (last, so a cache without one is
+    /// visibly incomplete).
+    pub fn finish(mut self) -> Result<CacheManifest> {
+        self.end_split()?;
+        let path = self.dir.join(MANIFEST);
+        std::fs::write(&path, serde_json::to_string_pretty(&self.manifest)?).with_context(|| format!("writing {}", path.display()))?;
+        Ok(self.manifest)
+    }
+}
+
+/// A token cache opened for reading.
+#[derive(Debug, Clone)]
+pub struct TokenCache {
+    dir: PathBuf,
+    manifest: CacheManifest,
+}
+
+impl TokenCache {
+    pub fn open(dir: impl AsRef<Path>) -> Result<Self> {
+        let dir = dir.as_ref().to_path_buf();
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("{}: not a token cache (no {MANIFEST}; make one with `drivingworld data tokenize`)", dir.display()))?;
+        let manifest: CacheManifest = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        ensure!(manifest.format == 1, "{}: token cache format {} is not supported (expected 1)", path.display(), manifest.format);
+        Ok(Self { dir, manifest })
+    }
+
+    pub fn manifest(&self) -> &CacheManifest {
+        &self.manifest
+    }
+
+    /// Loads split `name` whole, checking its size and CRC.
+    pub fn split(&self, name: &str) -> Result<TokenSplit> {
+        let entry = self.manifest.splits.iter().find(|s| s.name == name).with_context(|| {
+            let names: Vec<&str> = self.manifest.splits.iter().map(|s| s.name.as_str()).collect();
+            format!("{}: no split `{name}` (it has {names:?})", self.dir.display())
+        })?;
+        let path = self.dir.join(&entry.file);
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let s = self.manifest.frame_tokens();
+        let frames: usize = entry.clip_frames.iter().sum();
+        let expected = MAGIC.len() + frames * s * 2;
+        ensure!(bytes.len() >= MAGIC.len() && &bytes[..MAGIC.len()] == MAGIC, "{}: not a token split file (bad magic)", path.display());
+        ensure!(bytes.len() == expected, "{}: {} bytes, expected {expected} for {frames} frames of {s} ids (truncated?)", path.display(), bytes.len());
+        let crc = crc32fast::hash(&bytes[MAGIC.len()..]);
+        ensure!(crc == entry.crc32, "{}: CRC {crc:08x} does not match the manifest's {:08x} (corrupted)", path.display(), entry.crc32);
+        let ids: Vec<u16> = bytes[MAGIC.len()..].chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+        let mut starts = Vec::with_capacity(entry.clip_frames.len());
+        let mut at = 0;
+        for &n in &entry.clip_frames {
+            starts.push(at);
+            at += n;
+        }
+        Ok(TokenSplit { name: name.to_string(), frame_tokens: s, ids, starts, lens: entry.clip_frames.clone(), first_pose: self.manifest.zero_pose })
+    }
+}
+
+/// One split in memory.
+#[derive(Debug, Clone)]
+pub struct TokenSplit {
+    pub name: String,
+    frame_tokens: usize,
+    ids: Vec<u16>,
+    /// First frame of each clip (in frames).
+    starts: Vec<usize>,
+    lens: Vec<usize>,
+    /// Pose tokens written over frame 0 of every window (`batch`, `windows_tensor`).
+    first_pose: Option<PoseTokens>,
+}
+
+impl TokenSplit {
+    /// Number of clips.
+    pub fn len(&self) -> usize {
+        self.lens.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.lens.is_empty()
+    }
+
+    pub fn clip_len(&self, clip: usize) -> usize {
+        self.lens[clip]
+    }
+
+    pub fn total_frames(&self) -> usize {
+        self.lens.iter().sum()
+    }
+
+    /// Frames `start..start + len` of `clip` as rows of n + 2 ids.
+    pub fn window(&self, clip: usize, start: usize, len: usize) -> Result<Vec<u32>> {
+        ensure!(clip < self.len(), "split {}: clip {clip} of {}", self.name, self.len());
+        ensure!(start + len <= self.lens[clip], "split {}: clip {clip} has {} frames, asked {start}..{}", self.name, self.lens[clip], start + len);
+        let s = self.frame_tokens;
+        let from = (self.starts[clip] + start) * s;
+        Ok(self.ids[from..from + len * s].iter().map(|&x| x as u32).collect())
+    }
+
+    /// One frame of a clip as [`FrameTokens`].
+    pub fn frame(&self, clip: usize, t: usize) -> Result<FrameTokens> {
+        FrameTokens::from_row(&self.window(clip, t, 1)?)
+    }
+
+    /// The (clip, start) windows of batch `step` under `seed`: uniform over all windows of
+    /// `frames` frames, and a pure function of (seed, step) so a resumed run replays.
+    pub fn batch_windows(&self, seed: u64, step: u64, batch: usize, frames: usize) -> Result<Vec<(usize, usize)>> {
+        let long: Vec<usize> = (0..self.len()).filter(|&c| self.lens[c] >= frames).collect();
+        ensure!(!long.is_empty(), "split {}: no clip has {frames} frames", self.name);
+        // Weight clips by their number of windows.
+        let counts: Vec<usize> = long.iter().map(|&c| self.lens[c] - frames + 1).collect();
+        let total: usize = counts.iter().sum();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        Ok((0..batch)
+            .map(|_| {
+                let mut k = rng.random_range(0..total);
+                let mut i = 0;
+                while k >= counts[i] {
+                    k -= counts[i];
+                    i += 1;
+                }
+                (long[i], k)
+            })
+            .collect())
+    }
+
+    /// Batch `step` as a (B, T, n + 2) u32 tensor.
+    pub fn batch(&self, seed: u64, step: u64, batch: usize, frames: usize, device: &Device) -> Result<Tensor> {
+        self.windows_tensor(&self.batch_windows(seed, step, batch, frames)?, frames, device)
+    }
+
+    /// A window as a model input: frame 0 carries the zero step when the cache names one.
+    fn sample(&self, clip: usize, start: usize, len: usize) -> Result<Vec<u32>> {
+        let mut ids = self.window(clip, start, len)?;
+        if let Some(p) = self.first_pose {
+            ids[0] = p.phi;
+            ids[1] = p.v;
+        }
+        Ok(ids)
+    }
+
+    /// Non-overlapping windows covering the split in order (for validation).
+    pub fn tiled_windows(&self, frames: usize) -> Vec<(usize, usize)> {
+        let mut out = Vec::new();
+        for c in 0..self.len() {
+            let mut s = 0;
+            while s + frames <= self.lens[c] {
+                out.push((c, s));
+                s += frames;
+            }
+        }
+        out
+    }
+
+    /// Windows as one (B, T, n + 2) tensor.
+    pub fn windows_tensor(&self, windows: &[(usize, usize)], frames: usize, device: &Device) -> Result<Tensor> {
+        let mut ids = Vec::with_capacity(windows.len() * frames * self.frame_tokens);
+        for &(c, s) in windows {
+            ids.extend(self.sample(c, s, frames)?);
+        }
+        Ok(Tensor::from_vec(ids, (windows.len(), frames, self.frame_tokens), device)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    
+    fn manifest() -> CacheManifest {
+        CacheManifest {
+            format: 1,
+            image_h: 2,
+            image_w: 3,
+            codebook_size: 17,
+            phi_vocab: 11,
+            v_vocab: 13,
+            tokenizer_sha256: "00".into(),
+            source: "test".into(),
+            zero_pose: Some(PoseTokens { phi: 5, v: 6 }),
+            splits: vec![],
+        }
+    }
+
+    fn clip(len: usize, salt: u32) -> Vec<FrameTokens> {
+        (0..len as u32)
+            .map(|t| FrameTokens { pose: PoseTokens { phi: (t + salt) % 11, v: (2 * t + salt) % 13 }, image: (0..6).map(|i| (i + t * 6 + salt) % 17).collect() })
+            .collect()
+    }
+
+    fn write(dir: &Path) -> Result<CacheManifest> {
+        let mut w = CacheWriter::create(dir, manifest())?;
+        w.begin_split("train")?;
+        w.write_clip(&clip(5, 0))?;
+        w.write_clip(&clip(3, 1))?;
+        w.begin_split("val")?;
+        w.write_clip(&clip(4, 2))?;
+        w.finish()
+    }
+
+    #[test]
+    fn round_trip_and_batches() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        let m = write(dir.path())?;
+        assert_eq!(m.splits.len(), 2);
+        let cache = TokenCache::open(dir.path())?;
+        let train = cache.split("train")?;
+        assert_eq!((train.len(), train.total_frames()), (2, 8));
+        assert_eq!(train.frame(1, 2)?, clip(3, 1)[2]);
+        assert_eq!(train.window(0, 1, 2)?, [clip(5, 0)[1].to_row(), clip(5, 0)[2].to_row()].concat());
+        // Windows of 3: clip 0 has 3 starts, clip 1 has 1; every draw is a valid window.
+        let ws = train.batch_windows(7, 3, 64, 3)?;
+        assert_eq!(ws, train.batch_windows(7, 3, 64, 3)?);
+        assert!(ws.iter().all(|&(c, s)| s + 3 <= train.clip_len(c)));
+        assert!(ws.contains(&(1, 0)) && ws.contains(&(0, 2)));
+        let b = train.batch(7, 3, 4, 3, &Device::Cpu)?;
+        assert_eq!(b.dims(), &[4, 3, 8]);
+        // Every window starts with the zero step; later frames keep their own.
+        let (c, s) = train.batch_windows(7, 3, 4, 3)?[0];
+        let row = b.get(0)?.to_vec2::<u32>()?;
+        assert_eq!((row[0][0], row[0][1]), (5, 6));
+        assert_eq!(row[1], train.frame(c, s + 1)?.to_row());
+        assert_eq!(row[0][2..], train.frame(c, s)?.image[..]);
+        assert_eq!(train.tiled_windows(2), vec![(0, 0), (0, 2), (1, 0)]);
+        let err = cache.split("test").unwrap_err().to_string();
+        assert!(err.contains("no split `test`"), "{err}");
+        Ok(())
+    }
+
+    #[test]
+    fn rejects_bad_ids_corruption_and_mismatched_models() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        let mut w = CacheWriter::create(dir.path(), manifest())?;
+        w.begin_split("train")?;
+        let mut bad = clip(2, 0);
+        bad[1].image[0] = 17;
+        let err = w.write_clip(&bad).unwrap_err().to_string();
+        assert!(err.contains("image token 17 >= codebook size 17"), "{err}");
+        drop(w);
+
+        let dir = tempfile::tempdir()?;
+        write(dir.path())?;
+        let path = dir.path().join("train.tok");
+        let mut bytes = std::fs::read(&path)?;
+        bytes[10] ^= 1;
+        std::fs::write(&path, &bytes)?;
+        let err = TokenCache::open(dir.path())?.split("train").unwrap_err().to_string();
+        assert!(err.contains("CRC"), "{err}");
+        std::fs::write(&path, &bytes[..bytes.len() - 2])?;
+        let err = TokenCache::open(dir.path())?.split("train").unwrap_err().to_string();
+        assert!(err.contains("truncated"), "{err}");
+
+        let cfg = WorldModelConfig::tiny();
+        manifest().check_model(&cfg)?;
+        let err = manifest().check_model(&WorldModelConfig::small()).unwrap_err().to_string();
+        assert!(err.contains("image grid height 2") && err.contains("expects 8"), "{err}");
+        let err = TokenCache::open(dir.path().join("nope")).unwrap_err().to_string();
+        assert!(err.contains("not a token cache"), "{err}");
+        Ok(())
+    }
+}
