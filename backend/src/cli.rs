@@ -199,6 +199,12 @@ pub struct TrainWorldArgs {
     /// Continue the checkpoint in --out (schedule, seed and config come from it).
     #[arg(long)]
     pub resume: bool,
+    /// With --resume: end the cosine schedule at this step instead of the stored one.
+    #[arg(long, requires = "resume")]
+    pub schedule_steps: Option<usize>,
+    /// Stop after this step (with a checkpoint) without changing the schedule.
+    #[arg(long)]
+    pub until: Option<usize>,
     /// Total optimisation steps (the cosine schedule's length).
     #[arg(long, default_value_t = 6_000)]
     pub steps: usize,

@@ -11,6 +11,17 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// Each command fails with exit 1 and a message containing its needle, without a panic.
+fn assert_fails_with(cases: Vec<(Vec<&str>, &str)>) {
+    for (args, needle) in cases {
+        let o = dw(&args);
+        assert_eq!(o.status.code(), Some(1), "{args:?} should fail with exit 1");
+        let err = stderr(&o);
+        assert!(err.contains(needle), "{args:?}: `{err}` should mention `{needle}`");
+        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
+    }
+}
+
 #[test]
 fn every_subcommand_has_help() {
     for args in [&["--help"][..], &["sim", "render", "--help"], &["sim", "bev", "--help"], &["data", "make", "--help"], &["data", "inspect", "--help"], &["bench", "--help"]] {
@@ -104,13 +115,7 @@ fn bad_input_gives_a_clear_error_and_exit_code() {
         (vec!["data", "inspect", dir.path().to_str().unwrap()], "dataset.json"),
         (vec!["bench", "--what", "nonsense"], "unknown benchmark"),
     ];
-    for (args, needle) in cases {
-        let o = dw(&args);
-        assert_eq!(o.status.code(), Some(1), "{args:?} should fail with exit 1");
-        let err = stderr(&o);
-        assert!(err.contains(needle), "{args:?}: `{err}` should mention `{needle}`");
-        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
-    }
+    assert_fails_with(cases);
 }
 
 /// The whole training path at test size: dataset -> tokenizer -> token cache -> world
@@ -166,13 +171,7 @@ fn tokenize_then_train_world_model_and_resume() {
         (vec!["train", "world", "--tokens", &cache, "--preset", "tiny", "--frames", "40", "--out", &w4], "--frames must be in 2..=6"),
         (vec!["train", "world", "--tokens", &cache, "--preset", "huge", "--out", &w5], "huge"),
     ];
-    for (args, needle) in cases {
-        let o = dw(&args);
-        assert_eq!(o.status.code(), Some(1), "{args:?} should fail with exit 1");
-        let err = stderr(&o);
-        assert!(err.contains(needle), "{args:?}: `{err}` should mention `{needle}`");
-        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
-    }
+    assert_fails_with(cases);
 }
 
 /// `generate` with the default model (the tiny random one until weights ship): a GIF plus a
@@ -245,12 +244,5 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
         (own(&["generate", "--frames", "641", "--out", &o_gif]), "--frames must be in 1..=640"),
         (own(&["generate", "--frames", "3", "--out", "x.mp4"]), "MP4 is not supported"),
     ];
-    for (args, needle) in cases {
-        let args: Vec<&str> = args.iter().map(String::as_str).collect();
-        let o = dw(&args);
-        assert_eq!(o.status.code(), Some(1), "{args:?} should fail with exit 1");
-        let err = stderr(&o);
-        assert!(err.contains(needle), "{args:?}: `{err}` should mention `{needle}`");
-        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
-    }
+    assert_fails_with(cases.iter().map(|(args, needle)| (args.iter().map(String::as_str).collect(), *needle)).collect());
 }

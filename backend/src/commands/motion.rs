@@ -2,10 +2,10 @@
 //! path a video drives (used to score path following), and its own accuracy.
 
 use super::batches;
-use super::train::{open_split, save_atomically_with};
+use super::train::{open_split, resumes, save_atomically_with};
 use crate::cli::{EvalMotionArgs, TrainMotionArgs};
 use crate::progress::Progress;
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use candle_core::{DType, Device};
 use dw_data::{RelPose, SplitReader};
 use dw_motion::{pairs_tensor, targets_tensor, AccuracyMeter, MotionAccuracy, MotionConfig, MotionNet, MotionTrainer};
@@ -34,14 +34,11 @@ pub fn train(a: TrainMotionArgs) -> Result<()> {
     let device = Device::Cpu;
     let ckpt = a.out.join("checkpoint");
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
-    let mut tr = if a.resume && ckpt.join("trainer.json").is_file() {
+    let mut tr = if resumes(&ckpt, &a.out, a.resume)? {
         let tr = MotionTrainer::resume(&ckpt, &device)?;
         eprintln!("resumed {} at step {}", ckpt.display(), tr.steps_done());
         tr
     } else {
-        if ckpt.join("trainer.json").is_file() {
-            bail!("{} already holds a checkpoint: pass --resume to continue it, or choose another --out", a.out.display());
-        }
         let train = open_split(&a.data, "train")?;
         let fs = train.frame_size().context("empty train split")?;
         let cfg = MotionConfig { image_height: fs.height as usize, image_width: fs.width as usize, ..MotionConfig::default() };

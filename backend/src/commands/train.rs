@@ -30,6 +30,18 @@ pub fn open_split(data: &Path, name: &str) -> Result<SplitReader> {
     Ok(SplitReader::open(data.join(&entry.file))?)
 }
 
+/// Whether a run resumes the checkpoint in `ckpt` (`--resume` and one is there); refuses
+/// to start a fresh run over an existing checkpoint.
+pub fn resumes(ckpt: &Path, out: &Path, resume: bool) -> Result<bool> {
+    let exists = ckpt.join("trainer.json").is_file();
+    if resume && !exists {
+        eprintln!("no checkpoint in {}: starting fresh", ckpt.display());
+    } else if !resume && exists {
+        bail!("{} already holds a checkpoint: pass --resume to continue it, or choose another --out", out.display());
+    }
+    Ok(resume && exists)
+}
+
 /// One line of `log.jsonl` per logged step, one of `val.jsonl` per validation.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct ValRecord {
@@ -59,7 +71,7 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
     let device = Device::Cpu;
     let ckpt = a.out.join("checkpoint");
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
-    let mut tr = if a.resume && ckpt.join("trainer.json").is_file() {
+    let mut tr = if resumes(&ckpt, &a.out, a.resume)? {
         let mut tr = Trainer::resume(&ckpt, &device)?;
         eprintln!("resumed {} at step {}", ckpt.display(), tr.steps_done());
         if let Some(n) = a.schedule_steps {
@@ -68,11 +80,6 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         }
         tr
     } else {
-        if a.resume {
-            eprintln!("no checkpoint in {}: starting fresh", ckpt.display());
-        } else if ckpt.join("trainer.json").is_file() {
-            bail!("{} already holds a checkpoint: pass --resume to continue it, or choose another --out", a.out.display());
-        }
         let mut cfg = TokenizerConfig::preset(&a.preset)?;
         if a.no_temporal {
             cfg = cfg.per_frame();

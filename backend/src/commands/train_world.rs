@@ -1,7 +1,7 @@
 //! `drivingworld train world`: train the world model (or the GPT-2 baseline) on a token
 //! cache, resumable, with progress, fixed validation windows, checkpoints and loss curves.
 
-use super::train::save_atomically_with;
+use super::train::{resumes, save_atomically_with};
 use crate::cli::TrainWorldArgs;
 use crate::plot::{line_plot, Series};
 use crate::progress::Progress;
@@ -70,22 +70,21 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         frames: a.frames,
     };
     let info_path = a.out.join("run.json");
-    let mut tr: Trainer<M> = if a.resume && ckpt.join("trainer.json").is_file() {
+    let mut tr: Trainer<M> = if resumes(&ckpt, &a.out, a.resume)? {
         if let Ok(text) = std::fs::read_to_string(&info_path) {
             let old: RunInfo = serde_json::from_str(&text).with_context(|| format!("parsing {}", info_path.display()))?;
             if old.tokenizer_sha256 != info.tokenizer_sha256 || old.arch != info.arch {
                 bail!("{} was trained by arch {} on tokens of tokenizer {}; --tokens has tokenizer {} and --arch {}", a.out.display(), old.arch, old.tokenizer_sha256, info.tokenizer_sha256, info.arch);
             }
         }
-        let tr = Trainer::<M>::resume(&ckpt, &device)?;
+        let mut tr = Trainer::<M>::resume(&ckpt, &device)?;
         eprintln!("resumed {} at step {}", ckpt.display(), tr.steps_done());
+        if let Some(n) = a.schedule_steps {
+            eprintln!("schedule now ends at step {n} (was {})", tr.train_config().total_steps);
+            tr.set_total_steps(n)?;
+        }
         tr
     } else {
-        if a.resume {
-            eprintln!("no checkpoint in {}: starting fresh", ckpt.display());
-        } else if ckpt.join("trainer.json").is_file() {
-            bail!("{} already holds a checkpoint: pass --resume to continue it, or choose another --out", a.out.display());
-        }
         // The preset names the architecture; the token cache decides grid and vocabularies.
         let m = cache.manifest();
         let mut cfg = WorldModelConfig { image_h: m.image_h, image_w: m.image_w, codebook_size: m.codebook_size, phi_vocab: m.phi_vocab, v_vocab: m.v_vocab, ..WorldModelConfig::preset(&a.preset)? };
@@ -130,7 +129,8 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
     let (mut log, mut val_log) = (open("log.jsonl")?, open("val.jsonl")?);
     let mut last_ckpt = Instant::now();
     let mut recent = Vec::new();
-    while tr.steps_done() < total {
+    let stop = a.until.map_or(total, |u| u.min(total));
+    while tr.steps_done() < stop {
         let x = train_split.batch(seed, tr.steps_done() as u64, a.batch, a.frames, &device)?;
         let st = tr.step(&x)?;
         recent.push(st.loss);
@@ -142,7 +142,7 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         if st.step % 10 == 0 {
             writeln!(log, "{}", serde_json::to_string(&st)?)?;
         }
-        let done = st.step >= total;
+        let done = st.step >= stop;
         if st.step % a.val_every == 0 || done {
             let (loss, pose_loss, image_loss) = validate(&tr, &val_split, &val_windows, a.frames, a.batch, &device)?;
             let train_loss = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
@@ -160,6 +160,10 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         }
     }
     bar.finish();
+    if tr.steps_done() < total {
+        eprintln!("stopped at step {} of {total} (--until); continue with --resume", tr.steps_done());
+        return Ok(());
+    }
     let export = a.out.join("world-f16.safetensors");
     tr.export_f16(&export)?;
     eprintln!("done: {} (f16 weights for shipping)", export.display());

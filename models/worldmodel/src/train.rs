@@ -234,4 +234,14 @@ impl<M: WorldModel> Trainer<M> {
     pub fn train_config(&self) -> &TrainConfig {
         &self.cfg
     }
+
+    /// Moves the end of the cosine schedule to `total_steps` (from the next step on), e.g.
+    /// to finish a resumed run sooner; it must lie beyond the steps already taken.
+    pub fn set_total_steps(&mut self, total_steps: usize) -> Result<()> {
+        if total_steps <= self.step {
+            bail!("cannot end the schedule at step {total_steps}: {} steps are already done", self.step);
+        }
+        self.cfg.total_steps = total_steps;
+        Ok(())
+    }
 }

@@ -87,7 +87,8 @@ pub fn bradley_terry(w: &WinMatrix, prior: f64) -> Vec<f64> {
     let wins: Vec<f64> = (0..m).map(|i| (0..m).filter(|&j| j != i).map(|j| w[i][j] + prior).sum()).collect();
     let games = |i: usize, j: usize| w[i][j] + w[j][i] + 2.0 * prior;
     let mut p = vec![1.0 / m as f64; m];
-    for _ in 0..20_000 {
+    // Relative changes below 1e-10 move strengths far less than any interval is wide.
+    for _ in 0..10_000 {
         let mut next: Vec<f64> = (0..m)
             .map(|i| {
                 let d: f64 = (0..m).filter(|&j| j != i).map(|j| games(i, j) / (p[i] + p[j])).sum();
@@ -105,7 +106,7 @@ pub fn bradley_terry(w: &WinMatrix, prior: f64) -> Vec<f64> {
         next.iter_mut().for_each(|x| *x /= total);
         let change = next.iter().zip(&p).map(|(a, b)| ((a - b) / b).abs()).fold(0.0, f64::max);
         p = next;
-        if change < 1e-12 {
+        if change < 1e-10 {
             break;
         }
     }
