@@ -157,18 +157,17 @@ async fn run() -> Result<()> {
                     Ok(st) if st == "recorded" => {
                         if pos % 3 == 0 {
                             // The same vote again, as a client that lost the reply would send it.
-                            match vote(a, &csrf, &s).await {
-                                Ok(st) => assert_eq!(st, "duplicate", "a resent vote is a duplicate"),
-                                Err(_) => {} // the server may die between the two
+                            // (The server may die between the two: then there is no reply.)
+                            if let Ok(st) = vote(a, &csrf, &s).await {
+                                assert_eq!(st, "duplicate", "a resent vote is a duplicate");
                             }
                         }
                         acked.lock().unwrap().push(s);
                     }
                     Ok(other) => panic!("unexpected first status {other}"),
-                    Err(e) => {
+                    Err(_) => {
                         // No reply: stored or not, only a retry will tell.
                         unknown.lock().unwrap().push((s, csrf.clone()));
-                        let _ = e;
                         return;
                     }
                 }

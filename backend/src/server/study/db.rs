@@ -108,6 +108,9 @@ pub struct StudyRow {
     pub created_ms: i64,
 }
 
+/// A study row as read: id, title, spec JSON, open token, status, error, created.
+type StudyColumns = (i64, String, String, Option<String>, String, Option<String>, i64);
+
 /// A stimulus row: one clip file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StimulusRow {
@@ -163,6 +166,8 @@ pub struct VoteRow {
     pub watch_ms: Option<i64>,
     pub created_ms: i64,
     pub idem_key: String,
+    /// The seed that drew this participant's trial order and sides.
+    pub participant_seed: u64,
 }
 
 /// What happened to a submitted vote.
@@ -263,11 +268,11 @@ impl Db {
         })
     }
 
-    fn study_from_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<(i64, String, String, Option<String>, String, Option<String>, i64)> {
+    fn study_from_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<StudyColumns> {
         Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?, r.get(5)?, r.get(6)?))
     }
 
-    fn to_study(t: (i64, String, String, Option<String>, String, Option<String>, i64)) -> Result<StudyRow> {
+    fn to_study(t: StudyColumns) -> Result<StudyRow> {
         let spec: StudySpec = serde_json::from_str(&t.2).with_context(|| format!("study {}: stored spec is not readable", t.0))?;
         Ok(StudyRow { id: t.0, title: t.1, spec, open_token: t.3, status: t.4, error: t.5, created_ms: t.6 })
     }
@@ -522,7 +527,7 @@ impl Db {
         self.with(|c| {
             let mut st = c.prepare(
                 "SELECT t.pos, t.kind, t.scene, t.path, t.left_condition, t.left_corrupt, t.right_condition, t.right_corrupt, \
-                 r.id, p.id, p.number, p.excluded, a.question, a.choice, r.comment, r.watch_ms, r.created_ms, r.idem_key \
+                 r.id, p.id, p.number, p.excluded, a.question, a.choice, r.comment, r.watch_ms, r.created_ms, r.idem_key, p.seed \
                  FROM responses r JOIN participants p ON p.id = r.participant_id \
                  JOIN trials t ON t.participant_id = r.participant_id AND t.pos = r.pos \
                  JOIN answers a ON a.response_id = r.id \
@@ -542,6 +547,7 @@ impl Db {
                         watch_ms: r.get(15)?,
                         created_ms: r.get(16)?,
                         idem_key: r.get(17)?,
+                        participant_seed: r.get::<_, i64>(18)? as u64,
                     })
                 })?
                 .collect::<rusqlite::Result<Vec<_>>>()?;

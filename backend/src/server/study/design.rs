@@ -422,7 +422,7 @@ pub fn parse_condition_line(line: &str) -> Result<Condition, String> {
     // The label ends at an `=` with a space beside it (`GT + noise = ground-truth`), or at
     // an `=` inside the first word (`GT=ground-truth`); options (`noise=3`) come later.
     let spaced = line.char_indices().find(|&(i, c)| c == '=' && (line[..i].ends_with(char::is_whitespace) || line[i + 1..].starts_with(char::is_whitespace)));
-    let first_word = line.trim_start().split_whitespace().next().unwrap_or("");
+    let first_word = line.split_whitespace().next().unwrap_or("");
     let (label, rest) = match spaced {
         Some((i, _)) => (line[..i].trim().to_string(), &line[i + 1..]),
         None => match first_word.split_once('=') {

@@ -113,6 +113,8 @@ pub struct Method {
 pub struct Summary {
     pub study: i64,
     pub title: String,
+    /// The study seed (item order, stimuli sampling seeds, corruption).
+    pub seed: u64,
     pub conditions: Vec<String>,
     pub counts: Counts,
     pub method: Method,
@@ -216,6 +218,7 @@ pub fn summarise(study: &StudyRow, participants: &[ParticipantRow], votes: &[Vot
     Summary {
         study: study.id,
         title: study.title.clone(),
+        seed: spec.seed(),
         conditions: labels,
         counts: Counts {
             participants: participants.len(),
@@ -240,9 +243,14 @@ pub fn summarise(study: &StudyRow, participants: &[ParticipantRow], votes: &[Vot
     }
 }
 
+/// Conditions a < b and a path type (None: all paths).
+type PairKey<'a> = (usize, usize, Option<&'a str>);
+/// A wins, ties, b wins.
+type Tally = (u64, u64, u64);
+
 fn question_result(q: &Question, pairs: &[&Response<'_>], labels: &[String], m: usize, path_types: &[&'static str], paths: &[PathKind], samples: usize) -> QuestionResult {
     // counts[(a, b, path type or None)] = (a wins, ties, b wins), a < b.
-    let mut counts: BTreeMap<(usize, usize, Option<&str>), (u64, u64, u64)> = BTreeMap::new();
+    let mut counts: BTreeMap<PairKey<'_>, Tally> = BTreeMap::new();
     let mut units: BTreeMap<i64, WinMatrix> = BTreeMap::new();
     for r in pairs {
         let Some(v) = r.rows.iter().find(|v| v.question == q.id) else { continue };
@@ -349,6 +357,7 @@ pub struct RawVote {
     pub watch_ms: Option<i64>,
     pub comment: String,
     pub idempotency_key: String,
+    pub participant_seed: u64,
 }
 
 /// Every answer, with labels resolved (what votes.csv and votes.json hold).
@@ -381,6 +390,7 @@ pub fn raw_votes(study: &StudyRow, catch: &[CatchCheck], votes: &[VoteRow]) -> V
                 watch_ms: v.watch_ms,
                 comment: v.comment.clone(),
                 idempotency_key: v.idem_key.clone(),
+                participant_seed: v.participant_seed,
             }
         })
         .collect()
@@ -388,7 +398,7 @@ pub fn raw_votes(study: &StudyRow, catch: &[CatchCheck], votes: &[VoteRow]) -> V
 
 /// votes.csv
 pub fn votes_csv(rows: &[RawVote]) -> String {
-    let mut out = String::from("participant,participant_excluded,participant_flagged,trial,trial_kind,scene,path,path_type,left_condition,left_corrupted,right_condition,right_corrupted,question,choice,preferred,submitted_ms,watch_ms,comment,idempotency_key\n");
+    let mut out = String::from("participant,participant_excluded,participant_flagged,trial,trial_kind,scene,path,path_type,left_condition,left_corrupted,right_condition,right_corrupted,question,choice,preferred,submitted_ms,watch_ms,comment,idempotency_key,participant_seed\n");
     for r in rows {
         let cols = [
             r.participant.to_string(),
@@ -410,6 +420,7 @@ pub fn votes_csv(rows: &[RawVote]) -> String {
             r.watch_ms.map_or(String::new(), |w| w.to_string()),
             csv_text(&r.comment),
             csv_text(&r.idempotency_key),
+            r.participant_seed.to_string(),
         ];
         out.push_str(&cols.join(","));
         out.push('\n');

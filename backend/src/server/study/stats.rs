@@ -100,7 +100,7 @@ pub fn bradley_terry(w: &WinMatrix, prior: f64) -> Vec<f64> {
             })
             .collect();
         let total: f64 = next.iter().sum();
-        if !(total > 0.0) {
+        if total.is_nan() || total <= 0.0 {
             return vec![1.0 / m as f64; m];
         }
         next.iter_mut().for_each(|x| *x /= total);

@@ -124,7 +124,7 @@ fn run(weak: &Weak<AppState>, studies: &Studies, study_id: i64) -> Result<Finish
     }
 
     for condition in 0..spec.conditions.len() {
-        for scene in 0..spec.scenes.len() {
+        for (scene, paths) in scene_paths.iter().enumerate() {
             let todo: Vec<_> = stimuli.iter().filter(|s| s.condition == condition && s.scene == scene && !s.done).copied().collect();
             if todo.is_empty() {
                 continue;
@@ -133,7 +133,7 @@ fn run(weak: &Weak<AppState>, studies: &Studies, study_id: i64) -> Result<Finish
             let c = &spec.conditions[condition];
             studies.set_activity(study_id, format!("{} on {} ({made}/{pending_total} clips done)", c.label, spec.scenes[scene]));
             // Built from JSON so that fields added to the protocol keep their defaults.
-            let paths: Vec<PathSpec> = spec.paths.iter().zip(&scene_paths[scene]).map(|(p, pts)| PathSpec { name: Some(p.label().into()), points: pts.clone() }).collect();
+            let paths: Vec<PathSpec> = spec.paths.iter().zip(paths).map(|(p, pts)| PathSpec { name: Some(p.label().into()), points: pts.clone() }).collect();
             let params: RolloutParams = serde_json::from_value(serde_json::json!({
                 "id": format!("study{study_id}-c{condition}-s{scene}"),
                 "scene": spec.scenes[scene],
