@@ -246,3 +246,39 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
     ];
     assert_fails_with(cases.iter().map(|(args, needle)| (args.iter().map(String::as_str).collect(), *needle)).collect());
 }
+
+/// `serve --variant ID=DIR` offers each variant as its own generator (for comparisons and
+/// user studies); a bad variant stops the server at start with a message.
+#[test]
+fn serve_offers_model_variants() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let tok = dw_pipeline::tiny_tokenizer_config();
+    let world = dw_pipeline::tiny_world_config(&tok);
+    let v = dir.path().join("v");
+    dw_pipeline::write_random_checkpoint(&v, &tok, &world, 1).unwrap();
+    let variant = format!("no-ba={}", v.display());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_drivingworld"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--study-dir", dir.path().join("studies").to_str().unwrap(), "--variant", &variant])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    while !line.contains("explorer listening") {
+        line.clear();
+        if out.read_line(&mut line).unwrap() == 0 {
+            break;
+        }
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(line.contains("generators: ") && line.contains("no-ba") && line.contains("ground-truth"), "{line}");
+    let bad = format!("bad id!={}", v.display());
+    assert_fails_with(vec![
+        (vec!["serve", "--addr", "127.0.0.1:0", "--variant", "nodir"], "expected ID=DIR"),
+        (vec!["serve", "--addr", "127.0.0.1:0", "--variant", &bad], "the id must be"),
+        (vec!["serve", "--addr", "127.0.0.1:0", "--variant", "x=/nonexistent/w"], "--variant x=/nonexistent/w"),
+    ]);
+}

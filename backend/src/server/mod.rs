@@ -56,6 +56,10 @@ pub struct ServeArgs {
     /// random model. The ground-truth renderer is always offered too.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// More world models to offer beside the default, as `ID=DIR` (repeatable): model
+    /// variants (e.g. `no-ba=runs/world-noba/export`) for comparisons and user studies.
+    #[arg(long = "variant", value_name = "ID=DIR")]
+    pub variants: Vec<String>,
     /// Dataset folder (from `data make`) whose clips become scenes `d-<split>-<index>`.
     #[arg(long)]
     pub data: Option<PathBuf>,
@@ -234,7 +238,16 @@ pub fn load_model_generator(checkpoint: Option<&Path>, max_frames: usize) -> Res
 pub fn load_generators(a: &ServeArgs, camera: &dw_world::Camera, limits: &Limits) -> Result<Vec<Arc<dyn Generator>>> {
     // Scenes render their contexts at each generator's frame size, so the sizes may differ.
     let model = load_model_generator(a.checkpoint.as_deref(), limits.max_frames)?;
-    Ok(vec![Arc::new(model), Arc::new(GroundTruth::new(camera.clone(), limits.max_frames)?)])
+    let mut out: Vec<Arc<dyn Generator>> = vec![Arc::new(model)];
+    for v in &a.variants {
+        let (id, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected ID=DIR"))?;
+        let ok = !id.is_empty() && id.len() <= 40 && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+        anyhow::ensure!(ok, "--variant `{v}`: the id must be 1-40 letters, digits, '-' or '_'");
+        let pipeline = dw_pipeline::Pipeline::load(dir, &candle_core::Device::Cpu).with_context(|| format!("--variant {id}={dir}"))?;
+        out.push(Arc::new(ModelGenerator::new(id, pipeline, limits.max_frames)));
+    }
+    out.push(Arc::new(GroundTruth::new(camera.clone(), limits.max_frames)?));
+    Ok(out)
 }
 
 /// `drivingworld serve`.
