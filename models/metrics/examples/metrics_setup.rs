@@ -10,6 +10,11 @@ fn main() -> anyhow::Result<()> {
     let t = std::time::Instant::now();
     let paths = dw_metrics::setup::ensure(&dir)?;
     println!("{}", std::fs::read_to_string(&paths.manifest)?);
-    println!("inception: {}\ni3d: {}\n({:.1} s)", paths.inception.display(), paths.i3d.display(), t.elapsed().as_secs_f64());
+    println!(
+        "inception: {}\ni3d: {}\n({:.1} s)",
+        paths.inception.display(),
+        paths.i3d.display(),
+        t.elapsed().as_secs_f64()
+    );
     Ok(())
 }

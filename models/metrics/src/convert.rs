@@ -133,7 +133,10 @@ fn walk_module(obj: Object, prefix: &str, out: &mut Vec<(String, Item)>) -> Resu
             Ok(())
         }
         Object::Reduce { callable, args } if is_class(&callable, "torch._utils", "_rebuild_tensor_v2") => {
-            out.push((prefix.to_string(), Item::Tensor(tensor_ref(*args).with_context(|| format!("tensor {prefix}"))?)));
+            out.push((
+                prefix.to_string(),
+                Item::Tensor(tensor_ref(*args).with_context(|| format!("tensor {prefix}"))?),
+            ));
             Ok(())
         }
         other => bail!("unexpected value at '{prefix}': {other:?}"),
@@ -157,10 +160,12 @@ fn ints(o: &Object, n: usize) -> Result<Vec<i64>> {
     match o {
         Object::Int(_) | Object::Long(_) => Ok(vec![int(o)?; n]),
         Object::List(v) | Object::Tuple(v) => v.iter().map(int).collect(),
-        Object::Reduce { callable, args } if is_class(callable, "torch.jit._pickle", "build_intlist") => match &**args {
-            Object::Tuple(a) if a.len() == 1 => ints(&a[0], n),
-            other => bail!("bad build_intlist args {other:?}"),
-        },
+        Object::Reduce { callable, args } if is_class(callable, "torch.jit._pickle", "build_intlist") => {
+            match &**args {
+                Object::Tuple(a) if a.len() == 1 => ints(&a[0], n),
+                other => bail!("bad build_intlist args {other:?}"),
+            }
+        }
         other => bail!("expected an int or int list, got {other:?}"),
     }
 }

@@ -82,7 +82,12 @@ impl FrechetTerms {
 
 /// The terms of the Fréchet distance between two fitted Gaussians.
 pub fn frechet_terms(a: &Stats, b: &Stats) -> Result<FrechetTerms> {
-    if a.dim != b.dim || a.mean.len() != a.dim || b.mean.len() != b.dim || a.cov.len() != a.dim * a.dim || b.cov.len() != b.dim * b.dim {
+    if a.dim != b.dim
+        || a.mean.len() != a.dim
+        || b.mean.len() != b.dim
+        || a.cov.len() != a.dim * a.dim
+        || b.cov.len() != b.dim * b.dim
+    {
         bail!("Fréchet distance of statistics of different sizes ({} vs {})", a.dim, b.dim)
     }
     let d = a.dim;
@@ -143,10 +148,31 @@ mod tests {
     #[test]
     fn gaussians_with_known_distance() -> Result<()> {
         // diagonal covariances: d = |dmu|^2 + sum (sqrt(a) - sqrt(b))^2
-        let a = Stats { n: 10, dim: 3, mean: vec![0.0, 1.0, 2.0], cov: vec![4.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 9.0] };
-        let b = Stats { n: 10, dim: 3, mean: vec![1.0, 1.0, 0.0], cov: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 4.0] };
+        let a =
+            Stats { n: 10, dim: 3, mean: vec![0.0, 1.0, 2.0], cov: vec![4.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 9.0] };
+        let b =
+            Stats { n: 10, dim: 3, mean: vec![1.0, 1.0, 0.0], cov: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 4.0] };
         let want = 1.0 + 4.0 + (1.0 + 0.0 + 1.0);
         assert!((frechet_distance(&a, &b)? - want).abs() < 1e-10);
+        Ok(())
+    }
+
+    #[test]
+    fn non_diagonal_2x2_matches_closed_form() -> Result<()> {
+        // for 2x2, tr(sqrt(M)) = sqrt(tr M + 2 sqrt(det M))
+        let sa: [f64; 4] = [2.0, 0.7, 0.7, 1.0];
+        let sb: [f64; 4] = [1.5, -0.4, -0.4, 0.8];
+        let m = [
+            sa[0] * sb[0] + sa[1] * sb[2],
+            sa[0] * sb[1] + sa[1] * sb[3],
+            sa[2] * sb[0] + sa[3] * sb[2],
+            sa[2] * sb[1] + sa[3] * sb[3],
+        ];
+        let tr_sqrt = (m[0] + m[3] + 2.0 * (m[0] * m[3] - m[1] * m[2]).sqrt()).sqrt();
+        let want = 0.25 + 1.0 + (sa[0] + sa[3]) + (sb[0] + sb[3]) - 2.0 * tr_sqrt;
+        let a = Stats { n: 5, dim: 2, mean: vec![0.5, 0.0], cov: sa.to_vec() };
+        let b = Stats { n: 5, dim: 2, mean: vec![0.0, 1.0], cov: sb.to_vec() };
+        assert!((frechet_distance(&a, &b)? - want).abs() < 1e-12, "{} vs {want}", frechet_distance(&a, &b)?);
         Ok(())
     }
 

@@ -166,7 +166,12 @@ impl I3d {
 
     /// Features of `clips` (each a sequence of frames, >= 9, 16 for the standard FVD) in
     /// batches of up to `batch` clips of equal length; `progress(done, total)` after each.
-    pub fn features<C: AsRef<[RgbImage]>>(&self, clips: &[C], batch: usize, progress: &mut dyn FnMut(usize, usize)) -> Result<Features> {
+    pub fn features<C: AsRef<[RgbImage]>>(
+        &self,
+        clips: &[C],
+        batch: usize,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<Features> {
         let mut data = Vec::with_capacity(clips.len() * DIM);
         let batch = batch.max(1);
         let mut i = 0;

@@ -209,7 +209,8 @@ impl InceptionV3 {
     /// Builds the model from tensors named as in the converted file (`layers.conv.weight`, ...).
     pub fn new(vb: VarBuilder) -> Result<Self> {
         let l = vb.pp("layers");
-        let stem = ["conv", "conv_1", "conv_2", "conv_3", "conv_4"].iter().map(|n| conv_bn(l.pp(n))).collect::<Result<_>>()?;
+        let stem =
+            ["conv", "conv_1", "conv_2", "conv_3", "conv_4"].iter().map(|n| conv_bn(l.pp(n))).collect::<Result<_>>()?;
         Ok(Self {
             stem,
             mixed_a: (0..3).map(|i| BlockA::new(l.pp(mixed(i)))).collect::<Result<_>>()?,
@@ -257,7 +258,12 @@ impl InceptionV3 {
     }
 
     /// Features of `frames` in batches of `batch`; `progress(done, total)` after each batch.
-    pub fn features(&self, frames: &[RgbImage], batch: usize, progress: &mut dyn FnMut(usize, usize)) -> Result<Features> {
+    pub fn features(
+        &self,
+        frames: &[RgbImage],
+        batch: usize,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<Features> {
         let mut data = Vec::with_capacity(frames.len() * DIM);
         let batch = batch.max(1);
         for (i, chunk) in frames.chunks(batch).enumerate() {

@@ -71,7 +71,8 @@ impl Conv2d {
     pub fn forward_padded(&self, x: &Tensor, pad: [usize; 4]) -> Result<Tensor> {
         if let (Some(packed), true, DType::F32) = (&self.packed, x.device().is_cpu(), x.dtype()) {
             let (_, _, kh, kw) = self.w.dims4()?;
-            let op = ConvOp { packed: packed.clone(), o: self.w.dim(0)?, kh, kw, stride: self.stride, pad, relu: self.relu };
+            let op =
+                ConvOp { packed: packed.clone(), o: self.w.dim(0)?, kh, kw, stride: self.stride, pad, relu: self.relu };
             return x.contiguous()?.apply_op1_no_bwd(&op);
         }
         let [t, bo, l, r] = pad;
@@ -93,6 +94,11 @@ impl Conv2d {
 
 /// At most this many f32 in one im2col buffer (64 MB): images are processed in chunks.
 const COL_LIMIT: usize = 16 << 20;
+
+thread_local! {
+    /// The conv kernel's reusable (patch, product) buffers.
+    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
 
 /// The CPU convolution kernel: for a chunk of `m` images, the patch matrix
 /// col [C*kh*kw, m*Ho*Wo] is gathered row by row (one row = one (c, dy, dx) tap over all
@@ -138,17 +144,25 @@ impl CustomOp1 for ConvOp {
             1 => gemm::Parallelism::None,
             t => gemm::Parallelism::Rayon(t),
         };
+        // Patch and product buffers are reused across calls on this thread: fresh large
+        // allocations cost more in page faults than the copies into them.
+        let (mut col_buf, mut y_buf) = SCRATCH.with(|sc| std::mem::take(&mut *sc.borrow_mut()));
         let mut i0 = 0;
         while i0 < n {
             let m = per.min(n - i0);
             let cols = m * hw;
             // The patch matrix, unless a 1x1 conv of one image can read its input as is.
-            let col_buf;
             let col: &[f32] = if direct && m == 1 {
                 &x[i0 * c * h * w..(i0 + 1) * c * h * w]
             } else {
-                let mut buf = vec![0f32; k * cols];
-                buf.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
+                if col_buf.len() < k * cols {
+                    col_buf.resize(k * cols, 0.0);
+                }
+                let col = &mut col_buf[..k * cols];
+                if self.pad != [0; 4] {
+                    col.par_chunks_mut(cols).for_each(|r| r.fill(0.0)); // the padding taps stay 0
+                }
+                col.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
                     let (ci, dy, dx) = (r / (kh * kw), (r / kw) % kh, r % kw);
                     // output columns whose input column ox*s + dx - pl lies inside [0, w)
                     let ox_lo = if pl > dx { (pl - dx).div_ceil(s) } else { 0 };
@@ -173,41 +187,79 @@ impl CustomOp1 for ConvOp {
                         }
                     }
                 });
-                col_buf = buf;
-                &col_buf
+                &col_buf[..k * cols]
             };
-            // [O, m*hw], bias first (gemm adds the product to it)
-            let mut y = vec![0f32; o * cols];
-            y.par_chunks_mut(cols).zip(bias.par_iter()).for_each(|(row, &b)| row.fill(b));
-            // SAFETY: the slices have the sizes of the matrices described by the strides.
+            // One image: the product goes straight into the output; several: into
+            // [O, m*hw], then scattered to [m, O, hw]. Bias first (gemm adds to it).
+            let dst: &mut [f32] = if m == 1 {
+                &mut out[i0 * o * hw..(i0 + 1) * o * hw]
+            } else {
+                if y_buf.len() < o * cols {
+                    y_buf.resize(o * cols, 0.0);
+                }
+                &mut y_buf[..o * cols]
+            };
+            dst.par_chunks_mut(cols).zip(bias.par_iter()).for_each(|(row, &b)| row.fill(b));
+            // SAFETY: `dst` is [o, cols], `wt` [o, k], `col` [k, cols], all row-major.
             unsafe {
                 gemm::gemm(
-                    o, cols, k, y.as_mut_ptr(), 1, cols as isize, true, wt.as_ptr(), 1, k as isize, col.as_ptr(), 1,
-                    cols as isize, 1.0, 1.0, false, false, false, par,
+                    o,
+                    cols,
+                    k,
+                    dst.as_mut_ptr(),
+                    1,
+                    cols as isize,
+                    true,
+                    wt.as_ptr(),
+                    1,
+                    k as isize,
+                    col.as_ptr(),
+                    1,
+                    cols as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    par,
                 );
             }
-            // scatter [O, m, hw] -> [m, O, hw] (+ ReLU)
             let relu = self.relu;
-            out[i0 * o * hw..(i0 + m) * o * hw].par_chunks_mut(hw).enumerate().for_each(|(idx, dst)| {
-                let (j, oi) = (idx / o, idx % o);
-                let src = &y[oi * cols + j * hw..oi * cols + (j + 1) * hw];
+            if m == 1 {
                 if relu {
-                    for (d, &v) in dst.iter_mut().zip(src) {
-                        *d = v.max(0.0);
-                    }
-                } else {
-                    dst.copy_from_slice(src);
+                    out[i0 * o * hw..(i0 + 1) * o * hw]
+                        .par_chunks_mut(hw)
+                        .for_each(|r| r.iter_mut().for_each(|v| *v = v.max(0.0)));
                 }
-            });
+            } else {
+                let y = &y_buf;
+                out[i0 * o * hw..(i0 + m) * o * hw].par_chunks_mut(hw).enumerate().for_each(|(idx, dst)| {
+                    let (j, oi) = (idx / o, idx % o);
+                    let src = &y[oi * cols + j * hw..oi * cols + (j + 1) * hw];
+                    if relu {
+                        for (d, &v) in dst.iter_mut().zip(src) {
+                            *d = v.max(0.0);
+                        }
+                    } else {
+                        dst.copy_from_slice(src);
+                    }
+                });
+            }
             i0 += m;
         }
+        SCRATCH.with(|sc| *sc.borrow_mut() = (col_buf, y_buf));
         Ok((CpuStorage::F32(out), Shape::from((n, o, ho, wo))))
     }
 }
 
 /// Max pooling with "-inf" padding `(top, bottom, left, right)`: replicating the edge gives
 /// the same maxima whenever every window holds at least one real pixel (pad < kernel).
-pub(crate) fn max_pool2d_padded(x: &Tensor, k: (usize, usize), stride: (usize, usize), pad: [usize; 4]) -> Result<Tensor> {
+pub(crate) fn max_pool2d_padded(
+    x: &Tensor,
+    k: (usize, usize),
+    stride: (usize, usize),
+    pad: [usize; 4],
+) -> Result<Tensor> {
     let [t, b, l, r] = pad;
     if t >= k.0 || b >= k.0 || l >= k.1 || r >= k.1 {
         bail!("max pool padding {pad:?} must be smaller than the window {k:?}")
@@ -341,7 +393,14 @@ mod tests {
     }
 
     /// Direct 3D convolution with 'SAME' padding, for checking the stacked version.
-    fn conv3d_ref(x: &[f32], (t, c, h, w): (usize, usize, usize, usize), k: &[f32], (kt, kh, kw, o): (usize, usize, usize, usize), st: usize, ss: usize) -> Vec<f32> {
+    fn conv3d_ref(
+        x: &[f32],
+        (t, c, h, w): (usize, usize, usize, usize),
+        k: &[f32],
+        (kt, kh, kw, o): (usize, usize, usize, usize),
+        st: usize,
+        ss: usize,
+    ) -> Vec<f32> {
         let (pt, _) = same_pad(t, kt, st);
         let (ph, _) = same_pad(h, kh, ss);
         let (pw, _) = same_pad(w, kw, ss);
@@ -355,8 +414,18 @@ mod tests {
                         for dt in 0..kt {
                             for dy in 0..kh {
                                 for dx in 0..kw {
-                                    let (tt, yy, xx) = ((ti * st + dt) as isize - pt as isize, (yi * ss + dy) as isize - ph as isize, (xi * ss + dx) as isize - pw as isize);
-                                    if tt < 0 || yy < 0 || xx < 0 || tt >= t as isize || yy >= h as isize || xx >= w as isize {
+                                    let (tt, yy, xx) = (
+                                        (ti * st + dt) as isize - pt as isize,
+                                        (yi * ss + dy) as isize - ph as isize,
+                                        (xi * ss + dx) as isize - pw as isize,
+                                    );
+                                    if tt < 0
+                                        || yy < 0
+                                        || xx < 0
+                                        || tt >= t as isize
+                                        || yy >= h as isize
+                                        || xx >= w as isize
+                                    {
                                         continue;
                                     }
                                     for ci in 0..c {
@@ -378,7 +447,9 @@ mod tests {
     #[test]
     fn conv3d_matches_direct_loop() -> Result<()> {
         let dev = Device::Cpu;
-        for &(t, c, h, w, kt, kh, o, st, ss) in &[(5, 3, 9, 8, 3, 3, 4, 1, 1), (7, 2, 11, 10, 7, 7, 3, 2, 2), (4, 3, 6, 6, 1, 1, 2, 1, 1)] {
+        for &(t, c, h, w, kt, kh, o, st, ss) in
+            &[(5, 3, 9, 8, 3, 3, 4, 1, 1), (7, 2, 11, 10, 7, 7, 3, 2, 2), (4, 3, 6, 6, 1, 1, 2, 1, 1)]
+        {
             let xv: Vec<f32> = (0..t * c * h * w).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
             let kv: Vec<f32> = (0..kt * kh * kh * c * o).map(|i| ((i * 53 % 97) as f32 / 48.0) - 1.0).collect();
             let x = Tensor::from_vec(xv.clone(), (1, t, c, h, w), &dev)?;
@@ -407,12 +478,25 @@ mod tests {
             (1, 2, 13, 13, 3, 7, 7, 2, [2, 3, 2, 3]),
         ];
         for &(n, c, h, w, o, kh, kw, s, pad) in &cases {
-            let x = Tensor::from_vec((0..n * c * h * w).map(|i| ((i * 31 % 89) as f32) / 44.0 - 1.0).collect::<Vec<_>>(), (n, c, h, w), &dev)?;
-            let wt = Tensor::from_vec((0..o * c * kh * kw).map(|i| ((i * 17 % 71) as f32) / 35.0 - 1.0).collect::<Vec<_>>(), (o, c, kh, kw), &dev)?;
+            let x = Tensor::from_vec(
+                (0..n * c * h * w).map(|i| ((i * 31 % 89) as f32) / 44.0 - 1.0).collect::<Vec<_>>(),
+                (n, c, h, w),
+                &dev,
+            )?;
+            let wt = Tensor::from_vec(
+                (0..o * c * kh * kw).map(|i| ((i * 17 % 71) as f32) / 35.0 - 1.0).collect::<Vec<_>>(),
+                (o, c, kh, kw),
+                &dev,
+            )?;
             let b = Tensor::from_vec((0..o).map(|i| i as f32 * 0.1 - 0.2).collect::<Vec<_>>(), o, &dev)?;
             let got = Conv2d::new(wt.clone(), b.clone(), s, pad, true)?.forward(&x)?;
             let [t, bo, l, r] = pad;
-            let want = x.pad_with_zeros(2, t, bo)?.pad_with_zeros(3, l, r)?.conv2d(&wt, 0, s, 1, 1)?.broadcast_add(&b.reshape((1, o, 1, 1))?)?.relu()?;
+            let want = x
+                .pad_with_zeros(2, t, bo)?
+                .pad_with_zeros(3, l, r)?
+                .conv2d(&wt, 0, s, 1, 1)?
+                .broadcast_add(&b.reshape((1, o, 1, 1))?)?
+                .relu()?;
             assert_eq!(got.dims(), want.dims());
             let diff = (got - want)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
             assert!(diff < 1e-4, "case {:?}: max diff {diff}", (n, c, h, w, o, kh, kw, s, pad));
@@ -442,9 +526,16 @@ mod tests {
                             for dt in 0..3 {
                                 for dy in 0..3 {
                                     for dx in 0..3 {
-                                        let (tt, yy, xx) = ((to * 2 + dt) as isize - pt as isize, (ho * 2 + dy) as isize - ph as isize, (wo * 2 + dx) as isize - pw as isize);
+                                        let (tt, yy, xx) = (
+                                            (to * 2 + dt) as isize - pt as isize,
+                                            (ho * 2 + dy) as isize - ph as isize,
+                                            (wo * 2 + dx) as isize - pw as isize,
+                                        );
                                         if tt >= 0 && yy >= 0 && xx >= 0 && tt < 5 && yy < 7 && xx < 6 {
-                                            m = m.max(v[(((b * 5 + tt as usize) * 3 + c) * 7 + yy as usize) * 6 + xx as usize]);
+                                            m = m.max(
+                                                v[(((b * 5 + tt as usize) * 3 + c) * 7 + yy as usize) * 6
+                                                    + xx as usize],
+                                            );
                                         }
                                     }
                                 }

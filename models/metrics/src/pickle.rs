@@ -26,11 +26,20 @@ pub(crate) enum Value {
     List(Vec<Value>),
     Dict(Vec<(Value, Value)>),
     /// A class or function named by `GLOBAL` / `STACK_GLOBAL`.
-    Global { module: String, name: String },
+    Global {
+        module: String,
+        name: String,
+    },
     /// `callable(*args)` that is not one of the recognised constructors.
-    Reduce { callable: Box<Value>, args: Box<Value> },
+    Reduce {
+        callable: Box<Value>,
+        args: Box<Value>,
+    },
     /// A `numpy.dtype(descr, ...)` with its byte order ('<', '>', '|' or '=').
-    Dtype { descr: String, byte_order: char },
+    Dtype {
+        descr: String,
+        byte_order: char,
+    },
     /// A numpy array: dtype, shape, C-ordered raw bytes (fortran order is refused).
     Array(NpArray),
     Mark,
@@ -131,7 +140,7 @@ impl Machine<'_> {
         Ok(s)
     }
     fn string(&mut self, n: usize) -> Result<String> {
-        Ok(String::from_utf8(self.take(n)?.to_vec()).context("invalid utf-8 in pickle string")?)
+        String::from_utf8(self.take(n)?.to_vec()).context("invalid utf-8 in pickle string")
     }
     fn pop(&mut self) -> Result<Value> {
         self.stack.pop().context("pickle stack underflow")
@@ -380,7 +389,9 @@ fn build(obj: Value, state: Value) -> Result<Value> {
             };
             Ok(Value::Dtype { descr, byte_order: order })
         }
-        Value::Reduce { callable, args } if is_global(&callable, &["numpy.core.multiarray", "numpy._core.multiarray"], "_reconstruct") => {
+        Value::Reduce { callable, args }
+            if is_global(&callable, &["numpy.core.multiarray", "numpy._core.multiarray"], "_reconstruct") =>
+        {
             // state = (version, shape, dtype, is_fortran, raw bytes)
             let Value::Tuple(mut s) = state else { bail!("ndarray state is not a tuple") };
             if s.len() != 5 {

@@ -97,7 +97,9 @@ mod tests {
         let img = RgbImage::from_fn(2, 1, |x, _| image::Rgb([if x == 0 { 0 } else { 255 }, 128, 0]));
         let v = resize(&img, 1, 4, Scale::Fvd);
         // red plane: 0, 127.5, 255, 255 -> -1, 0, 1, 1
-        assert!((v[0] + 1.0).abs() < 1e-6 && v[1].abs() < 1e-6 && (v[2] - 1.0).abs() < 1e-6 && (v[3] - 1.0).abs() < 1e-6);
+        assert!(
+            (v[0] + 1.0).abs() < 1e-6 && v[1].abs() < 1e-6 && (v[2] - 1.0).abs() < 1e-6 && (v[3] - 1.0).abs() < 1e-6
+        );
         let v = resize(&img, 1, 2, Scale::Fid);
         assert_eq!(v[2], 0.0); // green 128 -> 0
         assert_eq!(v[0], -1.0);

@@ -346,7 +346,8 @@ fn extract_member(archive: &Path, member: &str) -> Result<Vec<u8>> {
     } else {
         let f = std::fs::File::open(archive)?;
         let mut zip = zip::ZipArchive::new(std::io::BufReader::new(f))?;
-        let names = zip.file_names().map(|n| n.map(|n| n.into_owned())).collect::<std::result::Result<Vec<String>, _>>()?;
+        let names =
+            zip.file_names().map(|n| n.map(|n| n.into_owned())).collect::<std::result::Result<Vec<String>, _>>()?;
         let found = names.into_iter().find(|n| matches(n));
         if let Some(n) = found {
             let mut e = zip.by_name(&n)?;
@@ -366,6 +367,12 @@ fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<()> {
         .with_context(|| format!("creating a temp file in {}", dir.display()))?;
     tmp.write_all(bytes)?;
     tmp.as_file().sync_all()?;
+    // readable by all, as a cache shared between users should be (temp files are 0600)
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        tmp.as_file().set_permissions(std::fs::Permissions::from_mode(0o644))?;
+    }
     tmp.persist(dir.join(name)).with_context(|| format!("moving {name} into {}", dir.display()))?;
     Ok(())
 }
@@ -450,7 +457,12 @@ mod tests {
         }
         let dir = tempfile::tempdir().unwrap();
         // a registry on a closed loopback port: connection refused at once
-        let mut pip = vec!["env".to_string(), "PIP_INDEX_URL=http://127.0.0.1:9/simple".into(), "PIP_FIND_LINKS=".into(), "PIP_NO_INDEX=".into()];
+        let mut pip = vec![
+            "env".to_string(),
+            "PIP_INDEX_URL=http://127.0.0.1:9/simple".into(),
+            "PIP_FIND_LINKS=".into(),
+            "PIP_NO_INDEX=".into(),
+        ];
         pip.extend(find_pip().unwrap());
         let env = Env { offline: false, pip: Some(pip) };
         let err = format!("{:#}", ensure_with(dir.path(), &env).unwrap_err());

@@ -23,7 +23,7 @@ fn fid_is_zero_on_itself_and_grows_with_noise() {
     let sa = Stats::from_features(&fa).expect("stats");
     let scale = 2.0 * trace(&sa);
     let self_d = frechet_terms(&sa, &sa).expect("fid").distance(); // unclamped
-    // the public entry point, features computed again
+                                                                   // the public entry point, features computed again
     let opts = EvalOptions { batch: 4, ..EvalOptions::default() };
     let mut calls = 0;
     let public_d = dw_metrics::fid(&base, &base, &opts, &mut |_| calls += 1).expect("fid");
@@ -33,7 +33,8 @@ fn fid_is_zero_on_itself_and_grows_with_noise() {
 
     let mut prev = 0.0;
     for (k, amp) in NOISE.iter().enumerate() {
-        let noisy: Vec<RgbImage> = base.iter().enumerate().map(|(i, f)| common::noisy(f, *amp, (k * 100 + i) as u64)).collect();
+        let noisy: Vec<RgbImage> =
+            base.iter().enumerate().map(|(i, f)| common::noisy(f, *amp, (k * 100 + i) as u64)).collect();
         let sb = Stats::from_features(&net.features(&noisy, 8, &mut |_, _| {}).expect("features")).expect("stats");
         let d = frechet_distance(&sa, &sb).expect("fid");
         println!("FID at noise amplitude {amp}: {d:.3}");
@@ -53,7 +54,8 @@ fn fvd_is_zero_on_itself_and_grows_with_noise() {
     let self_d = frechet_terms(&sa, &sa).expect("fvd").distance(); // unclamped
     let opts = EvalOptions { batch: 2, ..EvalOptions::default() };
     let public_d = dw_metrics::fvd(&base[..3], &base[..3], &opts, &mut |_| {}).expect("fvd");
-    let s3 = Stats::from_features(&dw_metrics::Features { n: 3, dim: fa.dim, data: fa.data[..3 * fa.dim].to_vec() }).expect("stats");
+    let s3 = Stats::from_features(&dw_metrics::Features { n: 3, dim: fa.dim, data: fa.data[..3 * fa.dim].to_vec() })
+        .expect("stats");
     println!("FVD self: {self_d:.3e} (public fvd() on 3 clips: {public_d:.3e}), 2 tr(S) = {scale:.3}");
     assert!(self_d.abs() <= 1e-6 * scale);
     assert!(public_d <= 1e-6 * 2.0 * trace(&s3));
@@ -63,7 +65,9 @@ fn fvd_is_zero_on_itself_and_grows_with_noise() {
         let noisy: Vec<Vec<RgbImage>> = base
             .iter()
             .enumerate()
-            .map(|(i, c)| c.iter().enumerate().map(|(t, f)| common::noisy(f, *amp, (k * 1000 + i * 20 + t) as u64)).collect())
+            .map(|(i, c)| {
+                c.iter().enumerate().map(|(t, f)| common::noisy(f, *amp, (k * 1000 + i * 20 + t) as u64)).collect()
+            })
             .collect();
         let sb = Stats::from_features(&net.features(&noisy, 2, &mut |_, _| {}).expect("features")).expect("stats");
         let d = frechet_distance(&sa, &sb).expect("fvd");

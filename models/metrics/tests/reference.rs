@@ -38,7 +38,9 @@ fn reference() -> Reference {
 
 /// The ±1 projection vectors of make_reference.py's `projections`.
 fn projection(dim: usize, j: usize) -> Vec<f64> {
-    (0..dim as u64).map(|i| if ((i.wrapping_mul(2654435761) & 0xFFFF_FFFF) >> (j + 7)) & 1 == 1 { 1.0 } else { -1.0 }).collect()
+    (0..dim as u64)
+        .map(|i| if ((i.wrapping_mul(2654435761) & 0xFFFF_FFFF) >> (j + 7)) & 1 == 1 { 1.0 } else { -1.0 })
+        .collect()
 }
 
 /// Compares one feature vector with its reference; returns the worst relative diff.
@@ -59,7 +61,10 @@ fn check(e: &Entry, f: &[f32]) -> f64 {
         .projections
         .iter()
         .enumerate()
-        .map(|(j, r)| (projection(e.dim, j).iter().zip(&f).map(|(p, v)| p * v).sum::<f64>() - r).abs() / (e.l2 * (e.dim as f64).sqrt()))
+        .map(|(j, r)| {
+            (projection(e.dim, j).iter().zip(&f).map(|(p, v)| p * v).sum::<f64>() - r).abs()
+                / (e.l2 * (e.dim as f64).sqrt())
+        })
         .fold(0f64, f64::max);
     let argmax = f.iter().enumerate().fold((0, f64::MIN), |a, (i, &v)| if v > a.1 { (i, v) } else { a }).0;
     println!(

@@ -24,7 +24,9 @@ pub fn weights() -> Option<MetricPaths> {
 pub fn pattern(h: u32, w: u32, seed: u32, shift: u32) -> RgbImage {
     RgbImage::from_fn(w, h, |x, y| {
         let x = x + shift;
-        let v = |c: u32| ((x * (3 + c) + y * (5 + 2 * c) + 17 * seed + 90 * ((x / 8 + y / 8 + c) % 2) + (x * y) % 23) % 256) as u8;
+        let v = |c: u32| {
+            ((x * (3 + c) + y * (5 + 2 * c) + 17 * seed + 90 * ((x / 8 + y / 8 + c) % 2) + (x * y) % 23) % 256) as u8
+        };
         image::Rgb([v(0), v(1), v(2)])
     })
 }
