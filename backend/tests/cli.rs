@@ -24,7 +24,10 @@ fn assert_fails_with(cases: Vec<(Vec<&str>, &str)>) {
 
 #[test]
 fn every_subcommand_has_help() {
-    for args in [&["--help"][..], &["sim", "render", "--help"], &["sim", "bev", "--help"], &["data", "make", "--help"], &["data", "inspect", "--help"], &["bench", "--help"]] {
+    for args in [&["--help"][..], &["sim", "render", "--help"], &["sim", "bev", "--help"], &["data", "make", "--help"], &["data", "inspect", "--help"], &["bench", "--help"],
+        &["data", "tokenize", "--help"], &["train", "tokenizer", "--help"], &["train", "world", "--help"], &["train", "motion", "--help"],
+        &["eval", "tokenizer", "--help"], &["eval", "world", "--help"], &["eval", "motion", "--help"], &["eval", "setup", "--help"],
+        &["generate", "--help"], &["serve", "--help"]] {
         let o = dw(args);
         assert!(o.status.success(), "{args:?}: {}", stderr(&o));
         assert!(String::from_utf8_lossy(&o.stdout).contains("Usage"), "{args:?}");

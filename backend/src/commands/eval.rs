@@ -17,6 +17,15 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
         EvalCommand::Tokenizer(a) => tokenizer(a),
         EvalCommand::Motion(a) => super::motion::eval(a),
         EvalCommand::World(a) => super::eval_world::run(a),
+        EvalCommand::Setup(a) => {
+            let dir = match a.cache {
+                Some(d) => d,
+                None => dw_metrics::setup::default_cache_dir()?,
+            };
+            let paths = dw_metrics::setup::ensure(&dir)?;
+            println!("FID Inception-v3: {}\nFVD I3D: {}\nmanifest: {}", paths.inception.display(), paths.i3d.display(), paths.manifest.display());
+            Ok(())
+        }
     }
 }
 
