@@ -105,6 +105,9 @@ struct BranchState {
     codes: VecDeque<Vec<u32>>,
 }
 
+/// Tokens and captured attention of one branch's frame.
+type Made = (FrameTokens, Option<AttentionWeights>);
+
 /// A running pipeline rollout; see the module docs.
 pub struct PipelineRollout {
     pipeline: Pipeline,
@@ -113,6 +116,8 @@ pub struct PipelineRollout {
     frames: usize,
     produced: usize,
     capture: Option<AttentionRequest>,
+    /// Frame `produced`'s tokens, sampled while the previous frame was decoding.
+    lookahead: Option<Vec<Made>>,
 }
 
 impl Pipeline {
@@ -146,18 +151,14 @@ impl Pipeline {
         let keep = self.temporal_window() - 1;
         let recent: VecDeque<Vec<u32>> = context[context.len().saturating_sub(keep)..].iter().map(|f| f.image.clone()).collect();
         let branches = plans.into_iter().map(|plan| BranchState { plan, pose: last_pose, codes: recent.clone() }).collect();
-        Ok(PipelineRollout { pipeline: self.clone(), groups, branches, frames, produced: 0, capture: settings.capture })
+        Ok(PipelineRollout { pipeline: self.clone(), groups, branches, frames, produced: 0, capture: settings.capture, lookahead: None })
     }
 }
 
 impl PipelineRollout {
-    /// The next frame of every branch, or `None` after the last one.
-    pub fn next_frame(&mut self) -> Result<Option<StepOutput>> {
-        if self.produced >= self.frames {
-            return Ok(None);
-        }
-        let k = self.produced;
-        let mut made: Vec<Option<(FrameTokens, Option<AttentionWeights>)>> = vec![None; self.branches.len()];
+    /// The world model's tokens (and captured attention) of frame `k` for every branch.
+    fn sample(&mut self, k: usize) -> Result<Vec<Made>> {
+        let mut made: Vec<Option<Made>> = vec![None; self.branches.len()];
         for g in &mut self.groups {
             let poses: Option<Vec<PoseTokens>> = g.follows.then(|| {
                 g.members
@@ -181,7 +182,23 @@ impl PipelineRollout {
                 made[b] = Some((out.frames[row].clone(), attention));
             }
         }
-        let made: Vec<(FrameTokens, Option<AttentionWeights>)> = made.into_iter().map(|m| m.expect("every branch is in a group")).collect();
+        Ok(made.into_iter().map(|m| m.expect("every branch is in a group")).collect())
+    }
+
+    /// The next frame of every branch, or `None` after the last one.
+    ///
+    /// Decoding frame k (tokenizer) and sampling frame k+1 (world model) are independent,
+    /// so they run on two threads: the next call finds its tokens ready. The sampling
+    /// order is unchanged, so the output is the same as one thread's.
+    pub fn next_frame(&mut self) -> Result<Option<StepOutput>> {
+        if self.produced >= self.frames {
+            return Ok(None);
+        }
+        let k = self.produced;
+        let made = match self.lookahead.take() {
+            Some(m) => m,
+            None => self.sample(k)?,
+        };
 
         // Decode every branch's newest frame from its window of codes, in one call.
         let window = self.pipeline.temporal_window();
@@ -196,7 +213,19 @@ impl PipelineRollout {
         let len = self.branches[0].codes.len();
         let flat: Vec<u32> = self.branches.iter().flat_map(|s| s.codes.iter().flatten().copied()).collect();
         let codes = Tensor::from_vec(flat, (self.branches.len(), len, h, w), self.pipeline.device())?;
-        let images = tensor_to_frames(&self.pipeline.tokenizer().decode_last(&codes)?)?;
+        let pipeline = self.pipeline.clone();
+        let decode = move || -> Result<Vec<RgbImage>> { tensor_to_frames(&pipeline.tokenizer().decode_last(&codes)?) };
+        let images = if k + 1 < self.frames {
+            let (images, next) = std::thread::scope(|scope| {
+                let decoding = scope.spawn(decode);
+                let next = self.sample(k + 1);
+                (decoding.join(), next)
+            });
+            self.lookahead = Some(next?);
+            images.map_err(|_| anyhow::anyhow!("the decoding thread panicked"))??
+        } else {
+            decode()?
+        };
 
         let mut branches = Vec::with_capacity(self.branches.len());
         for ((state, (tokens, attention)), image) in self.branches.iter_mut().zip(made).zip(images) {
