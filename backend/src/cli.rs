@@ -149,6 +149,10 @@ pub struct EvalWorldArgs {
     /// Also let the model drive itself and score its plan (L2, collisions).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub planning: bool,
+    /// Also FID / FVD of the generated against the true futures (needs `eval setup`'s
+    /// networks, fetched on first use).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub distribution: bool,
     /// Motion-estimator weights (from `train motion`).
     #[arg(long, default_value = "models/weights/motion.safetensors")]
     pub motion: PathBuf,

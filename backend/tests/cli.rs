@@ -285,3 +285,39 @@ fn serve_offers_model_variants() {
         (vec!["serve", "--addr", "127.0.0.1:0", "--variant", "x=/nonexistent/w"], "--variant x=/nonexistent/w"),
     ]);
 }
+
+/// `eval world` on the tiny random model: every table part is there and bad flags are named.
+#[test]
+fn eval_world_reports_controllability_path_following_and_planning() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds").to_str().unwrap().to_string();
+    let o = dw(&["data", "make", "--out", &ds, "--clips", "6", "--frames", "16", "--clips-per-world", "2", "--holdout", "0.34", "--supersample", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let motion: &'static str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/motion.safetensors");
+    let args = |paths: &'static str, context: &'static str, split: &'static str, motion: &'static str| -> Vec<String> {
+        ["eval", "world", "--data", &ds, "--clips", "1", "--context", context, "--frames", "5", "--paths", paths, "--split", split]
+            .iter()
+            .chain(&["--distribution", "false", "--motion", motion, "--supersample", "1"])
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let mut ok = args("straight,left", "4", "test", motion);
+    ok.push("--json".into());
+    let o = dw(&ok.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(r["generator"], "tiny");
+    for k in ["straight", "left"] {
+        let p = &r["paths"][k];
+        assert_eq!(p["psnr_per_frame"].as_array().unwrap().len(), 5, "{p}");
+        assert!(p["psnr"].as_f64().unwrap() > 0.0 && p["ssim"].as_f64().unwrap() <= 1.0, "{p}");
+    }
+    assert_eq!(r["planning"]["rollouts"], 1);
+    let bad = [
+        (args("zigzag", "4", "test", motion), "unknown path preset `zigzag`"),
+        (args("straight", "99", "test", motion), "--context must be in"),
+        (args("straight", "4", "nope", motion), "nope"),
+        (args("straight", "4", "test", "/nonexistent/m.safetensors"), "/nonexistent/m.safetensors"),
+    ];
+    assert_fails_with(bad.iter().map(|(a, n)| (a.iter().map(String::as_str).collect(), *n)).collect());
+}

@@ -99,6 +99,10 @@ pub struct WorldReport {
     /// Mean over all paths.
     pub psnr: f64,
     pub ssim: f64,
+    /// FID of all generated frames against the true frames along the same paths.
+    pub fid: Option<f64>,
+    /// FVD of the generated against the true clips (all paths; None below 9 frames).
+    pub fvd: Option<f64>,
     pub planning: Option<PlanningReport>,
 }
 
@@ -186,6 +190,8 @@ pub fn run(a: EvalWorldArgs) -> Result<()> {
     let bar = Progress::new(clips as u64, "contexts");
     let (mut psnr, mut ssim, mut follow, mut floor) = (BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new());
     let mut counts = BTreeMap::<String, usize>::new();
+    // Every generated and true rollout, for FID (frames) and FVD (clips).
+    let (mut gen_clips, mut true_clips): (Vec<Vec<RgbImage>>, Vec<Vec<RgbImage>>) = (Vec::new(), Vec::new());
     let (mut l2, mut plans, mut hits, mut logged_hits) = (Curve::default(), 0usize, 0usize, 0usize);
     for c in 0..clips {
         let id = SceneId::Data { split: a.split.clone(), index: c };
@@ -223,6 +229,10 @@ pub fn run(a: EvalWorldArgs) -> Result<()> {
                 ssim.entry(name.clone()).or_default().add(k, v);
             }
             followed_error(&motion, last_frame, last, &gen, poses, follow.entry(name.clone()).or_default())?;
+            if a.distribution {
+                gen_clips.push(gen.iter().map(|f| (*f).clone()).collect());
+                true_clips.push(tru.iter().map(|f| (*f).clone()).collect());
+            }
             followed_error(&motion, last_frame, last, &tru, poses, floor.entry(name.clone()).or_default())?;
         }
         if a.planning && info.supports_drive_itself {
@@ -243,6 +253,19 @@ pub fn run(a: EvalWorldArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.finish();
+    let (fid, fvd) = match a.distribution && gen_clips.len() >= 2 {
+        true => {
+            let opts = dw_metrics::EvalOptions::default();
+            let frames = |clips: &[Vec<RgbImage>]| clips.iter().flatten().cloned().collect::<Vec<_>>();
+            let fid = dw_metrics::fid(&frames(&gen_clips), &frames(&true_clips), &opts, &mut |_| {})?;
+            let fvd = match a.frames >= 9 {
+                true => Some(dw_metrics::fvd(&gen_clips, &true_clips, &opts, &mut |_| {})?),
+                false => None, // I3D needs 9 frames at least
+            };
+            (Some(fid), fvd)
+        }
+        false => (None, None),
+    };
     let mut paths_out = BTreeMap::new();
     for k in &kinds {
         let (p, s) = (&psnr[k], &ssim[k]);
@@ -272,6 +295,8 @@ pub fn run(a: EvalWorldArgs) -> Result<()> {
         psnr: paths_out.values().map(|p| p.psnr).sum::<f64>() / n,
         ssim: paths_out.values().map(|p| p.ssim).sum::<f64>() / n,
         paths: paths_out,
+        fid,
+        fvd,
         planning: (plans > 0).then(|| PlanningReport {
             rollouts: plans,
             l2_m: horizon_map(&l2),
@@ -304,6 +329,9 @@ fn print_report(r: &WorldReport) {
         println!("  {k:<10} {:>7.2}  {:.3}  {}", p.psnr, p.ssim, errs.join(", "));
     }
     println!("  all paths  {:>7.2}  {:.3}", r.psnr, r.ssim);
+    if let Some(fid) = r.fid {
+        println!("  FID {fid:.1} (generated vs true frames), FVD {} (generated vs true clips)", r.fvd.map_or("-".into(), |v| format!("{v:.1}")));
+    }
     if let Some(pl) = &r.planning {
         let l2: Vec<String> = pl.l2_m.iter().map(|(h, e)| format!("{h} {e:.2} m")).collect();
         println!(
