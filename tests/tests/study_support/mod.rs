@@ -74,23 +74,11 @@ fn parse_response(buf: &[u8]) -> Result<Res> {
     let headers: Vec<(String, String)> = lines.filter_map(|l| l.split_once(':').map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))).collect();
     let mut body = buf[end + 4..].to_vec();
     if headers.iter().any(|(k, v)| k.eq_ignore_ascii_case("transfer-encoding") && v.contains("chunked")) {
-        body = dechunk(&body)?;
+        body = crate::support::dechunk(&body)?;
     }
     Ok(Res { status, headers, body })
 }
 
-fn dechunk(mut b: &[u8]) -> Result<Vec<u8>> {
-    let mut out = Vec::new();
-    loop {
-        let nl = b.windows(2).position(|w| w == b"\r\n").context("bad chunk")?;
-        let n = usize::from_str_radix(std::str::from_utf8(&b[..nl])?.trim(), 16)?;
-        if n == 0 {
-            return Ok(out);
-        }
-        out.extend_from_slice(&b[nl + 2..nl + 2 + n]);
-        b = &b[nl + 4 + n..];
-    }
-}
 
 /// `GET` with the admin token.
 pub async fn admin_get(addr: SocketAddr, path: &str) -> Result<Res> {

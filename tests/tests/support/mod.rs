@@ -152,7 +152,8 @@ pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> Result<(u16, St
     Ok((status, ctype, body))
 }
 
-fn dechunk(mut b: &[u8]) -> Result<Vec<u8>> {
+/// The body of a `Transfer-Encoding: chunked` response.
+pub fn dechunk(mut b: &[u8]) -> Result<Vec<u8>> {
     let mut out = Vec::new();
     loop {
         let nl = b.windows(2).position(|w| w == b"\r\n").context("bad chunk")?;
