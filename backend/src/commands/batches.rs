@@ -26,23 +26,31 @@ pub fn windows(split: &SplitReader, seed: u64, step: u64, batch: usize, frames: 
         .collect()
 }
 
+/// Images as one (N, 3, H, W) f32 tensor in [-1, 1] (HWC u8 -> CHW).
+pub fn images_tensor(frames: &[&image::RgbImage], device: &Device) -> Result<Tensor> {
+    let first = frames.first().context("no frames")?;
+    let (h, w) = (first.height() as usize, first.width() as usize);
+    let mut data = Vec::with_capacity(frames.len() * 3 * h * w);
+    for f in frames {
+        if (f.height() as usize, f.width() as usize) != (h, w) {
+            bail!("frames of {}x{} and {h}x{w} in one batch", f.height(), f.width());
+        }
+        for c in 0..3 {
+            data.extend(f.pixels().map(|p| p.0[c] as f32 / 127.5 - 1.0));
+        }
+    }
+    Ok(Tensor::from_vec(data, (frames.len(), 3, h, w), device)?)
+}
+
 /// Frames of clips as one (B, T, 3, H, W) f32 tensor in [-1, 1].
 pub fn frames_tensor(clips: &[Clip], device: &Device) -> Result<Tensor> {
     let (h, w) = clips[0].frame_size().context("empty clip")?;
     let t = clips[0].len();
-    let mut data = Vec::with_capacity(clips.len() * t * 3 * (h * w) as usize);
-    for clip in clips {
-        if clip.len() != t {
-            bail!("clip {} has {} frames, expected {t}", clip.meta.name, clip.len());
-        }
-        for f in &clip.frames {
-            // HWC u8 -> CHW f32
-            for c in 0..3 {
-                data.extend(f.pixels().map(|p| p.0[c] as f32 / 127.5 - 1.0));
-            }
-        }
+    if let Some(clip) = clips.iter().find(|c| c.len() != t) {
+        bail!("clip {} has {} frames, expected {t}", clip.meta.name, clip.len());
     }
-    Ok(Tensor::from_vec(data, (clips.len(), t, 3, h as usize, w as usize), device)?)
+    let frames: Vec<&image::RgbImage> = clips.iter().flat_map(|c| &c.frames).collect();
+    Ok(images_tensor(&frames, device)?.reshape((clips.len(), t, 3, h as usize, w as usize))?)
 }
 
 /// Read the windows of batch `step`.

@@ -13,14 +13,15 @@
 //! The model and the ground truth run through the explorer's generators, so the numbers
 //! are about exactly what users see.
 
+use super::batches::images_tensor;
 use crate::cli::EvalWorldArgs;
 use crate::progress::Progress;
 use crate::server::generator::{BranchFrame, BranchSpec, CancelToken, Context, Generator, RolloutRequest, Sampling};
-use crate::server::protocol::ego_to_world;
+use crate::server::protocol::{ego_to_world, mse};
 use crate::server::scenes::{SceneCatalog, SceneId};
 use crate::server::{load_model_generator, paths, GroundTruth};
 use anyhow::{bail, ensure, Context as _, Result};
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 use dw_data::Pose;
 use dw_motion::MotionNet;
 use image::RgbImage;
@@ -111,23 +112,9 @@ fn horizon_map(curve: &Curve) -> BTreeMap<String, f64> {
     HORIZONS.iter().filter(|&&h| h <= m.len()).map(|&h| (format!("{:.0}s", h as f64 / 10.0), m[h - 1])).collect()
 }
 
-/// Frames as one (N, 3, H, W) tensor in [-1, 1].
-fn to_tensor(frames: &[&RgbImage]) -> Result<Tensor> {
-    let (h, w) = (frames[0].height() as usize, frames[0].width() as usize);
-    let mut data = Vec::with_capacity(frames.len() * 3 * h * w);
-    for f in frames {
-        for c in 0..3 {
-            data.extend(f.pixels().map(|p| p.0[c] as f32 / 127.5 - 1.0));
-        }
-    }
-    Ok(Tensor::from_vec(data, (frames.len(), 3, h, w), &Device::Cpu)?)
-}
-
-/// PSNR (dB, peak 255) of two 8-bit images.
+/// PSNR (dB, peak 255) of two 8-bit images, finite for identical ones.
 pub fn psnr_u8(a: &RgbImage, b: &RgbImage) -> f64 {
-    let n = a.as_raw().len() as f64;
-    let mse = a.as_raw().iter().zip(b.as_raw()).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() / n;
-    10.0 * (255.0f64 * 255.0 / mse.max(1e-10)).log10()
+    10.0 * (255.0f64 * 255.0 / mse(a, b).max(1e-10)).log10()
 }
 
 /// Runs one rollout to the end, collecting every branch's frames.
@@ -225,7 +212,7 @@ pub fn run(a: EvalWorldArgs) -> Result<()> {
                 psnr.entry(name.clone()).or_default().add(k, psnr_u8(g, t));
             }
             for (k, (g, t)) in gen.iter().zip(&tru).enumerate() {
-                let v = dw_tokenizer::ssim(&to_tensor(&[g])?, &to_tensor(&[t])?, 11, 1.5)?.to_scalar::<f32>()? as f64;
+                let v = dw_tokenizer::ssim(&images_tensor(&[g], &Device::Cpu)?, &images_tensor(&[t], &Device::Cpu)?, 11, 1.5)?.to_scalar::<f32>()? as f64;
                 ssim.entry(name.clone()).or_default().add(k, v);
             }
             followed_error(&motion, last_frame, last, &gen, poses, follow.entry(name.clone()).or_default())?;

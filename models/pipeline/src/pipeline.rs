@@ -93,22 +93,8 @@ pub fn files_exist(dir: &Path) -> bool {
 /// The tokenizer of the tiny random pipeline: the bundled camera's 64x128 frames, 8
 /// channels, downsampling 16 -> a 4x8 grid of 64 codes; 4-frame temporal window as `small`.
 pub fn tiny_tokenizer_config() -> TokenizerConfig {
-    TokenizerConfig {
-        image_height: 64,
-        image_width: 128,
-        channels: 8,
-        channel_mult: vec![1, 1, 2, 2, 4],
-        num_res_blocks: 1,
-        z_channels: 16,
-        mid_attention: false,
-        norm_groups: 4,
-        codebook_size: 64,
-        code_dim: 8,
-        temporal: true,
-        temporal_window: 4,
-        temporal_heads: 2,
-        temporal_mlp_ratio: 2,
-    }
+    // The unit-test tokenizer, at the camera's size and downsampling 16.
+    TokenizerConfig { image_height: 64, image_width: 128, channel_mult: vec![1, 1, 2, 2, 4], mid_attention: false, ..TokenizerConfig::tiny() }
 }
 
 /// A tiny world model (width 32, 2 + 1 blocks, 15 context frames as `small`) whose grid and
