@@ -3,13 +3,15 @@
 # dataset -> tokenizer -> token cache -> world model, and the motion estimator. Run it
 # again after an interruption; finished stages are skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
-# Then copy the exports into models/weights/ (scripts/ship.sh).
+# Then copy the f16 exports into models/weights/ and record them in its manifest.json.
+# On a fresh machine (no runs/ folder) each stage warm-starts from the shipped weights at
+# the step the manifest records, so a run split across machines still adds up.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-target/release/drivingworld}
 DATA=${DATA:-data/world-v1}
 RUNS=${RUNS:-runs}
-TOKENIZER_STEPS=${TOKENIZER_STEPS:-5000}
+TOKENIZER_STEPS=${TOKENIZER_STEPS:-4000}
 WORLD_STEPS=${WORLD_STEPS:-3000}
 MOTION_STEPS=${MOTION_STEPS:-3000}
 export CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
@@ -18,10 +20,25 @@ mkdir -p "$RUNS"
 
 [ -f "$DATA/dataset.json" ] || "$BIN" data make --out "$DATA" --clips 1200 --frames 40 --seed 0
 
-TOK="$RUNS/tok-small/tokenizer-f16.safetensors"
-[ -f "$TOK" ] || "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-small" --steps "$TOKENIZER_STEPS" --resume
+# The step a shipped model was trained to (models/weights/manifest.json), or nothing.
+shipped_step() {
+    python3 -c "import json,sys; print(json.load(open('models/weights/manifest.json'))['$1']['steps'])" 2>/dev/null || true
+}
 
-[ -f "$RUNS/motion/motion-f16.safetensors" ] || "$BIN" train motion --data "$DATA" --out "$RUNS/motion" --steps "$MOTION_STEPS" --resume
+# Without its checkpoint (a fresh machine), the tokenizer continues from the shipped
+# weights at the step they reached.
+TOK="$RUNS/tok-small/tokenizer-f16.safetensors"
+step=$(shipped_step tokenizer.safetensors)
+if [ ! -f "$TOK" ] && [ -n "$step" ] && [ "$step" -ge "$TOKENIZER_STEPS" ]; then
+    TOK=models/weights/tokenizer.safetensors
+elif [ ! -f "$TOK" ]; then
+    warm=()
+    [ -n "$step" ] && warm=(--init-from models/weights/tokenizer.safetensors --init-step "$step")
+    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-small" --steps "$TOKENIZER_STEPS" --resume "${warm[@]}"
+fi
+
+[ -f models/weights/motion.safetensors ] || [ -f "$RUNS/motion/motion-f16.safetensors" ] \
+    || "$BIN" train motion --data "$DATA" --out "$RUNS/motion" --steps "$MOTION_STEPS" --resume
 
 # Re-encode when the cache is missing or was made by another tokenizer.
 TOKENS="$DATA-tokens"
@@ -29,5 +46,13 @@ want=$(sha256sum "$TOK" | cut -d' ' -f1)
 have=$(python3 -c "import json,sys; print(json.load(open('$TOKENS/tokens.json'))['tokenizer_sha256'])" 2>/dev/null || true)
 [ "$want" = "$have" ] || "$BIN" data tokenize --data "$DATA" --tokenizer "$TOK" --out "$TOKENS"
 
-[ -f "$RUNS/world-small/world-f16.safetensors" ] || "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume
+# The world model likewise continues from the shipped weights, if they were trained on
+# this tokenizer's tokens.
+wstep=$(shipped_step world.safetensors)
+wtok=$(python3 -c "import json; print(json.load(open('models/weights/manifest.json'))['world.safetensors']['tokenizer_sha256'])" 2>/dev/null || true)
+if [ ! -f "$RUNS/world-small/world-f16.safetensors" ] && ! { [ -n "$wstep" ] && [ "$wstep" -ge "$WORLD_STEPS" ]; }; then
+    warm=()
+    [ -n "$wstep" ] && [ "$wtok" = "$want" ] && warm=(--init-from models/weights/world.safetensors)
+    "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume "${warm[@]}"
+fi
 echo "all stages done"

@@ -26,7 +26,7 @@ fn assert_fails_with(cases: Vec<(Vec<&str>, &str)>) {
 fn every_subcommand_has_help() {
     for args in [&["--help"][..], &["sim", "render", "--help"], &["sim", "bev", "--help"], &["data", "make", "--help"], &["data", "inspect", "--help"], &["bench", "--help"],
         &["data", "tokenize", "--help"], &["train", "tokenizer", "--help"], &["train", "world", "--help"], &["train", "motion", "--help"],
-        &["eval", "tokenizer", "--help"], &["eval", "world", "--help"], &["eval", "motion", "--help"], &["eval", "setup", "--help"],
+        &["eval", "tokenizer", "--help"], &["eval", "world", "--help"], &["eval", "motion", "--help"], &["eval", "setup", "--help"], &["eval", "all", "--help"],
         &["generate", "--help"], &["serve", "--help"]] {
         let o = dw(args);
         assert!(o.status.success(), "{args:?}: {}", stderr(&o));
@@ -133,6 +133,18 @@ fn tokenize_then_train_world_model_and_resume() {
     let o = dw(&["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &tok, "--steps", "2", "--batch", "1", "--frames", "2", "--val-every", "2", "--val-windows", "1"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let weights = format!("{tok}/tokenizer-f16.safetensors");
+    // A warm start from the exported weights (a machine without the checkpoint) continues
+    // the schedule at the given step; weights of another preset are refused by name.
+    let warm = |out: &str, preset: &str| {
+        dw(&["train", "tokenizer", "--data", &ds, "--preset", preset, "--out", out, "--steps", "3", "--batch", "1", "--frames", "2", "--val-every", "2", "--val-windows", "1", "--resume", "--init-from", &weights, "--init-step", "2"])
+    };
+    let o = warm(&p("tok-warm"), "tiny");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("warm start") && stderr(&o).contains("2 -> 3 steps"), "{}", stderr(&o));
+    assert!(Path::new(&p("tok-warm")).join("tokenizer-f16.safetensors").is_file());
+    let o = warm(&p("tok-warm2"), "small");
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("not a small tokenizer"), "{}", stderr(&o));
     let o = dw(&["data", "tokenize", "--data", &ds, "--tokenizer", &weights, "--out", &cache, "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let rep: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -284,6 +296,49 @@ fn serve_offers_model_variants() {
         (vec!["serve", "--addr", "127.0.0.1:0", "--variant", &bad], "the id must be"),
         (vec!["serve", "--addr", "127.0.0.1:0", "--variant", "x=/nonexistent/w"], "--variant x=/nonexistent/w"),
     ]);
+}
+
+/// `eval all --quick` writes the whole report: every table, the plots and the JSON, with
+/// the attention-dilution numbers showing what balanced attention does.
+#[test]
+fn eval_all_quick_writes_every_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds").to_str().unwrap().to_string();
+    let out = dir.path().join("report");
+    let o = dw(&["data", "make", "--out", &ds, "--clips", "6", "--frames", "16", "--clips-per-world", "2", "--holdout", "0.34", "--supersample", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let motion: &'static str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/motion.safetensors");
+    let run = |extra: &[&str]| {
+        let mut args = vec!["eval", "all", "--data", &ds, "--out", out.to_str().unwrap(), "--quick", "--distribution", "false", "--motion", motion];
+        args.extend_from_slice(extra);
+        dw(&args)
+    };
+    let o = run(&[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(out.join("README.md")).unwrap();
+    for part in ["Tokenizer (paper Table 1)", "Controllability", "Planning (paper Table 2)", "Ablation (paper Table 3)", "Compute per generated frame", "Attention dilution", "quick mode"] {
+        assert!(md.contains(part), "report lacks `{part}`:\n{md}");
+    }
+    for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png"] {
+        assert!(image::open(out.join(png)).is_ok(), "{png}");
+    }
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+    assert!(r["tokenizer"]["temporal"]["psnr"].as_f64().unwrap() > 0.0);
+    assert_eq!(r["world"]["paths"].as_object().unwrap().len(), 5);
+    let compute = r["compute"].as_array().unwrap();
+    assert!(compute.len() >= 2);
+    for c in compute {
+        // The computed KV cache is what the rollout measured.
+        assert!((c["ours_cache_mb"].as_f64().unwrap() - c["ours_measured_cache_mb"].as_f64().unwrap()).abs() < 1e-9, "{c}");
+        assert!((c["gpt2_cache_mb"].as_f64().unwrap() - c["gpt2_measured_cache_mb"].as_f64().unwrap()).abs() < 1e-9, "{c}");
+    }
+    let series = r["dilution"]["series"].as_object().unwrap();
+    let first = |name: &str| series[name][0]["share"].as_f64().unwrap();
+    assert!(first("with BA (as trained)") > first("without BA (switched at inference)"), "{series:?}");
+
+    let o = run(&["--variant", "broken"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("--variant `broken`: expected NAME=DIR"), "{}", stderr(&o));
 }
 
 /// `eval world` on the tiny random model: every table part is there and bad flags are named.

@@ -17,6 +17,7 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
         EvalCommand::Tokenizer(a) => tokenizer(a),
         EvalCommand::Motion(a) => super::motion::eval(a),
         EvalCommand::World(a) => super::eval_world::run(a),
+        EvalCommand::All(a) => super::eval_all::run(a),
         EvalCommand::Setup(a) => {
             let dir = match a.cache {
                 Some(d) => d,
@@ -44,6 +45,11 @@ pub struct TokenizerQuality {
     /// Share of the codebook used at least once over all evaluated frames (0..1).
     pub code_usage: f64,
     pub perplexity: f64,
+    /// FID of all reconstructed frames against the originals (TF Inception-v3).
+    pub fid: Option<f64>,
+    /// FVD of the reconstructed clips against the originals (Kinetics-400 I3D; clips of
+    /// at least 9 frames).
+    pub fvd: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -67,9 +73,11 @@ fn flicker(recon: &Tensor, orig: &Tensor) -> Result<f64> {
 }
 
 /// Evaluate `model` on the first `clips` clips of a split, `frames` frames each.
-pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::SplitReader, clips: usize, frames: usize, device: &Device, bar: &Progress) -> Result<TokenizerQuality> {
+/// With `distribution`, also FID / FVD of the reconstructions against the originals.
+pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::SplitReader, clips: usize, frames: usize, distribution: bool, device: &Device, bar: &Progress) -> Result<TokenizerQuality> {
     let mut usage = CodeUsage::new(model.config().codebook_size);
     let (mut p, mut s, mut f) = (0.0, 0.0, 0.0);
+    let (mut originals, mut recons) = (Vec::new(), Vec::new());
     for c in 0..clips {
         let clip = split.read_window(c, 0, frames)?;
         let x = frames_tensor(std::slice::from_ref(&clip), device)?;
@@ -79,10 +87,27 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
         p += psnr(&recon, &x)?;
         s += ssim(&recon, &x, 11, 1.5)?.to_scalar::<f32>()? as f64;
         f += flicker(&recon, &x)?;
+        if distribution {
+            recons.push(dw_pipeline::tensor_to_frames(&recon.squeeze(0)?)?);
+            originals.push(clip.frames);
+        }
         bar.inc(1);
     }
+    let (fid, fvd) = match distribution && clips >= 2 {
+        true => {
+            let opts = dw_metrics::EvalOptions::default();
+            let flat = |c: &[Vec<image::RgbImage>]| c.iter().flatten().cloned().collect::<Vec<_>>();
+            let fid = dw_metrics::fid(&flat(&recons), &flat(&originals), &opts, &mut |_| {})?;
+            // I3D needs 9 frames at least.
+            let fvd = (frames >= 9).then(|| dw_metrics::fvd(&recons, &originals, &opts, &mut |_| {})).transpose()?;
+            (Some(fid), fvd)
+        }
+        false => (None, None),
+    };
     let n = clips as f64;
     Ok(TokenizerQuality {
+        fid,
+        fvd,
         checkpoint,
         temporal: model.config().temporal,
         psnr: p / n,
@@ -113,7 +138,7 @@ fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {
         };
         let model = load_with_stored_config(&path, &device).with_context(|| format!("loading tokenizer {}", path.display()))?;
         let name = name.unwrap_or_else(|| if model.config().temporal { "temporal".into() } else { "per_frame".into() });
-        let q = quality(&model, path, &split, clips, frames, &device, &bar)?;
+        let q = quality(&model, path, &split, clips, frames, a.distribution, &device, &bar)?;
         variants.insert(name, q);
     }
     bar.finish();
@@ -124,8 +149,9 @@ fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {
         println!("tokenizer quality on {} clips x {} frames of `{}`:", clips, frames, a.split);
         for (name, q) in &report.variants {
             println!(
-                "  {name:<10} PSNR {:.2} dB  SSIM {:.4}  flicker {:.2} levels  code usage {:.1}%  perplexity {:.0}",
-                q.psnr, q.ssim, q.flicker, q.code_usage * 100.0, q.perplexity
+                "  {name:<10} PSNR {:.2} dB  SSIM {:.4}  flicker {:.2} levels  code usage {:.1}%  perplexity {:.0}  FID {}  FVD {}",
+                q.psnr, q.ssim, q.flicker, q.code_usage * 100.0, q.perplexity,
+                q.fid.map_or("-".into(), |v| format!("{v:.1}")), q.fvd.map_or("-".into(), |v| format!("{v:.1}"))
             );
         }
         Ok(())

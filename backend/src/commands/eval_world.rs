@@ -104,6 +104,8 @@ pub struct WorldReport {
     pub fid: Option<f64>,
     /// FVD of the generated against the true clips (all paths; None below 9 frames).
     pub fvd: Option<f64>,
+    /// FVD of the first 10 / 25 / 40 frames (the horizons the rollouts reach).
+    pub fvd_at: BTreeMap<String, f64>,
     pub planning: Option<PlanningReport>,
 }
 
@@ -149,6 +151,20 @@ fn followed_error(motion: &MotionNet, last_frame: &RgbImage, last: Pose, frames:
 }
 
 pub fn run(a: EvalWorldArgs) -> Result<()> {
+    let report = evaluate(&a)?;
+    if a.json {
+        super::print_json(&report)
+    } else {
+        print_report(&report);
+        Ok(())
+    }
+}
+
+/// Prefix lengths of the FVD-over-horizon numbers (paper Table 3: 10, 25, 40 frames).
+pub const FVD_HORIZONS: [usize; 3] = [10, 25, 40];
+
+/// Everything `eval world` measures, as a report.
+pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     let model = load_model_generator(a.checkpoint.as_deref(), a.frames.max(1))?;
     let info = model.info();
     let camera = dw_world::Camera { supersample: a.supersample, ..dw_world::Camera::with_size(info.frame_size.height, info.frame_size.width) };
@@ -240,7 +256,7 @@ pub fn run(a: EvalWorldArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.finish();
-    let (fid, fvd) = match a.distribution && gen_clips.len() >= 2 {
+    let (fid, fvd, fvd_at) = match a.distribution && gen_clips.len() >= 2 {
         true => {
             let opts = dw_metrics::EvalOptions::default();
             let frames = |clips: &[Vec<RgbImage>]| clips.iter().flatten().cloned().collect::<Vec<_>>();
@@ -249,9 +265,19 @@ pub fn run(a: EvalWorldArgs) -> Result<()> {
                 true => Some(dw_metrics::fvd(&gen_clips, &true_clips, &opts, &mut |_| {})?),
                 false => None, // I3D needs 9 frames at least
             };
-            (Some(fid), fvd)
+            // FVD of the first h frames of every rollout, for each horizon the rollouts reach.
+            let mut fvd_at = BTreeMap::new();
+            for h in FVD_HORIZONS.into_iter().filter(|&h| h <= a.frames) {
+                let head = |clips: &[Vec<RgbImage>]| clips.iter().map(|c| c[..h].to_vec()).collect::<Vec<_>>();
+                let v = match h == a.frames {
+                    true => fvd.context("FVD of the full rollouts")?,
+                    false => dw_metrics::fvd(&head(&gen_clips), &head(&true_clips), &opts, &mut |_| {})?,
+                };
+                fvd_at.insert(h.to_string(), v);
+            }
+            (Some(fid), fvd, fvd_at)
         }
-        false => (None, None),
+        false => (None, None, BTreeMap::new()),
     };
     let mut paths_out = BTreeMap::new();
     for k in &kinds {
@@ -284,6 +310,7 @@ pub fn run(a: EvalWorldArgs) -> Result<()> {
         paths: paths_out,
         fid,
         fvd,
+        fvd_at,
         planning: (plans > 0).then(|| PlanningReport {
             rollouts: plans,
             l2_m: horizon_map(&l2),
@@ -291,12 +318,7 @@ pub fn run(a: EvalWorldArgs) -> Result<()> {
             logged_collision_rate: logged_hits as f64 / plans as f64,
         }),
     };
-    if a.json {
-        super::print_json(&report)?;
-    } else {
-        print_report(&report);
-    }
-    Ok(())
+    Ok(report)
 }
 
 fn print_report(r: &WorldReport) {
@@ -318,6 +340,10 @@ fn print_report(r: &WorldReport) {
     println!("  all paths  {:>7.2}  {:.3}", r.psnr, r.ssim);
     if let Some(fid) = r.fid {
         println!("  FID {fid:.1} (generated vs true frames), FVD {} (generated vs true clips)", r.fvd.map_or("-".into(), |v| format!("{v:.1}")));
+        let at: Vec<String> = r.fvd_at.iter().map(|(h, v)| format!("{h} frames {v:.1}")).collect();
+        if !at.is_empty() {
+            println!("  FVD by horizon: {}", at.join(", "));
+        }
     }
     if let Some(pl) = &r.planning {
         let l2: Vec<String> = pl.l2_m.iter().map(|(h, e)| format!("{h} {e:.2} m")).collect();

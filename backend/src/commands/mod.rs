@@ -4,6 +4,7 @@ mod batches;
 mod bench;
 mod data;
 mod eval;
+mod eval_all;
 mod eval_world;
 mod motion;
 mod generate;

@@ -85,7 +85,19 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
             cfg = cfg.per_frame();
         }
         let train = TrainConfig { lr: a.lr, total_steps: a.steps, seed: a.seed, ..TrainConfig::default() };
-        Trainer::new(&cfg, &train, &device)?
+        match (&a.init_from, a.init_step) {
+            (Some(w), Some(step)) => {
+                let tr = Trainer::warm_start(w, &train, step, a.rewarm, &device)
+                    .with_context(|| format!("--init-from {}", w.display()))?;
+                let diff = tr.config().differences(&cfg);
+                if !diff.is_empty() {
+                    bail!("--init-from {}: not a {} tokenizer{}: {}", w.display(), a.preset, if a.no_temporal { " (--no-temporal)" } else { "" }, diff.join(", "));
+                }
+                eprintln!("warm start from {} at step {step} (fresh optimizer moments)", w.display());
+                tr
+            }
+            _ => Trainer::new(&cfg, &train, &device)?,
+        }
     };
     let cfg = tr.config().clone();
     let total = tr.train_config().total_steps;
@@ -144,7 +156,9 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
     }
     bar.finish();
     if tr.steps_done() < total {
-        eprintln!("stopped at step {} of {total} (--until); continue with --resume", tr.steps_done());
+        let snapshot = a.out.join(format!("tokenizer-f16-step{}.safetensors", tr.steps_done()));
+        tr.export(&snapshot, DType::F16)?;
+        eprintln!("stopped at step {} of {total} (--until): {}; continue with --resume", tr.steps_done(), snapshot.display());
         return Ok(());
     }
     let export = a.out.join("tokenizer-f16.safetensors");

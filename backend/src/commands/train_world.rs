@@ -91,7 +91,17 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         cfg.balanced_attention = !a.no_balanced_attention;
         cfg.rms.enabled = !a.no_rms;
         let train = TrainConfig { lr: a.lr, min_lr: a.lr / 10.0, warmup_steps: a.warmup, total_steps: a.steps, seed: a.seed, ..TrainConfig::default() };
-        Trainer::<M>::new(&cfg, train, &device)?
+        match &a.init_from {
+            Some(w) => {
+                let tr = Trainer::<M>::warm_start(w, train, a.rewarm, &device).with_context(|| format!("--init-from {}", w.display()))?;
+                if tr.model().config() != &cfg {
+                    bail!("--init-from {}: its config differs from --preset {} with these flags on this token cache", w.display(), a.preset);
+                }
+                eprintln!("warm start from {} at step {} (fresh optimizer moments)", w.display(), tr.steps_done());
+                tr
+            }
+            None => Trainer::<M>::new(&cfg, train, &device)?,
+        }
     };
     let cfg = tr.model().config().clone();
     cache.manifest().check_model(&cfg)?;

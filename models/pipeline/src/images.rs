@@ -21,7 +21,7 @@ pub(crate) fn frames_to_tensor(frames: &[RgbImage], height: u32, width: u32, dev
 }
 
 /// (B, 3, H, W) values in [-1, 1] (clamped) -> B RGB frames.
-pub(crate) fn tensor_to_frames(t: &Tensor) -> Result<Vec<RgbImage>> {
+pub fn tensor_to_frames(t: &Tensor) -> Result<Vec<RgbImage>> {
     let (b, c, h, w) = t.dims4()?;
     if c != 3 {
         bail!("decoded frames must have 3 channels, got shape {:?}", t.shape());

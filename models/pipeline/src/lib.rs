@@ -39,6 +39,7 @@ pub use pipeline::{
     files_exist, tiny_tokenizer_config, tiny_world_config, write_random_checkpoint, PathTokens, Pipeline, PipelineInfo,
     PipelineSource, TOKENIZER_FILE, WORLD_FILE,
 };
+pub use images::tensor_to_frames;
 pub use rollout::{AttentionWeights, BranchOutput, BranchPlan, PipelineRollout, RolloutSettings, StepOutput};
 
 // What users of the pipeline name in its API, so they need no direct dependency.

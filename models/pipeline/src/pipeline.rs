@@ -235,6 +235,16 @@ impl Pipeline {
         FrameSize { height: c.image_height as u32, width: c.image_width as u32 }
     }
 
+    /// The world model.
+    pub fn world(&self) -> &DrivingWorld {
+        &self.world
+    }
+
+    /// The video tokenizer.
+    pub fn tokenizer(&self) -> &VideoTokenizer {
+        &self.tokenizer
+    }
+
     /// The world model's config (grid, vocabularies, context frames, layers, heads).
     pub fn world_config(&self) -> &WorldModelConfig {
         self.world.config()
@@ -248,14 +258,6 @@ impl Pipeline {
     /// The pose tokenizer (dw-data default bins).
     pub fn pose_tokenizer(&self) -> &PoseTokenizer {
         &self.poses
-    }
-
-    pub(crate) fn world(&self) -> &DrivingWorld {
-        &self.world
-    }
-
-    pub(crate) fn tokenizer(&self) -> &VideoTokenizer {
-        &self.tokenizer
     }
 
     pub(crate) fn device(&self) -> &Device {

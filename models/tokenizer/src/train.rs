@@ -249,6 +249,22 @@ struct TrainerState {
     step: usize,
     adam_t: usize,
     usage_ema: Vec<f64>,
+    #[serde(default)]
+    rewarm: Option<Rewarm>,
+}
+
+/// A learning-rate ramp after a warm start: fresh Adam moments take full-size steps at
+/// first, so the schedule's rate is scaled up linearly over `steps` steps from `from`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct Rewarm {
+    from: usize,
+    steps: usize,
+}
+
+impl Rewarm {
+    fn factor(&self, step: usize) -> f64 {
+        ((step.saturating_sub(self.from) + 1) as f64 / self.steps.max(1) as f64).min(1.0)
+    }
 }
 
 /// Owns the variables, the model built on them and the optimiser state.
@@ -261,6 +277,7 @@ pub struct Trainer {
     step: usize,
     /// Running average of how often each code is used per step.
     usage_ema: Vec<f64>,
+    rewarm: Option<Rewarm>,
 }
 
 impl Trainer {
@@ -277,7 +294,35 @@ impl Trainer {
             train: train.clone(),
             step: 0,
             usage_ema: Vec::new(),
+            rewarm: None,
         })
+    }
+
+    /// Continues from exported weights (e.g. the shipped f16 file) at schedule position
+    /// `step`, for when the exact checkpoint is lost: weights, schedule and batch order
+    /// carry over; the Adam moments start from zero, so the learning rate ramps back up
+    /// over `rewarm_steps`, and every code starts at the uniform usage rate (a grace
+    /// period before restarts judge it).
+    pub fn warm_start(weights: &Path, train: &TrainConfig, step: usize, rewarm_steps: usize, device: &Device) -> Result<Self> {
+        let cfg = checkpoint::read_config(weights)?
+            .with_context(|| format!("{}: no tokenizer config in its metadata", weights.display()))?;
+        if step >= train.total_steps {
+            bail!("cannot warm-start at step {step}: the schedule ends at step {}", train.total_steps);
+        }
+        let mut tr = Self::new(&cfg, train, device)?;
+        tr.load_weights(&checkpoint::load_tensors(weights, &cfg, device)?)?;
+        tr.step = step;
+        tr.usage_ema = vec![1.0; cfg.codebook_size];
+        tr.rewarm = Some(Rewarm { from: step, steps: rewarm_steps });
+        Ok(tr)
+    }
+
+    fn load_weights(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
+        for (name, var) in self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.iter() {
+            let t = tensors.get(name).with_context(|| format!("checkpoint lacks {name}"))?;
+            var.set(&t.to_dtype(var.dtype())?)?;
+        }
+        Ok(())
     }
 
     pub fn model(&self) -> &VideoTokenizer {
@@ -341,7 +386,7 @@ impl Trainer {
             true => self.train.grad_clip / grad_norm,
             false => 1.0,
         };
-        let lr = self.train.lr_at(self.step);
+        let lr = self.train.lr_at(self.step) * self.rewarm.map_or(1.0, |r| r.factor(self.step));
         self.opt.step(&grads, lr, scale, &self.train)?;
         let t_opt = start.elapsed().as_secs_f64() * 1e3;
         self.step += 1;
@@ -440,6 +485,7 @@ impl Trainer {
             step: self.step,
             adam_t: self.opt.t,
             usage_ema: self.usage_ema.clone(),
+            rewarm: self.rewarm,
         };
         std::fs::write(dir.join("trainer.json"), serde_json::to_string_pretty(&state)?)?;
         Ok(())
@@ -453,17 +499,14 @@ impl Trainer {
         let state: TrainerState =
             serde_json::from_str(&json).with_context(|| format!("{}: invalid trainer.json", dir.display()))?;
         let mut tr = Self::new(&state.config, &state.train, device)?;
-        let tensors = checkpoint::load_tensors(&dir.join("model.safetensors"), &state.config, device)?;
-        for (name, var) in tr.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.iter() {
-            let t = tensors.get(name).with_context(|| format!("checkpoint lacks {name}"))?;
-            var.set(&t.to_dtype(var.dtype())?)?;
-        }
+        tr.load_weights(&checkpoint::load_tensors(&dir.join("model.safetensors"), &state.config, device)?)?;
         let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
             .with_context(|| format!("reading {}", dir.join("optimizer.safetensors").display()))?;
         tr.opt.load_moments(&moments)?;
         tr.opt.t = state.adam_t;
         tr.step = state.step;
         tr.usage_ema = state.usage_ema;
+        tr.rewarm = state.rewarm;
         Ok(tr)
     }
 
@@ -528,6 +571,32 @@ mod tests {
         assert!(s.grad_norm > 1e-3);
         let w = tr.model().codebook().flatten_all()?.to_vec1::<f32>()?;
         assert!(w.iter().all(|v| v.is_finite()));
+        Ok(())
+    }
+
+    #[test]
+    fn warm_start_keeps_the_weights_and_ramps_the_rate() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let tc = tiny_train();
+        let mut a = Trainer::new(&cfg, &tc, &Device::Cpu)?;
+        for i in 0..3 {
+            a.step(&clip(20 + i)?)?;
+        }
+        let path = std::env::temp_dir().join(format!("dw-tokenizer-test-{}-warm.safetensors", std::process::id()));
+        a.export(&path, DType::F32)?;
+        let mut b = Trainer::warm_start(&path, &tc, 3, 4, &Device::Cpu)?;
+        assert_eq!(b.steps_done(), 3);
+        let x = clip(30)?;
+        let eval = |t: &Trainer| -> Result<f64> { Ok(evaluate(t.model(), std::slice::from_ref(&x))?.psnr) };
+        assert_eq!(eval(&a)?, eval(&b)?, "the warm start has the exported weights");
+        let s = b.step(&x)?;
+        assert!((s.lr - tc.lr_at(3) / 4.0).abs() < 1e-12, "first rate is a quarter of the schedule's: {}", s.lr);
+        for _ in 0..3 {
+            b.step(&x)?;
+        }
+        assert_eq!(b.step(&x)?.lr, tc.lr_at(7), "after the ramp the schedule's own rate");
+        assert!(Trainer::warm_start(&path, &tc, 100, 4, &Device::Cpu).is_err(), "past the schedule's end");
+        std::fs::remove_file(&path)?;
         Ok(())
     }
 

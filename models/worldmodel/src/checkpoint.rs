@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::WorldModelConfig;
 use crate::init::seeded_var_builder;
 use crate::optim::AdamW;
-use crate::train::{TrainConfig, Trainer, WorldModel};
+use crate::train::{Rewarm, TrainConfig, Trainer, WorldModel};
 
 /// Version of the checkpoint layout.
 pub const FORMAT_VERSION: u32 = 1;
@@ -49,6 +49,8 @@ pub struct TrainerState {
     pub rng_seed: String,
     pub rng_stream: u64,
     pub rng_word_pos: String,
+    #[serde(default)]
+    pub rewarm: Option<Rewarm>,
 }
 
 fn sorted_vars(varmap: &VarMap) -> Result<Vec<(String, Tensor)>> {
@@ -187,6 +189,7 @@ impl<M: WorldModel> Trainer<M> {
             rng_seed: self.rng.get_seed().iter().map(|b| format!("{b:02x}")).collect(),
             rng_stream: self.rng.get_stream(),
             rng_word_pos: self.rng.get_word_pos().to_string(),
+            rewarm: self.rewarm,
         };
         std::fs::write(dir.join("trainer.json"), serde_json::to_string_pretty(&trainer)?)?;
         Ok(())
@@ -213,7 +216,29 @@ impl<M: WorldModel> Trainer<M> {
         let mut rng = ChaCha8Rng::from_seed(seed);
         rng.set_stream(state.rng_stream);
         rng.set_word_pos(state.rng_word_pos.parse::<u128>().context("bad rng_word_pos")?);
-        Ok(Self { model, varmap, opt, cfg: state.train, step: state.meta.step, rng })
+        Ok(Self { model, varmap, opt, cfg: state.train, step: state.meta.step, rng, rewarm: state.rewarm })
+    }
+
+    /// Continues from exported weights (e.g. the shipped f16 file, whose metadata names
+    /// the step it reached), for when the exact checkpoint is lost: the weights and the
+    /// schedule position carry over; Adam moments start from zero, so the learning rate
+    /// ramps back up over `rewarm_steps`, and the RMS stream restarts from `cfg.seed`
+    /// offset by the step.
+    pub fn warm_start(weights: impl AsRef<Path>, cfg: TrainConfig, rewarm_steps: usize, device: &Device) -> Result<Self> {
+        use rand::SeedableRng;
+        let weights = weights.as_ref();
+        let what = weights.display().to_string();
+        let (meta, tensors) = read_tensors(weights, device)?;
+        let meta = meta.ok_or_else(|| anyhow::anyhow!("{what} has no {META_KEY} metadata"))?;
+        if meta.step >= cfg.total_steps {
+            bail!("{what} is at step {}, past the schedule's end ({})", meta.step, cfg.total_steps);
+        }
+        cfg.validate()?;
+        let (model, varmap) = model_from::<M>(&meta, &tensors, device, &what)?;
+        let opt = AdamW::new(&varmap, cfg.adamw)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (meta.step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        rng.set_stream(1);
+        Ok(Self { model, varmap, opt, cfg, step: meta.step, rng, rewarm: Some(Rewarm { from: meta.step, steps: rewarm_steps }) })
     }
 
     /// Writes the weights as one f16 safetensors file with the config in its metadata

@@ -251,9 +251,15 @@ impl Gpt2Baseline {
             bail!("the GPT-2 baseline only has AttentionKind::Gpt2, got {:?}", request.kind);
         }
         request.check(&self.cfg, self.cfg.depth())?;
-        let (_h, w) = self.hidden(tokens, Pass::Infer, Some(request.layer))?;
-        let w = w.ok_or_else(|| anyhow::anyhow!("attention was not captured"))?;
-        Ok(w.i((.., request.head))?)
+        Ok(self.attention_heads(tokens, request.layer)?.i((.., request.head))?)
+    }
+
+    /// All heads of one layer's full causal attention: (B, H, T*S, T*S).
+    pub fn attention_heads(&self, tokens: &Tensor, layer: usize) -> Result<Tensor> {
+        check_tokens(&self.cfg, tokens, 1)?;
+        AttentionRequest { kind: AttentionKind::Gpt2, layer, head: 0 }.check(&self.cfg, self.cfg.depth())?;
+        let (_h, w) = self.hidden(tokens, Pass::Infer, Some(layer))?;
+        w.ok_or_else(|| anyhow::anyhow!("attention was not captured"))
     }
 
     /// Causal bias of a chunk of `l` new tokens after `past` cached ones: (1, l, past+l).

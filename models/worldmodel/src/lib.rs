@@ -20,6 +20,8 @@
 //! | pre-tokenized dataset (codes + pose tokens) | [`token_cache`] |
 //! | trainer, AdamW with resumable moments, checkpoints | [`train`], [`optim`], [`checkpoint`] |
 //! | speed measurements for the CLI | [`bench`] |
+//! | computed FLOPs and cache bytes per frame (Fig. 6) | [`cost`] |
+//! | attention dilution: pose-token share per layer (Fig. 3) | [`dilution`] |
 //!
 //! Choices the paper leaves open or that differ from the authors' release:
 //! - Positions: learned slot embeddings for phi / v and learned factorised 2D embeddings
@@ -58,6 +60,8 @@ pub mod bench;
 pub mod cache;
 pub mod checkpoint;
 pub mod config;
+pub mod cost;
+pub mod dilution;
 pub mod gpt2;
 mod init;
 mod internal_frame;

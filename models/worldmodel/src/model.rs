@@ -161,6 +161,18 @@ impl DrivingWorld {
         })
     }
 
+    /// The same weights with balanced attention switched on or off (it has no weights of
+    /// its own, only the logit biases): the inference-time half of the Fig. 3 comparison.
+    pub fn with_balanced_attention(&self, on: bool) -> Result<Self> {
+        let cfg = WorldModelConfig { balanced_attention: on, ..self.cfg.clone() };
+        Ok(Self {
+            fusion_bias: AttnBias::fixed(fusion_bias(&cfg, self.dtype, &self.device)?),
+            internal_bias: AttnBias::fixed(internal_bias(&cfg, self.dtype, &self.device)?),
+            cfg,
+            ..self.clone()
+        })
+    }
+
     /// The config the model was built from.
     pub fn config(&self) -> &WorldModelConfig {
         &self.cfg
@@ -267,20 +279,28 @@ impl DrivingWorld {
     /// tokens: temporal (B, S, T-1, T-1) [query frame, key frame per token position],
     /// fusion (B, T-1, S, S), internal (B, T-1, S, S) [query, key inside the predicted frame].
     pub fn attention(&self, tokens: &Tensor, request: AttentionRequest) -> Result<Tensor> {
+        request.check(&self.cfg, usize::MAX)?; // the head; attention_heads checks the layer
+        let w = self.attention_heads(tokens, request.kind, request.layer)?;
+        Ok(w.i((.., .., request.head))?.contiguous()?)
+    }
+
+    /// All heads of one layer's attention in a teacher-forced forward: temporal
+    /// (B, S, H, T-1, T-1), fusion and internal (B, T-1, H, S, S).
+    pub fn attention_heads(&self, tokens: &Tensor, kind: AttentionKind, layer: usize) -> Result<Tensor> {
         let dims = check_tokens(&self.cfg, tokens, 2)?;
-        let layers = match request.kind {
+        let layers = match kind {
             AttentionKind::Temporal | AttentionKind::Fusion => self.cfg.n_next_frame_layers,
             AttentionKind::Internal => self.cfg.n_internal_layers,
             AttentionKind::Gpt2 => bail!("the Gpt2 attention kind belongs to the GPT-2 baseline"),
         };
+        let request = AttentionRequest { kind, layer, head: 0 };
         request.check(&self.cfg, layers)?;
         let (_h, captured) = self.hidden(tokens, self.cfg.context_frames, Pass::Infer, Some(request))?;
-        let w = captured.ok_or_else(|| anyhow::anyhow!("attention {request:?} was not captured"))?;
-        let w = w.i((.., request.head))?; // (N, Lq, Lk)
-        let (s, t) = (self.cfg.frame_tokens(), dims.t - 1);
-        Ok(match request.kind {
-            AttentionKind::Temporal => w.reshape((dims.b, s, t, t))?,
-            _ => w.reshape((dims.b, t, s, s))?,
+        let w = captured.ok_or_else(|| anyhow::anyhow!("attention {request:?} was not captured"))?; // (N, H, Lq, Lk)
+        let (s, t, h) = (self.cfg.frame_tokens(), dims.t - 1, self.cfg.n_head);
+        Ok(match kind {
+            AttentionKind::Temporal => w.reshape((dims.b, s, h, t, t))?,
+            _ => w.reshape((dims.b, t, h, s, s))?,
         })
     }
 

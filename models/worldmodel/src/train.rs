@@ -157,6 +157,22 @@ pub struct Trainer<M: WorldModel = DrivingWorld> {
     pub(crate) cfg: TrainConfig,
     pub(crate) step: usize,
     pub(crate) rng: ChaCha8Rng,
+    /// Set after a warm start: the learning-rate ramp over fresh Adam moments.
+    pub(crate) rewarm: Option<Rewarm>,
+}
+
+/// A learning-rate ramp after a warm start (fresh Adam moments take full-size steps at
+/// first): the schedule's rate is scaled linearly up over `steps` steps from `from`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Rewarm {
+    pub from: usize,
+    pub steps: usize,
+}
+
+impl Rewarm {
+    pub fn factor(&self, step: usize) -> f64 {
+        ((step.saturating_sub(self.from) + 1) as f64 / self.steps.max(1) as f64).min(1.0)
+    }
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
@@ -175,7 +191,7 @@ impl<M: WorldModel> Trainer<M> {
         // The RMS stream is separate from the init stream.
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         rng.set_stream(1);
-        Ok(Self { model, varmap, opt, cfg, step: 0, rng })
+        Ok(Self { model, varmap, opt, cfg, step: 0, rng, rewarm: None })
     }
 
     /// One optimisation step on a (B, T, S) u32 batch, 2 <= T <= context_frames + 1.
@@ -191,7 +207,7 @@ impl<M: WorldModel> Trainer<M> {
             bail!("step {}: gradient norm is {grad_norm} (loss {})", self.step, scalar(&parts.loss)?);
         }
         let clip = if self.cfg.grad_clip > 0.0 && grad_norm > self.cfg.grad_clip { self.cfg.grad_clip / grad_norm } else { 1.0 };
-        let lr = self.cfg.lr_at(self.step);
+        let lr = self.cfg.lr_at(self.step) * self.rewarm.map_or(1.0, |r| r.factor(self.step));
         self.opt.step(&grads, lr, clip)?;
         self.step += 1;
         let ms = start.elapsed().as_secs_f64() * 1e3;

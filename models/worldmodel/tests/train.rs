@@ -135,6 +135,32 @@ fn checkpoint_resume_is_exact_and_exports_load_back() {
 }
 
 #[test]
+fn warm_start_from_an_export_continues_the_schedule_with_a_ramp() {
+    let cfg = WorldModelConfig::tiny();
+    let path = std::env::temp_dir().join(format!("dw-wm-warm-{}.safetensors", std::process::id()));
+    let mut a = Trainer::<DrivingWorld>::new(&cfg, quick(), &Device::Cpu).unwrap();
+    for i in 0..3 {
+        a.step(&common::tokens(&cfg, 2, 3, 200 + i)).unwrap();
+    }
+    a.export_f16(&path).unwrap();
+    let mut b = Trainer::<DrivingWorld>::warm_start(&path, quick(), 4, &Device::Cpu).unwrap();
+    assert_eq!(b.steps_done(), 3, "the step comes from the export's metadata");
+    let probe = common::tokens(&cfg, 1, 3, 9);
+    let diff = common::max_diff(&a.model().logits(&probe).unwrap().image, &b.model().logits(&probe).unwrap().image);
+    assert!(diff < 2e-2, "the f16 weights: {diff}");
+    let rates: Vec<f64> = (0..5).map(|i| b.step(&common::tokens(&cfg, 2, 3, 300 + i)).unwrap().lr).collect();
+    let sched = quick();
+    for (k, lr) in rates.iter().enumerate() {
+        let want = sched.lr_at(3 + k) * ((k + 1) as f64 / 4.0).min(1.0);
+        assert!((lr - want).abs() < 1e-15, "step {}: {lr} vs {want}", 3 + k);
+    }
+    let short = TrainConfig { total_steps: 3, ..quick() };
+    let err = Trainer::<DrivingWorld>::warm_start(&path, short, 4, &Device::Cpu).err().unwrap().to_string();
+    assert!(err.contains("past the schedule"), "{err}");
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
 fn bad_checkpoints_give_clear_errors() {
     let cfg = WorldModelConfig::tiny();
     let dir = std::env::temp_dir().join(format!("dw-wm-bad-{}", std::process::id()));

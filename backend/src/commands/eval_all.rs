@@ -1,0 +1,359 @@
+//! `drivingworld eval all`: the paper's results on the bundled world, from one command,
+//! written as a report (README.md + results.json + PNG plots) into a folder.
+//!
+//! 1. Tokenizer (Table 1): temporal-aware vs per-frame tokenizer, FID / FVD / PSNR / SSIM.
+//! 2. Controllability, path following and planning (Table 2): `eval world` on the model.
+//! 3. Ablation (Table 3): FVD at 10 / 25 / 40 frames for each `--variant` checkpoint.
+//! 4. Compute (Fig. 6): FLOPs and cache memory per frame against context length, computed
+//!    from the config and measured, DrivingWorld vs GPT-2.
+//! 5. Attention dilution (Fig. 3): the pose tokens' share of image-token attention per
+//!    layer, with balanced attention as trained and switched at inference, and for the
+//!    GPT-2 baseline when its weights are given.
+//!
+//! Sections whose inputs are missing (no per-frame tokenizer, no variants) say so in the
+//! report instead of being left out silently.
+
+use super::eval::{quality, TokenizerQuality};
+use super::eval_world::{evaluate, WorldReport, FVD_HORIZONS};
+use super::train::open_split;
+use crate::cli::{EvalAllArgs, EvalWorldArgs};
+use crate::plot::{line_plot, Series};
+use crate::progress::Progress;
+use anyhow::{ensure, Context, Result};
+use candle_core::Device;
+use dw_pipeline::Pipeline;
+use dw_worldmodel::dilution::{drivingworld_pose_share, gpt2_pose_share, PoseShare};
+use dw_worldmodel::{cost, Gpt2Baseline};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Sizes of the quick (CI smoke) and full runs.
+struct Plan {
+    tokenizer_clips: usize,
+    tokenizer_frames: usize,
+    world_clips: usize,
+    world_frames: usize,
+    dilution_clips: usize,
+    sweep_frames: usize,
+}
+
+impl Plan {
+    fn new(quick: bool) -> Self {
+        match quick {
+            true => Plan { tokenizer_clips: 2, tokenizer_frames: 10, world_clips: 2, world_frames: 10, dilution_clips: 1, sweep_frames: 1 },
+            false => Plan { tokenizer_clips: 40, tokenizer_frames: 16, world_clips: 30, world_frames: 40, dilution_clips: 4, sweep_frames: 3 },
+        }
+    }
+}
+
+#[derive(Debug, Serialize)]
+struct ComputeRow {
+    context: usize,
+    ours_gflop: f64,
+    gpt2_gflop: f64,
+    ours_cache_mb: f64,
+    gpt2_cache_mb: f64,
+    ours_ms: f64,
+    gpt2_ms: f64,
+    ours_measured_cache_mb: f64,
+    gpt2_measured_cache_mb: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct DilutionTable {
+    /// Series name -> one share per layer.
+    series: BTreeMap<String, Vec<PoseShare>>,
+    clips: usize,
+    frames: usize,
+}
+
+#[derive(Debug, Serialize)]
+struct AllReport {
+    quick: bool,
+    model: String,
+    tokenizer: BTreeMap<String, TokenizerQuality>,
+    world: WorldReport,
+    ablation: BTreeMap<String, BTreeMap<String, f64>>,
+    compute: Vec<ComputeRow>,
+    dilution: DilutionTable,
+    commands: Vec<String>,
+}
+
+/// The model the report is about: `--checkpoint`, else the shipped weights, else tiny random.
+/// Returns the pipeline, its folder (None for the tiny model) and a name for the report.
+fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, String)> {
+    let dir = checkpoint.map(Path::to_path_buf).unwrap_or_else(crate::server::default_weights_dir);
+    if checkpoint.is_some() || dw_pipeline::files_exist(&dir) {
+        let p = Pipeline::load(&dir, &Device::Cpu).with_context(|| format!("checkpoint {}", dir.display()))?;
+        let name = dir.display().to_string();
+        return Ok((p, Some(dir), name));
+    }
+    Ok((Pipeline::tiny_random(0)?, None, "tiny random model (no trained weights shipped)".into()))
+}
+
+fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, planning: bool) -> EvalWorldArgs {
+    EvalWorldArgs {
+        checkpoint,
+        data: a.data.clone(),
+        split: "test".into(),
+        clips: plan.world_clips,
+        context: 10,
+        frames: plan.world_frames,
+        paths: "straight,left,right,lane,stop".into(),
+        planning,
+        distribution: a.distribution,
+        motion: a.motion.clone(),
+        temperature: 1.0,
+        top_k: 0,
+        top_p: 1.0,
+        seed: a.seed,
+        supersample: 2,
+        json: false,
+    }
+}
+
+/// Test-split clips as (B, T, S) tokens for the attention measurements.
+fn test_tokens(p: &Pipeline, data: &Path, clips: usize) -> Result<candle_core::Tensor> {
+    let split = open_split(data, "test")?;
+    let frames = p.world_config().context_frames + 1;
+    let n = clips.min(split.len());
+    ensure!(n > 0, "{}: the test split has no clips", data.display());
+    let mut rows = Vec::new();
+    for c in 0..n {
+        let len = split.clip_len(c)?.min(frames);
+        let clip = split.read_window(c, 0, len)?;
+        rows.push(p.tokenize_context(&clip.frames, &clip.poses)?);
+    }
+    let t = rows.iter().map(Vec::len).min().unwrap_or(0);
+    ensure!(t >= 2, "test clips need at least 2 frames");
+    let rows: Vec<_> = rows.into_iter().map(|mut r| {
+        r.truncate(t);
+        r
+    }).collect();
+    dw_worldmodel::tokens::tokens_from_frames(p.world_config(), &rows, &Device::Cpu)
+}
+
+pub fn run(a: EvalAllArgs) -> Result<()> {
+    let plan = Plan::new(a.quick);
+    // Bad variants fail before any work is done.
+    let mut variants = Vec::new();
+    for v in &a.variant {
+        let (name, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected NAME=DIR"))?;
+        ensure!(!name.is_empty() && name != "full", "--variant `{v}`: the name must be non-empty and not `full`");
+        let p = Pipeline::load(dir, &Device::Cpu).with_context(|| format!("--variant {v}"))?;
+        variants.push((name.to_string(), PathBuf::from(dir), p));
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let (pipe, model_dir, model_name) = pipeline(a.checkpoint.as_deref())?;
+    let tok_file = model_dir.as_ref().map(|d| d.join(dw_pipeline::TOKENIZER_FILE));
+    let mut commands = vec![format!(
+        "drivingworld eval all --data {} --out {}{}{}",
+        a.data.display(),
+        a.out.display(),
+        if a.quick { " --quick" } else { "" },
+        a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()))
+    )];
+
+    // 1. Tokenizer.
+    eprintln!("[1/5] tokenizer quality");
+    let split = open_split(&a.data, "test")?;
+    let clips = plan.tokenizer_clips.min(split.len());
+    let frames = (0..clips).map(|c| split.clip_len(c)).collect::<Result<Vec<_>, _>>()?.into_iter().min().unwrap_or(0).min(plan.tokenizer_frames);
+    ensure!(frames >= 2, "{}: test clips are too short for the tokenizer table", a.data.display());
+    let mut tokenizer = BTreeMap::new();
+    let n_tok = 1 + a.per_frame_tokenizer.is_some() as usize;
+    let bar = Progress::new((clips * n_tok) as u64, "clips");
+    let tok_path = tok_file.clone().unwrap_or_else(|| PathBuf::from("(tiny random)"));
+    tokenizer.insert("temporal".to_string(), quality(pipe.tokenizer(), tok_path, &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
+    if let Some(pf) = &a.per_frame_tokenizer {
+        let m = dw_tokenizer::load_with_stored_config(pf, &Device::Cpu).with_context(|| format!("--per-frame-tokenizer {}", pf.display()))?;
+        ensure!(!m.config().temporal, "--per-frame-tokenizer {}: this tokenizer has temporal layers", pf.display());
+        tokenizer.insert("per_frame".to_string(), quality(&m, pf.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
+    }
+    bar.finish();
+
+    // 2. World model: controllability, path following, planning.
+    eprintln!("[2/5] controllability, path following, planning");
+    let world = evaluate(&world_args(&a, a.checkpoint.clone(), &plan, true))?;
+
+    // 3. Ablation variants (the main model is the `full` row).
+    eprintln!("[3/5] ablation variants");
+    let mut ablation = BTreeMap::new();
+    ablation.insert("full".to_string(), world.fvd_at.clone());
+    for (name, dir, _) in &variants {
+        let r = evaluate(&world_args(&a, Some(dir.clone()), &plan, false)).with_context(|| format!("--variant {name}"))?;
+        ablation.insert(name.clone(), r.fvd_at);
+    }
+
+    // 4. Compute per frame against context length.
+    eprintln!("[4/5] compute per frame");
+    let cfg = pipe.world_config().clone();
+    let contexts: Vec<usize> = match a.quick {
+        true => vec![1, cfg.context_frames],
+        false => (1..=cfg.context_frames).collect(),
+    };
+    let ours: dw_worldmodel::DrivingWorld = dw_worldmodel::bench::random_model(&cfg, 0, &Device::Cpu)?;
+    let gpt2: Gpt2Baseline = dw_worldmodel::bench::random_model(&cfg, 0, &Device::Cpu)?;
+    let measured = dw_worldmodel::bench::bench_context_sweep(&ours, &gpt2, &contexts, plan.sweep_frames)?;
+    let compute: Vec<ComputeRow> = measured
+        .iter()
+        .map(|m| {
+            let (o, g) = (cost::drivingworld(&cfg, m.context), cost::gpt2(&cfg, m.context));
+            ComputeRow {
+                context: m.context,
+                ours_gflop: o.flops / 1e9,
+                gpt2_gflop: g.flops / 1e9,
+                ours_cache_mb: o.cache_bytes as f64 / 1e6,
+                gpt2_cache_mb: g.cache_bytes as f64 / 1e6,
+                ours_ms: m.ours_ms,
+                gpt2_ms: m.gpt2_ms,
+                ours_measured_cache_mb: m.ours_cache_bytes as f64 / 1e6,
+                gpt2_measured_cache_mb: m.gpt2_cache_bytes as f64 / 1e6,
+            }
+        })
+        .collect();
+
+    // 5. Attention dilution on test clips.
+    eprintln!("[5/5] attention dilution");
+    let tokens = test_tokens(&pipe, &a.data, plan.dilution_clips)?;
+    let trained_ba = cfg.balanced_attention;
+    let model = pipe.world();
+    let mut series = BTreeMap::new();
+    let label = |on: bool, how: &str| format!("{} ({how})", if on { "with BA" } else { "without BA" });
+    series.insert(label(trained_ba, "as trained"), drivingworld_pose_share(model, &tokens)?);
+    series.insert(label(!trained_ba, "switched at inference"), drivingworld_pose_share(&model.with_balanced_attention(!trained_ba)?, &tokens)?);
+    for (name, _, p) in &variants {
+        if p.world_config().balanced_attention != trained_ba {
+            series.insert(format!("{} (variant {name})", label(!trained_ba, "trained")), drivingworld_pose_share(p.world(), &tokens)?);
+        }
+    }
+    if let Some(g) = &a.gpt2 {
+        let m: Gpt2Baseline = dw_worldmodel::load_model(g, &Device::Cpu).with_context(|| format!("--gpt2 {}", g.display()))?;
+        ensure!(m.config().frame_tokens() == cfg.frame_tokens(), "--gpt2 {}: not trained on this model's token grid", g.display());
+        series.insert("GPT-2 baseline".into(), gpt2_pose_share(&m, &tokens)?);
+    }
+    let dims = tokens.dims3()?;
+    let dilution = DilutionTable { series, clips: dims.0, frames: dims.1 };
+
+    commands.push(format!("drivingworld eval world --data {} --clips {} --frames {} --json", a.data.display(), plan.world_clips, plan.world_frames));
+    if let Some(t) = &tok_file {
+        let pf = a.per_frame_tokenizer.as_ref().map_or(String::new(), |p| format!(" --checkpoint {}", p.display()));
+        commands.push(format!("drivingworld eval tokenizer --checkpoint {}{pf} --data {} --clips {clips} --frames {frames} --json", t.display(), a.data.display()));
+    }
+    let report = AllReport { quick: a.quick, model: model_name, tokenizer, world, ablation, compute, dilution, commands };
+    std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
+    write_plots(&report, &a.out)?;
+    std::fs::write(a.out.join("README.md"), markdown(&report))?;
+    if a.json {
+        super::print_json(&report)?;
+    } else {
+        println!("report: {}", a.out.join("README.md").display());
+    }
+    Ok(())
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("-".into(), |v| format!("{v:.digits$}"))
+}
+
+fn write_plots(r: &AllReport, out: &Path) -> Result<()> {
+    let pts = |f: &dyn Fn(&ComputeRow) -> f64| r.compute.iter().map(|c| (c.context as f64, f(c))).collect::<Vec<_>>();
+    let (om, gm) = (pts(&|c| c.ours_ms), pts(&|c| c.gpt2_ms));
+    line_plot(&out.join("compute_ms.png"), "time per generated frame", "context frames", "ms", &[Series { name: "DrivingWorld", points: &om }, Series { name: "GPT-2", points: &gm }], false)?;
+    let (of, gf) = (pts(&|c| c.ours_gflop), pts(&|c| c.gpt2_gflop));
+    line_plot(&out.join("compute_gflop.png"), "computed GFLOP per generated frame", "context frames", "GFLOP", &[Series { name: "DrivingWorld", points: &of }, Series { name: "GPT-2", points: &gf }], false)?;
+    let curves: Vec<(String, Vec<(f64, f64)>)> = r.world.paths.iter().map(|(k, p)| (k.clone(), p.psnr_per_frame.iter().enumerate().map(|(i, &v)| ((i + 1) as f64, v)).collect())).collect();
+    let series: Vec<Series> = curves.iter().map(|(k, p)| Series { name: k, points: p }).collect();
+    line_plot(&out.join("controllability_psnr.png"), "generated vs true future along each path", "future frame", "PSNR (dB)", &series, false)?;
+    Ok(())
+}
+
+fn markdown(r: &AllReport) -> String {
+    let mut s = String::new();
+    let w = &r.world;
+    let _ = writeln!(s, "# DrivingWorld Explorer: results on the bundled world\n");
+    let _ = writeln!(s, "Model: `{}`{}. Regenerate with:\n\n```\n{}\n```\n", r.model, if r.quick { " (**quick mode: few clips, smoke-test numbers only**)" } else { "" }, r.commands[0]);
+
+    let _ = writeln!(s, "## 1. Tokenizer (paper Table 1)\n");
+    let _ = writeln!(s, "Held-out test clips, reconstruction against the original frames.\n");
+    let _ = writeln!(s, "| tokenizer | FVD | FID | PSNR (dB) | SSIM | flicker (8-bit levels) | code usage |\n|---|---|---|---|---|---|---|");
+    for (name, q) in &r.tokenizer {
+        let _ = writeln!(s, "| {name} | {} | {} | {:.2} | {:.4} | {:.2} | {:.1}% |", opt(q.fvd, 1), opt(q.fid, 1), q.psnr, q.ssim, q.flicker, 100.0 * q.code_usage);
+    }
+    if !r.tokenizer.contains_key("per_frame") {
+        let _ = writeln!(s, "\nThe per-frame baseline was not given (`--per-frame-tokenizer`), so its row is missing.");
+    }
+
+    let _ = writeln!(s, "\n## 2. Controllability against the true future\n");
+    let _ = writeln!(
+        s,
+        "{} test contexts of {} frames, {} future frames per path, seed {}. The world renders the TRUE future along the same path; path error is the ego-motion estimator's reading of the generated video against the requested path (in brackets: the same estimator on the true frames, its own floor).\n",
+        w.clips, w.context_frames, w.frames, w.seed
+    );
+    let _ = writeln!(s, "| path | PSNR (dB) | SSIM | path error 1 s / 2 s / 3 s (m) |\n|---|---|---|---|");
+    for (k, p) in &w.paths {
+        let errs: Vec<String> = p.path_error_m.iter().map(|(h, e)| format!("{h} {e:.2} [{}]", opt(p.estimator_error_m.get(h).copied(), 2))).collect();
+        let _ = writeln!(s, "| {k} | {:.2} | {:.3} | {} |", p.psnr, p.ssim, if errs.is_empty() { "-".into() } else { errs.join(", ") });
+    }
+    let _ = writeln!(s, "| all | {:.2} | {:.3} | |\n", w.psnr, w.ssim);
+    let _ = writeln!(s, "FID {} and FVD {} of the generated against the true futures.\n\n![PSNR per future frame](controllability_psnr.png)\n", opt(w.fid, 1), opt(w.fvd, 1));
+
+    let _ = writeln!(s, "## 3. Planning (paper Table 2)\n");
+    match &w.planning {
+        Some(pl) => {
+            let _ = writeln!(s, "The model drives itself from {} contexts; L2 of its poses to the logged drive, and the share of plans that hit a vehicle (world collision query).\n", pl.rollouts);
+            let _ = writeln!(s, "| L2 1 s | L2 2 s | L2 3 s | collision rate | logged drives' rate |\n|---|---|---|---|---|");
+            let l = |h: &str| opt(pl.l2_m.get(h).copied(), 2);
+            let _ = writeln!(s, "| {} | {} | {} | {:.1}% | {:.1}% |", l("1s"), l("2s"), l("3s"), 100.0 * pl.collision_rate, 100.0 * pl.logged_collision_rate);
+        }
+        None => {
+            let _ = writeln!(s, "The model does not drive itself: no planning numbers.");
+        }
+    }
+
+    let _ = writeln!(s, "\n## 4. Ablation (paper Table 3): FVD by horizon\n");
+    let hs: Vec<String> = FVD_HORIZONS.iter().map(|h| format!("FVD {h}f")).collect();
+    let _ = writeln!(s, "| variant | {} |\n|---|{}", hs.join(" | "), "---|".repeat(hs.len()));
+    for (name, at) in &r.ablation {
+        let cells: Vec<String> = FVD_HORIZONS.iter().map(|h| opt(at.get(&h.to_string()).copied(), 1)).collect();
+        let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
+    }
+    if r.ablation.len() == 1 {
+        let _ = writeln!(s, "\nNo ablation checkpoints were given (`--variant NAME=DIR`, e.g. from `scripts/ablations.sh`): only the full model's row.");
+    }
+
+    let _ = writeln!(s, "\n## 5. Compute per generated frame (paper Fig. 6)\n");
+    let _ = writeln!(s, "Computed from the config (2 FLOPs per multiply-add of every matmul; f32 KV caches) and measured on this machine (random weights of the same config; one stream).\n");
+    let _ = writeln!(s, "| context | GFLOP ours | GFLOP GPT-2 | ms ours | ms GPT-2 | GFLOP/s ours | cache MB ours (measured) | cache MB GPT-2 (measured) |\n|---|---|---|---|---|---|---|---|");
+    for c in &r.compute {
+        let _ = writeln!(
+            s,
+            "| {} | {:.3} | {:.3} | {:.1} | {:.1} | {:.1} | {:.2} ({:.2}) | {:.2} ({:.2}) |",
+            c.context, c.ours_gflop, c.gpt2_gflop, c.ours_ms, c.gpt2_ms, c.ours_gflop / (c.ours_ms / 1e3), c.ours_cache_mb, c.ours_measured_cache_mb, c.gpt2_cache_mb, c.gpt2_measured_cache_mb
+        );
+    }
+    let _ = writeln!(s, "\n![ms per frame](compute_ms.png) ![GFLOP per frame](compute_gflop.png)\n");
+
+    let _ = writeln!(s, "## 6. Attention dilution (paper Fig. 3)\n");
+    let _ = writeln!(s, "Share of the attention of image-token queries that goes to the pose tokens, mean over heads, on {} test clips of {} frames. `uniform` is the share if every visible key got equal weight.\n", r.dilution.clips, r.dilution.frames);
+    if let Some(first) = r.dilution.series.values().next() {
+        let layers: Vec<String> = first.iter().map(|p| format!("{:?} {}", p.kind, p.layer).to_lowercase()).collect();
+        let _ = writeln!(s, "| series | {} |\n|---|{}", layers.join(" | "), "---|".repeat(layers.len()));
+        let uni: Vec<String> = first.iter().map(|p| format!("{:.2}%", 100.0 * p.uniform)).collect();
+        let _ = writeln!(s, "| uniform | {} |", uni.join(" | "));
+        for (name, rows) in &r.dilution.series {
+            if rows.len() == first.len() {
+                let cells: Vec<String> = rows.iter().map(|p| format!("{:.2}%", 100.0 * p.share)).collect();
+                let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
+            }
+        }
+        for (name, rows) in r.dilution.series.iter().filter(|(_, rows)| rows.len() != first.len()) {
+            let cells: Vec<String> = rows.iter().map(|p| format!("layer {}: {:.2}% (uniform {:.2}%)", p.layer, 100.0 * p.share, 100.0 * p.uniform)).collect();
+            let _ = writeln!(s, "\n{name}: {}", cells.join(", "));
+        }
+    }
+    let _ = writeln!(s, "\n## Not yet in this report\n\nLong-rollout drift (FID/FVD per 40-frame window over 640 frames) is not measured yet.");
+    s
+}
