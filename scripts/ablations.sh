@@ -10,14 +10,22 @@ TOKENS=${TOKENS:-data/world-v1-tokens}
 STEPS=${ABLATION_STEPS:-1000}
 export CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
 [ -f "$TOKENS/tokens.json" ] || { echo "no token cache in $TOKENS: run scripts/train.sh first"; exit 1; }
+TOKENIZER=${TOKENIZER:-models/weights/tokenizer.safetensors}
 run() {
   local name=$1; shift
-  [ -f "runs/ablation-$name/world-f16.safetensors" ] && return 0
-  "$BIN" train world --tokens "$TOKENS" --preset small --out "runs/ablation-$name" --steps "$STEPS" --resume "$@"
+  local out="runs/ablation-$name"
+  [ -f "$out/world-f16.safetensors" ] || "$BIN" train world --tokens "$TOKENS" --preset small --out "$out" --steps "$STEPS" --resume "$@"
+  # A checkpoint folder (tokenizer + world model) for `eval all --variant` and `serve --variant`.
+  if [ "$name" != gpt2 ]; then
+    mkdir -p "$out/ship"
+    cp "$TOKENIZER" "$out/ship/tokenizer.safetensors"
+    cp "$out/world-f16.safetensors" "$out/ship/world.safetensors"
+  fi
 }
 run full
 run no-ba --no-balanced-attention
 run no-rms --no-rms
 run neither --no-balanced-attention --no-rms
 run gpt2 --arch gpt2
-echo "all ablations done"
+echo "all ablations done; the report:"
+echo "  $BIN eval all --data data/world-v1 --out docs/results --variant full-1k=runs/ablation-full/ship --variant no-ba=runs/ablation-no-ba/ship --variant no-rms=runs/ablation-no-rms/ship --variant neither=runs/ablation-neither/ship --gpt2 runs/ablation-gpt2/world-f16.safetensors"

@@ -316,10 +316,10 @@ fn eval_all_quick_writes_every_table() {
     let o = run(&[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let md = std::fs::read_to_string(out.join("README.md")).unwrap();
-    for part in ["Tokenizer (paper Table 1)", "Controllability", "Planning (paper Table 2)", "Ablation (paper Table 3)", "Compute per generated frame", "Attention dilution", "quick mode"] {
+    for part in ["Tokenizer (paper Table 1)", "Controllability", "Planning (paper Table 2)", "Ablation (paper Table 3)", "Compute per generated frame", "Attention dilution", "Long rollouts", "quick mode"] {
         assert!(md.contains(part), "report lacks `{part}`:\n{md}");
     }
-    for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png"] {
+    for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png", "drift_psnr.png"] {
         assert!(image::open(out.join(png)).is_ok(), "{png}");
     }
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
@@ -332,6 +332,10 @@ fn eval_all_quick_writes_every_table() {
         assert!((c["ours_cache_mb"].as_f64().unwrap() - c["ours_measured_cache_mb"].as_f64().unwrap()).abs() < 1e-9, "{c}");
         assert!((c["gpt2_cache_mb"].as_f64().unwrap() - c["gpt2_measured_cache_mb"].as_f64().unwrap()).abs() < 1e-9, "{c}");
     }
+    // Quick long rollouts: 80 frames = two 40-frame windows, each scored.
+    let windows = r["drift"]["windows"].as_array().unwrap();
+    assert_eq!(windows.len(), 2);
+    assert!(windows.iter().all(|w| w["psnr"].as_f64().unwrap() > 0.0), "{windows:?}");
     let series = r["dilution"]["series"].as_object().unwrap();
     let first = |name: &str| series[name][0]["share"].as_f64().unwrap();
     assert!(first("with BA (as trained)") > first("without BA (switched at inference)"), "{series:?}");

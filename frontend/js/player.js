@@ -2,6 +2,8 @@
 // generated frames (and their ground truth) played in sync, side by side, as a wipe
 // between two of them, or as their difference.
 
+import { drawInspector } from "./inspector.js";
+
 const MAGMA = [[0, 0, 4], [59, 15, 112], [181, 54, 122], [251, 135, 97], [252, 253, 191]];
 
 function lut() {
@@ -30,8 +32,8 @@ export function formatPsnr(h) {
 }
 
 export class Player {
-  constructor({ views, scrubber, track, trackCtx, trackRecv, playButton, frameLabel, timeLabel, onIndex }) {
-    Object.assign(this, { views, scrubber, track, trackCtx, trackRecv, playButton, frameLabel, timeLabel, onIndex });
+  constructor({ views, scrubber, track, trackCtx, trackRecv, playButton, frameLabel, timeLabel, onIndex, inspector }) {
+    Object.assign(this, { views, scrubber, track, trackCtx, trackRecv, playButton, frameLabel, timeLabel, onIndex, inspector });
     this.context = []; // ImageBitmaps
     this.size = { width: 128, height: 64 };
     this.rollout = null; // {branches, frames, gen: [][], truth: [][], genH: [][], truthH: [][], streaming}
@@ -50,6 +52,8 @@ export class Player {
     this.draws = 0;
     // Attention overlay: which map to draw over generated frames (when frames carry one).
     this.attention = { on: false, kind: "temporal", layer: 0, head: 0 };
+    // The clicked image-token cell whose attention the inspector shows: {branch, row, col}.
+    this.inspect = null;
     scrubber.addEventListener("input", () => { this.follow = false; this.seek(+scrubber.value); });
     playButton.addEventListener("click", () => this.toggle());
     window.addEventListener("resize", () => this.fit());
@@ -189,6 +193,18 @@ export class Player {
         canvas.addEventListener("pointerdown", (e) => { canvas.setPointerCapture(e.pointerId); setWipe(e); });
         canvas.addEventListener("pointermove", (e) => { if (e.buttons) setWipe(e); });
       }
+      if (spec.kind === "gen") {
+        // With attention on, a click picks the image-token cell to inspect.
+        canvas.addEventListener("click", (e) => {
+          const h = this.rollout && this.rollout.genH[spec.branch].find((x) => x && x._grid);
+          if (!this.attention.on || !h) return;
+          const b = canvas.getBoundingClientRect();
+          const col = Math.min(h._grid.w - 1, Math.floor(((e.clientX - b.left) / b.width) * h._grid.w));
+          const row = Math.min(h._grid.h - 1, Math.floor(((e.clientY - b.top) / b.height) * h._grid.h));
+          this.inspect = { branch: spec.branch, row: Math.max(0, row), col: Math.max(0, col) };
+          this.render();
+        });
+      }
       if (spec.kind === "diff") {
         const legend = el("span", "diff-legend");
         legend.append(el("span", "", "0"), el("i"), el("span", "", "≥64"));
@@ -268,7 +284,26 @@ export class Player {
     this.timeLabel.textContent = `t = ${t >= 0 ? "+" : "−"}${Math.abs(t).toFixed(1)} s`;
     this.updateButton();
     for (const tile of this.tiles) this.renderTile(tile, inContext, i, k);
+    this.renderInspector(inContext ? null : k);
     if (this.onIndex) this.onIndex(inContext ? null : k);
+  }
+
+  /** The inspector panel for the clicked cell at future index k (hidden without one). */
+  renderInspector(k) {
+    const ins = this.inspector;
+    if (!ins || !ins.box) return;
+    const c = this.inspect;
+    const h = c && k !== null && this.rollout ? this.rollout.genH[c.branch][k] : null;
+    const a = this.attention;
+    const m = h && h._matrix && h._matrix[`${a.kind}/${a.layer}/${a.head}`];
+    ins.box.hidden = !c || !a.on;
+    if (!c || !a.on) return;
+    if (!m) { ins.info.textContent = k === null ? "Step into the generated frames to inspect them." : "This frame carries no attention for the selected block, layer and head: generate again with Overlay on."; return; }
+    const key = `${c.branch}/${k}/${a.kind}/${a.layer}/${a.head}/${c.row}/${c.col}`;
+    if (ins.drawn === key) return;
+    ins.drawn = key;
+    ins.info.textContent = drawInspector(ins.canvas, this.rollout.gen[c.branch][k], m, h._grid, a, c);
+    this.draws++;
   }
 
   renderTile(t, inContext, i, k) {
@@ -299,6 +334,13 @@ export class Player {
         ctx.imageSmoothingEnabled = true;
         ctx.drawImage(att, 0, 0, this.size.width, this.size.height);
         ctx.restore();
+      }
+      const c = this.inspect;
+      if (c && a.on && c.branch === t.branch && gh && gh._grid) {
+        const cw = this.size.width / gh._grid.w, ch = this.size.height / gh._grid.h;
+        ctx.strokeStyle = "#27e0ff";
+        ctx.lineWidth = 1;
+        ctx.strokeRect(c.col * cw + 0.5, c.row * ch + 0.5, cw - 1, ch - 1);
       }
       if (t.kind === "truth") {
         const s = formatPsnr(h);

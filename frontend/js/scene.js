@@ -34,6 +34,7 @@ const player = new Player({
   views: $("views"), scrubber: $("scrubber"), track: $("track"), trackCtx: $("track-ctx"), trackRecv: $("track-recv"),
   playButton: $("play"), frameLabel: $("frame-label"), timeLabel: $("time-label"),
   onIndex: (k) => { if (map.cursor !== k) { map.cursor = k; map.draw(); } },
+  inspector: { box: $("attention-inspector"), canvas: $("inspector-canvas"), info: $("inspector-info") },
 });
 window.__dw.player = player;
 const map = new MapView($("map"), { onStroke: addStroke });
@@ -57,6 +58,19 @@ function maxPaths() {
   const g = gen();
   const lim = Math.min(state.limits.max_branches || 8, g ? g.max_branches : 8);
   return lim - ($("drive-itself").checked ? 1 : 0);
+}
+
+/** A grey PNG's values as {rows, cols, data} (one byte per cell), decoded without colour management. */
+async function greyMatrix(bytes) {
+  const bitmap = await createImageBitmap(new Blob([bytes], { type: "image/png" }), { colorSpaceConversion: "none", premultiplyAlpha: "none" });
+  const c = document.createElement("canvas");
+  c.width = bitmap.width; c.height = bitmap.height;
+  const x = c.getContext("2d", { willReadFrequently: true });
+  x.drawImage(bitmap, 0, 0);
+  const rgba = x.getImageData(0, 0, c.width, c.height).data;
+  const data = new Uint8Array(c.width * c.height);
+  for (let i = 0; i < data.length; i++) data[i] = rgba[4 * i];
+  return { rows: c.height, cols: c.width, data };
 }
 
 function bitmapFromBytes(bytes) {
@@ -520,9 +534,17 @@ client.on("frame", ({ header, parts }) => {
   // Attention maps (generators that have them): decoded alongside, keyed kind/layer/head.
   const maps = parts.filter((p) => p.name === "attention");
   const attention = Promise.all(maps.map((p) => bitmapFromBytes(p.data).then((b) => [`${p.kind}/${p.layer}/${p.head}`, b])));
+  // The full weights (one row per query token) behind the inspector.
+  const mats = parts.filter((p) => p.name === "attention_matrix");
+  const matrices = Promise.all(mats.map((p) => greyMatrix(p.data).then((m) => [`${p.kind}/${p.layer}/${p.head}`, m])));
   inOrder(async () => {
     const bmp = await decoding;
-    if (maps.length) header._attention = Object.fromEntries(await attention);
+    if (maps.length) {
+      header._attention = Object.fromEntries(await attention);
+      const first = Object.values(header._attention)[0];
+      header._grid = { h: first.height, w: first.width };
+    }
+    if (mats.length) header._matrix = Object.fromEntries(await matrices);
     onFrame(header, bmp);
   })();
 });

@@ -245,8 +245,31 @@ async fn model_attention(browser: &Browser, shots: &Path) -> Result<()> {
     let with = page.eval(&format!("(() => {{ const p = window.__dw.player; p.pause(); p.seek(p.K + 20); return {}; }})()", canvas_hash(tile))).await?;
     page.eval("document.querySelector('#attention-panel').scrollIntoView(); true").await?;
     page.screenshot(&shots.join("scene-attention-1280x800.png")).await?;
+    // Click an image-token cell: the inspector draws where that token's prediction looked.
+    let inspect = |fx: f64, fy: f64| {
+        let page = &page;
+        async move {
+            let (l, t, w, h) = page.rect(tile).await?;
+            page.click_at(l + fx * w, t + fy * h).await?;
+            page.eval(&format!(
+                "(() => {{ const p = window.__dw.player; p.render(); return {{ cell: p.inspect, hidden: document.querySelector('#attention-inspector').hidden, info: document.querySelector('#inspector-info').textContent, hash: {} }}; }})()",
+                canvas_hash("#inspector-canvas")
+            ))
+            .await
+        }
+    };
+    let a = inspect(0.8, 0.7).await?;
+    ensure!(a["cell"] == serde_json::json!({ "branch": 0, "row": 2, "col": 6 }) && a["hidden"] == false, "the clicked cell (4x8 grid): {a}");
+    let info = a["info"].as_str().unwrap_or("");
+    ensure!(info.contains("internal layer 0 head 2") && info.contains("of its attention on the pose tokens"), "inspector text: {a}");
+    page.eval("document.querySelector('#attention-inspector').scrollIntoView(); true").await?;
+    page.screenshot(&shots.join("scene-attention-inspector-1280x800.png")).await?;
+    let b = inspect(0.1, 0.1).await?;
+    ensure!(b["cell"] == serde_json::json!({ "branch": 0, "row": 0, "col": 0 }) && b["hash"] != a["hash"], "another cell draws another row: {b} vs {a}");
     let without = page.eval(&format!("(() => {{ const p = window.__dw.player; p.attention.on = false; p.seek(p.K + 20); return {}; }})()", canvas_hash(tile))).await?;
     ensure!(!with.is_null() && with != without, "the attention overlay changes the frame ({with} vs {without})");
+    let hidden = page.eval("document.querySelector('#attention-inspector').hidden").await?;
+    ensure!(hidden == true, "the inspector hides with the overlay off");
     server.stop().await?;
     Ok(())
 }

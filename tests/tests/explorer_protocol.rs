@@ -242,6 +242,7 @@ impl RolloutStream for SlowStream {
                     } else {
                         Vec::new()
                     },
+                    matrices: Vec::new(),
                 })
                 .collect(),
         ))
@@ -578,13 +579,29 @@ fn model_attention_maps_arrive_for_the_chosen_block_layer_and_head() {
             assert_eq!(done_status(&done), Some("complete"), "{done:?}");
             assert_eq!(got.len(), 2 * 3);
             for (h, parts) in &got {
-                assert_eq!(h.parts.len(), 2, "{:?}", h.parts);
+                assert_eq!(h.parts.len(), 3, "{:?}", h.parts);
                 let p = &h.parts[1];
                 assert_eq!((p.name.as_str(), p.kind, p.layer, p.head), ("attention", Some(want.0), Some(want.1), Some(want.2)));
                 assert!(p.max.unwrap() > 0.0);
                 let map = image::load_from_memory(&parts[1]).unwrap().to_luma8();
                 assert_eq!((map.width(), map.height()), (8, 4), "one value per image token (4x8 grid)");
                 assert!(map.pixels().any(|px| px.0[0] == 255));
+                // The weights behind the map: one row per query token (2 pose + 32 image),
+                // each row scaled to its own maximum.
+                let p = &h.parts[2];
+                assert_eq!((p.name.as_str(), p.kind, p.layer, p.head), ("attention_matrix", Some(want.0), Some(want.1), Some(want.2)));
+                let m = image::load_from_memory(&parts[2]).unwrap().to_luma8();
+                assert_eq!(m.height(), 34, "rows: the frame's query tokens");
+                match want.0 {
+                    AttentionKind::Temporal => assert!((1..=16).contains(&m.width()), "cols: window frames, got {}", m.width()),
+                    _ => assert_eq!(m.width(), 34, "cols: the frame's key tokens"),
+                }
+                for q in 0..m.height() {
+                    assert_eq!((0..m.width()).map(|k| m.get_pixel(k, q).0[0]).max(), Some(255), "row {q} peaks at white");
+                    if want.0 == AttentionKind::Internal {
+                        assert!((q + 1..m.width()).all(|k| m.get_pixel(k, q).0[0] == 0), "internal row {q} is causal");
+                    }
+                }
             }
         }
         // Selections the model does not have are errors naming the field.

@@ -28,6 +28,7 @@ use serde::Serialize;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Sizes of the quick (CI smoke) and full runs.
 struct Plan {
@@ -37,13 +38,18 @@ struct Plan {
     world_frames: usize,
     dilution_clips: usize,
     sweep_frames: usize,
+    drift_clips: usize,
+    drift_frames: usize,
 }
+
+/// Frames per window of the drift curve.
+const DRIFT_WINDOW: usize = 40;
 
 impl Plan {
     fn new(quick: bool) -> Self {
         match quick {
-            true => Plan { tokenizer_clips: 2, tokenizer_frames: 10, world_clips: 2, world_frames: 10, dilution_clips: 1, sweep_frames: 1 },
-            false => Plan { tokenizer_clips: 40, tokenizer_frames: 16, world_clips: 30, world_frames: 40, dilution_clips: 4, sweep_frames: 3 },
+            true => Plan { tokenizer_clips: 2, tokenizer_frames: 10, world_clips: 2, world_frames: 10, dilution_clips: 1, sweep_frames: 1, drift_clips: 2, drift_frames: 80 },
+            false => Plan { tokenizer_clips: 40, tokenizer_frames: 16, world_clips: 30, world_frames: 40, dilution_clips: 4, sweep_frames: 3, drift_clips: 4, drift_frames: 640 },
         }
     }
 }
@@ -69,6 +75,25 @@ struct DilutionTable {
     frames: usize,
 }
 
+/// One window of the long rollouts against the true drive.
+#[derive(Debug, Serialize)]
+struct DriftWindow {
+    /// First and last future frame of the window (1-based).
+    first: usize,
+    last: usize,
+    psnr: f64,
+    fid: Option<f64>,
+    fvd: Option<f64>,
+}
+
+#[derive(Debug, Serialize)]
+struct DriftReport {
+    clips: usize,
+    context_frames: usize,
+    frames: usize,
+    windows: Vec<DriftWindow>,
+}
+
 #[derive(Debug, Serialize)]
 struct AllReport {
     quick: bool,
@@ -78,6 +103,7 @@ struct AllReport {
     ablation: BTreeMap<String, BTreeMap<String, f64>>,
     compute: Vec<ComputeRow>,
     dilution: DilutionTable,
+    drift: DriftReport,
     commands: Vec<String>,
 }
 
@@ -114,6 +140,71 @@ fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, plannin
     }
 }
 
+/// Long rollouts (paper: drift over minutes): for worlds of the test split, a new long
+/// drive of the data policy is recorded; the model gets its first frames as the context
+/// and follows its path; each window of the rollout is scored against the same window of
+/// the true drive (PSNR, and FID / FVD over all clips).
+fn drift(a: &EvalAllArgs, plan: &Plan) -> Result<DriftReport> {
+    use crate::server::generator::{BranchSpec, CancelToken, Context, Generator, RolloutRequest, Sampling};
+    let context = 10;
+    let model = crate::server::load_model_generator(a.checkpoint.as_deref(), plan.drift_frames)?;
+    let size = model.info().frame_size;
+    let camera = dw_world::Camera { supersample: 2, ..dw_world::Camera::with_size(size.height, size.width) };
+    let ds = dw_data::Dataset::open(&a.data)?;
+    let seeds = ds.manifest().split("test").map(|s| s.world_seeds.clone()).unwrap_or_default();
+    ensure!(!seeds.is_empty(), "{}: the test split names no bundled-world seeds", a.data.display());
+    let bar = Progress::new(plan.drift_clips as u64, "long rollouts");
+    let (mut gen_clips, mut true_clips) = (Vec::new(), Vec::new());
+    for i in 0..plan.drift_clips {
+        let world = Arc::new(dw_world::World::generate(seeds[i % seeds.len()]));
+        // Clip indices far above the dataset's, so the drive is new.
+        let clip = dw_world::record_clip(&world, 100_000 + i as u64, context + plan.drift_frames, &camera)?;
+        let ctx = Arc::new(Context {
+            frames: clip.frames[..context].to_vec(),
+            poses: clip.poses[..context].to_vec(),
+            fps: clip.meta.fps,
+            start_time: clip.meta.start_time,
+            world: Some(world),
+            recorded_future: Some(clip.poses[context..].to_vec()),
+        });
+        let req = RolloutRequest {
+            context: ctx,
+            branches: vec![BranchSpec::Path { name: "policy".into(), poses: clip.poses[context..].to_vec() }],
+            frames: plan.drift_frames,
+            sampling: Sampling { temperature: 1.0, top_k: 0, top_p: 1.0 },
+            seed: a.seed.wrapping_add(i as u64),
+            attention: false,
+            attention_map: None,
+            cancel: CancelToken::new(),
+        };
+        let out = super::eval_world::collect(&model, &req)?;
+        gen_clips.push(out[0].iter().map(|f| f.image.clone()).collect::<Vec<_>>());
+        true_clips.push(clip.frames[context..].to_vec());
+        bar.inc(1);
+    }
+    bar.finish();
+    let opts = dw_metrics::EvalOptions::default();
+    let mut windows = Vec::new();
+    for start in (0..plan.drift_frames).step_by(DRIFT_WINDOW) {
+        let end = (start + DRIFT_WINDOW).min(plan.drift_frames);
+        let cut = |clips: &[Vec<image::RgbImage>]| clips.iter().map(|c| c[start..end].to_vec()).collect::<Vec<_>>();
+        let (g, t) = (cut(&gen_clips), cut(&true_clips));
+        let pairs: Vec<f64> = g.iter().flatten().zip(t.iter().flatten()).map(|(x, y)| super::eval_world::psnr_u8(x, y)).collect();
+        let psnr = pairs.iter().sum::<f64>() / pairs.len().max(1) as f64;
+        let (fid, fvd) = match a.distribution && g.len() >= 2 {
+            true => {
+                let flat = |c: &[Vec<image::RgbImage>]| c.iter().flatten().cloned().collect::<Vec<_>>();
+                let fid = dw_metrics::fid(&flat(&g), &flat(&t), &opts, &mut |_| {})?;
+                let fvd = (end - start >= 9).then(|| dw_metrics::fvd(&g, &t, &opts, &mut |_| {})).transpose()?;
+                (Some(fid), fvd)
+            }
+            false => (None, None),
+        };
+        windows.push(DriftWindow { first: start + 1, last: end, psnr, fid, fvd });
+    }
+    Ok(DriftReport { clips: plan.drift_clips, context_frames: context, frames: plan.drift_frames, windows })
+}
+
 /// Test-split clips as (B, T, S) tokens for the attention measurements.
 fn test_tokens(p: &Pipeline, data: &Path, clips: usize) -> Result<candle_core::Tensor> {
     let split = open_split(data, "test")?;
@@ -141,7 +232,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     let mut variants = Vec::new();
     for v in &a.variant {
         let (name, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected NAME=DIR"))?;
-        ensure!(!name.is_empty() && name != "full", "--variant `{v}`: the name must be non-empty and not `full`");
+        ensure!(!name.is_empty() && name != "model", "--variant `{v}`: the name must be non-empty and not `model`");
         let p = Pipeline::load(dir, &Device::Cpu).with_context(|| format!("--variant {v}"))?;
         variants.push((name.to_string(), PathBuf::from(dir), p));
     }
@@ -157,7 +248,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     )];
 
     // 1. Tokenizer.
-    eprintln!("[1/5] tokenizer quality");
+    eprintln!("[1/6] tokenizer quality");
     let split = open_split(&a.data, "test")?;
     let clips = plan.tokenizer_clips.min(split.len());
     let frames = (0..clips).map(|c| split.clip_len(c)).collect::<Result<Vec<_>, _>>()?.into_iter().min().unwrap_or(0).min(plan.tokenizer_frames);
@@ -175,20 +266,20 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     bar.finish();
 
     // 2. World model: controllability, path following, planning.
-    eprintln!("[2/5] controllability, path following, planning");
+    eprintln!("[2/6] controllability, path following, planning");
     let world = evaluate(&world_args(&a, a.checkpoint.clone(), &plan, true))?;
 
-    // 3. Ablation variants (the main model is the `full` row).
-    eprintln!("[3/5] ablation variants");
+    // 3. Ablation variants (the model under test is the `model` row).
+    eprintln!("[3/6] ablation variants");
     let mut ablation = BTreeMap::new();
-    ablation.insert("full".to_string(), world.fvd_at.clone());
+    ablation.insert("model".to_string(), world.fvd_at.clone());
     for (name, dir, _) in &variants {
         let r = evaluate(&world_args(&a, Some(dir.clone()), &plan, false)).with_context(|| format!("--variant {name}"))?;
         ablation.insert(name.clone(), r.fvd_at);
     }
 
     // 4. Compute per frame against context length.
-    eprintln!("[4/5] compute per frame");
+    eprintln!("[4/6] compute per frame");
     let cfg = pipe.world_config().clone();
     let contexts: Vec<usize> = match a.quick {
         true => vec![1, cfg.context_frames],
@@ -216,7 +307,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         .collect();
 
     // 5. Attention dilution on test clips.
-    eprintln!("[5/5] attention dilution");
+    eprintln!("[5/6] attention dilution");
     let tokens = test_tokens(&pipe, &a.data, plan.dilution_clips)?;
     let trained_ba = cfg.balanced_attention;
     let model = pipe.world();
@@ -237,12 +328,15 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     let dims = tokens.dims3()?;
     let dilution = DilutionTable { series, clips: dims.0, frames: dims.1 };
 
+    eprintln!("[6/6] long rollouts");
+    let drift = drift(&a, &plan)?;
+
     commands.push(format!("drivingworld eval world --data {} --clips {} --frames {} --json", a.data.display(), plan.world_clips, plan.world_frames));
     if let Some(t) = &tok_file {
         let pf = a.per_frame_tokenizer.as_ref().map_or(String::new(), |p| format!(" --checkpoint {}", p.display()));
         commands.push(format!("drivingworld eval tokenizer --checkpoint {}{pf} --data {} --clips {clips} --frames {frames} --json", t.display(), a.data.display()));
     }
-    let report = AllReport { quick: a.quick, model: model_name, tokenizer, world, ablation, compute, dilution, commands };
+    let report = AllReport { quick: a.quick, model: model_name, tokenizer, world, ablation, compute, dilution, drift, commands };
     std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
     write_plots(&report, &a.out)?;
     std::fs::write(a.out.join("README.md"), markdown(&report))?;
@@ -267,6 +361,14 @@ fn write_plots(r: &AllReport, out: &Path) -> Result<()> {
     let curves: Vec<(String, Vec<(f64, f64)>)> = r.world.paths.iter().map(|(k, p)| (k.clone(), p.psnr_per_frame.iter().enumerate().map(|(i, &v)| ((i + 1) as f64, v)).collect())).collect();
     let series: Vec<Series> = curves.iter().map(|(k, p)| Series { name: k, points: p }).collect();
     line_plot(&out.join("controllability_psnr.png"), "generated vs true future along each path", "future frame", "PSNR (dB)", &series, false)?;
+    let mid = |w: &DriftWindow| (w.first + w.last) as f64 / 2.0;
+    let psnr: Vec<(f64, f64)> = r.drift.windows.iter().map(|w| (mid(w), w.psnr)).collect();
+    line_plot(&out.join("drift_psnr.png"), "long rollouts vs the true drive", "future frame (window centre)", "PSNR (dB)", &[Series { name: "PSNR", points: &psnr }], false)?;
+    let fvd: Vec<(f64, f64)> = r.drift.windows.iter().filter_map(|w| w.fvd.map(|v| (mid(w), v))).collect();
+    let fid: Vec<(f64, f64)> = r.drift.windows.iter().filter_map(|w| w.fid.map(|v| (mid(w), v))).collect();
+    if !fvd.is_empty() || !fid.is_empty() {
+        line_plot(&out.join("drift_fid_fvd.png"), "long rollouts vs the true drive", "future frame (window centre)", "distance", &[Series { name: "FID", points: &fid }, Series { name: "FVD", points: &fvd }], false)?;
+    }
     Ok(())
 }
 
@@ -320,8 +422,9 @@ fn markdown(r: &AllReport) -> String {
         let cells: Vec<String> = FVD_HORIZONS.iter().map(|h| opt(at.get(&h.to_string()).copied(), 1)).collect();
         let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
     }
+    let _ = writeln!(s, "\n`model` is the model under test; the other rows are `--variant` checkpoints (`scripts/ablations.sh` trains full / no-ba / no-rms / neither at one equal budget, so compare those rows with each other).");
     if r.ablation.len() == 1 {
-        let _ = writeln!(s, "\nNo ablation checkpoints were given (`--variant NAME=DIR`, e.g. from `scripts/ablations.sh`): only the full model's row.");
+        let _ = writeln!(s, "No ablation checkpoints were given (`--variant NAME=DIR`): only the model's row.");
     }
 
     let _ = writeln!(s, "\n## 5. Compute per generated frame (paper Fig. 6)\n");
@@ -354,6 +457,17 @@ fn markdown(r: &AllReport) -> String {
             let _ = writeln!(s, "\n{name}: {}", cells.join(", "));
         }
     }
-    let _ = writeln!(s, "\n## Not yet in this report\n\nLong-rollout drift (FID/FVD per 40-frame window over 640 frames) is not measured yet.");
+    let d = &r.drift;
+    let _ = writeln!(s, "\n## 7. Long rollouts: drift\n");
+    let _ = writeln!(
+        s,
+        "{} new long drives of the data policy in test-split worlds; the model gets {} context frames and follows the drive's path for {} frames. Each {DRIFT_WINDOW}-frame window is scored against the same window of the true drive.\n",
+        d.clips, d.context_frames, d.frames
+    );
+    let _ = writeln!(s, "| frames | PSNR (dB) | FID | FVD |\n|---|---|---|---|");
+    for w in &d.windows {
+        let _ = writeln!(s, "| {}-{} | {:.2} | {} | {} |", w.first, w.last, w.psnr, opt(w.fid, 1), opt(w.fvd, 1));
+    }
+    let _ = writeln!(s, "\n![drift PSNR](drift_psnr.png){}", if d.windows.iter().any(|w| w.fid.is_some()) { " ![drift FID/FVD](drift_fid_fvd.png)" } else { "" });
     s
 }

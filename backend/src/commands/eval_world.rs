@@ -120,7 +120,7 @@ pub fn psnr_u8(a: &RgbImage, b: &RgbImage) -> f64 {
 }
 
 /// Runs one rollout to the end, collecting every branch's frames.
-fn collect(generator: &dyn Generator, req: &RolloutRequest) -> Result<Vec<Vec<BranchFrame>>> {
+pub(crate) fn collect(generator: &dyn Generator, req: &RolloutRequest) -> Result<Vec<Vec<BranchFrame>>> {
     let mut stream = generator.start(req)?;
     let mut out: Vec<Vec<BranchFrame>> = vec![Vec::new(); req.branches.len()];
     while let Some(step) = stream.next_frame()? {

@@ -233,6 +233,9 @@ pub struct BranchFrame {
     pub pose_source: PoseSource,
     /// Empty unless the request asked for attention and the generator supports it.
     pub attention: Vec<AttentionMap>,
+    /// The captured weights behind each map, for inspecting one token: `rows` = the S
+    /// query tokens of the frame, `cols` = the keys (S, or the window frames for temporal).
+    pub matrices: Vec<AttentionMap>,
 }
 
 /// Makes frames. Implementations must be cheap to share (`Arc<dyn Generator>`); the

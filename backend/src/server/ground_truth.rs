@@ -102,7 +102,7 @@ impl RolloutStream for GroundTruthStream {
         let frames = self
             .paths
             .par_iter()
-            .map(|(poses, source)| BranchFrame { image: renderer.render(&poses[k], t), pose: poses[k], pose_source: *source, attention: Vec::new() })
+            .map(|(poses, source)| BranchFrame { image: renderer.render(&poses[k], t), pose: poses[k], pose_source: *source, attention: Vec::new(), matrices: Vec::new() })
             .collect();
         Ok(Some(frames))
     }

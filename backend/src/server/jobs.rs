@@ -414,6 +414,11 @@ fn run_job_inner(engine: &Engine, job: Job) -> Result<(), ProtocolError> {
                 parts.push(FramePart { name: "attention".into(), mime: "image/png".into(), bytes: bytes.len(), kind: Some(a.kind), layer: Some(a.layer), head: Some(a.head), max: Some(max) });
                 payload.push(bytes);
             }
+            for a in f.matrices.iter().filter(|_| r.attention) {
+                let bytes = super::encode_attention_rows(a).map_err(internal)?;
+                parts.push(FramePart { name: "attention_matrix".into(), mime: "image/png".into(), bytes: bytes.len(), kind: Some(a.kind), layer: Some(a.layer), head: Some(a.head), max: None });
+                payload.push(bytes);
+            }
             let ego = world_to_ego(&last, &[f.pose])[0];
             let header = FrameHeader {
                 kind: "frame".into(),

@@ -387,6 +387,24 @@ pub fn encode_png(img: &image::RgbImage) -> Result<Vec<u8>> {
     Ok(buf)
 }
 
+/// Full attention weights as an 8-bit grey PNG, `cols` wide and `rows` high, each row
+/// scaled so that its own maximum is white: a row then shows where that query looked and
+/// what share each key got, whatever the row's peak.
+pub fn encode_attention_rows(a: &AttentionMap) -> Result<Vec<u8>> {
+    use image::ImageEncoder;
+    let (rows, cols) = (a.rows as usize, a.cols as usize);
+    anyhow::ensure!(a.values.len() == rows * cols, "attention matrix has {} values for {rows}x{cols}", a.values.len());
+    let mut grey = Vec::with_capacity(rows * cols);
+    for row in a.values.chunks(cols.max(1)) {
+        let max = row.iter().copied().filter(|v| v.is_finite()).fold(0.0f32, f32::max);
+        let scale = if max > 0.0 { 255.0 / max } else { 0.0 };
+        grey.extend(row.iter().map(|v| if v.is_finite() { (v.max(0.0) * scale).round().min(255.0) as u8 } else { 0 }));
+    }
+    let mut buf = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut buf).write_image(&grey, a.cols, a.rows, image::ExtendedColorType::L8)?;
+    Ok(buf)
+}
+
 /// An attention map as an 8-bit grey PNG scaled so that its maximum is white; returns
 /// the PNG and that maximum.
 pub fn encode_attention(a: &AttentionMap) -> Result<(Vec<u8>, f32)> {

@@ -190,12 +190,15 @@ impl RolloutStream for ModelStream {
         step.branches
             .into_iter()
             .map(|b| {
-                let attention = match (self.select, &b.attention) {
-                    (Some(sel), Some(a)) => vec![grid_map(sel, a, h, w)?],
-                    _ => Vec::new(),
+                let (attention, matrices) = match (self.select, &b.attention) {
+                    (Some(sel), Some(a)) => {
+                        let full = AttentionMap { kind: sel.kind, layer: sel.layer, head: sel.head, rows: a.rows as u32, cols: a.cols as u32, values: a.values.clone() };
+                        (vec![grid_map(sel, a, h, w)?], vec![full])
+                    }
+                    _ => (Vec::new(), Vec::new()),
                 };
                 let pose_source = if b.predicted { PoseSource::Predicted } else { PoseSource::Given };
-                Ok(BranchFrame { image: b.image, pose: b.pose, pose_source, attention })
+                Ok(BranchFrame { image: b.image, pose: b.pose, pose_source, attention, matrices })
             })
             .collect::<Result<Vec<_>>>()
             .map(Some)

@@ -568,7 +568,8 @@ pub struct FrameHeader {
 /// A byte range of a binary frame message after the header.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FramePart {
-    /// `image` or `attention`.
+    /// `image`, `attention` (the map over the image grid) or `attention_matrix` (the
+    /// weights behind it, one row per query token).
     pub name: String,
     pub mime: String,
     pub bytes: usize,

@@ -247,6 +247,13 @@ impl Page<'_> {
         self.mouse("mouseReleased", x, y, 0).await
     }
 
+    /// A real mouse click at a viewport point (CSS pixels).
+    pub async fn click_at(&self, x: f64, y: f64) -> Result<()> {
+        self.mouse("mouseMoved", x, y, 0).await?;
+        self.mouse("mousePressed", x, y, 1).await?;
+        self.mouse("mouseReleased", x, y, 0).await
+    }
+
     /// Drag the mouse through `points` (viewport CSS pixels) with the left button down.
     pub async fn mouse_drag(&self, points: &[(f64, f64)]) -> Result<()> {
         let (x0, y0) = points[0];
