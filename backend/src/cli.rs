@@ -282,6 +282,13 @@ pub struct EvalAllArgs {
     /// Checkpoint folder (default: the shipped weights, else the tiny random model).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// Sections to run, comma-separated (default all): tokenizer, world, ablation,
+    /// compute, dilution, drift.
+    #[arg(long)]
+    pub sections: Option<String>,
+    /// Tokenizer weights for Table 1 (default: the checkpoint's, else the shipped one).
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
     /// Per-frame tokenizer weights (`train tokenizer --no-temporal`) for Table 1.
     #[arg(long)]
     pub per_frame_tokenizer: Option<PathBuf>,

@@ -343,6 +343,16 @@ fn eval_all_quick_writes_every_table() {
     let o = run(&["--variant", "broken"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("--variant `broken`: expected NAME=DIR"), "{}", stderr(&o));
+    let o = run(&["--sections", "tokenizer,speed"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("unknown section `speed`"), "{}", stderr(&o));
+    // Some sections only: the others say they were not run.
+    let o = run(&["--sections", "compute"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(out.join("README.md")).unwrap();
+    assert_eq!(md.matches("Not run in this report").count(), 6, "{md}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+    assert!(r["tokenizer"].is_null() && r["compute"].is_array(), "{r}");
 }
 
 /// `eval world` on the tiny random model: every table part is there and bad flags are named.

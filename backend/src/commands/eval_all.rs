@@ -98,12 +98,14 @@ struct DriftReport {
 struct AllReport {
     quick: bool,
     model: String,
-    tokenizer: BTreeMap<String, TokenizerQuality>,
-    world: WorldReport,
-    ablation: BTreeMap<String, BTreeMap<String, f64>>,
-    compute: Vec<ComputeRow>,
-    dilution: DilutionTable,
-    drift: DriftReport,
+    /// The sections run (`--sections`); the others are None.
+    sections: Vec<String>,
+    tokenizer: Option<BTreeMap<String, TokenizerQuality>>,
+    world: Option<WorldReport>,
+    ablation: Option<BTreeMap<String, BTreeMap<String, f64>>>,
+    compute: Option<Vec<ComputeRow>>,
+    dilution: Option<DilutionTable>,
+    drift: Option<DriftReport>,
     commands: Vec<String>,
 }
 
@@ -226,8 +228,19 @@ fn test_tokens(p: &Pipeline, data: &Path, clips: usize) -> Result<candle_core::T
     dw_worldmodel::tokens::tokens_from_frames(p.world_config(), &rows, &Device::Cpu)
 }
 
+/// The report's sections, in order (`--sections` picks some).
+pub const SECTIONS: [&str; 6] = ["tokenizer", "world", "ablation", "compute", "dilution", "drift"];
+
 pub fn run(a: EvalAllArgs) -> Result<()> {
     let plan = Plan::new(a.quick);
+    let sections: Vec<String> = match &a.sections {
+        None => SECTIONS.iter().map(|s| s.to_string()).collect(),
+        Some(list) => list.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
+    };
+    for s in &sections {
+        ensure!(SECTIONS.contains(&s.as_str()), "--sections: unknown section `{s}` (known: {})", SECTIONS.join(", "));
+    }
+    let on = |name: &str| sections.iter().any(|s| s == name);
     // Bad variants fail before any work is done.
     let mut variants = Vec::new();
     for v in &a.variant {
@@ -238,60 +251,124 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let (pipe, model_dir, model_name) = pipeline(a.checkpoint.as_deref())?;
-    let tok_file = model_dir.as_ref().map(|d| d.join(dw_pipeline::TOKENIZER_FILE));
     let mut commands = vec![format!(
-        "drivingworld eval all --data {} --out {}{}{}",
+        "drivingworld eval all --data {} --out {}{}{}{}",
         a.data.display(),
         a.out.display(),
         if a.quick { " --quick" } else { "" },
-        a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()))
+        a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display())),
+        a.sections.as_ref().map_or(String::new(), |s| format!(" --sections {s}"))
     )];
 
-    // 1. Tokenizer.
-    eprintln!("[1/6] tokenizer quality");
+    let tokenizer = match on("tokenizer") {
+        true => {
+            eprintln!("[tokenizer] reconstruction quality");
+            Some(tokenizer_table(&a, &plan, &pipe, model_dir.as_deref(), &mut commands)?)
+        }
+        false => None,
+    };
+    let world = match on("world") {
+        true => {
+            eprintln!("[world] controllability, path following, planning");
+            commands.push(format!("drivingworld eval world --data {} --clips {} --frames {} --json", a.data.display(), plan.world_clips, plan.world_frames));
+            Some(evaluate(&world_args(&a, a.checkpoint.clone(), &plan, true))?)
+        }
+        false => None,
+    };
+    let ablation = match on("ablation") {
+        true => {
+            eprintln!("[ablation] FVD by horizon per variant");
+            let mut rows = BTreeMap::new();
+            if let Some(w) = &world {
+                rows.insert("model".to_string(), w.fvd_at.clone());
+            }
+            for (name, dir, _) in &variants {
+                let r = evaluate(&world_args(&a, Some(dir.clone()), &plan, false)).with_context(|| format!("--variant {name}"))?;
+                rows.insert(name.clone(), r.fvd_at);
+            }
+            Some(rows)
+        }
+        false => None,
+    };
+    let cfg = pipe.world_config().clone();
+    let compute = match on("compute") {
+        true => {
+            eprintln!("[compute] per frame against context length");
+            Some(compute_table(&cfg, a.quick, plan.sweep_frames)?)
+        }
+        false => None,
+    };
+    let dilution = match on("dilution") {
+        true => {
+            eprintln!("[dilution] pose-token share of attention");
+            Some(dilution_table(&a, &plan, &pipe, &variants)?)
+        }
+        false => None,
+    };
+    let drift = match on("drift") {
+        true => {
+            eprintln!("[drift] long rollouts");
+            Some(drift(&a, &plan)?)
+        }
+        false => None,
+    };
+
+    let report = AllReport { quick: a.quick, model: model_name, sections, tokenizer, world, ablation, compute, dilution, drift, commands };
+    std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
+    write_plots(&report, &a.out)?;
+    std::fs::write(a.out.join("README.md"), markdown(&report))?;
+    if a.json {
+        super::print_json(&report)?;
+    } else {
+        println!("report: {}", a.out.join("README.md").display());
+    }
+    Ok(())
+}
+
+/// Table 1: the temporal tokenizer (`--tokenizer`, else the checkpoint's, else the shipped
+/// one, else the pipeline's) and the per-frame baseline when given.
+fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, model_dir: Option<&Path>, commands: &mut Vec<String>) -> Result<BTreeMap<String, TokenizerQuality>> {
     let split = open_split(&a.data, "test")?;
     let clips = plan.tokenizer_clips.min(split.len());
     let frames = (0..clips).map(|c| split.clip_len(c)).collect::<Result<Vec<_>, _>>()?.into_iter().min().unwrap_or(0).min(plan.tokenizer_frames);
     ensure!(frames >= 2, "{}: test clips are too short for the tokenizer table", a.data.display());
-    let mut tokenizer = BTreeMap::new();
-    let n_tok = 1 + a.per_frame_tokenizer.is_some() as usize;
-    let bar = Progress::new((clips * n_tok) as u64, "clips");
-    let tok_path = tok_file.clone().unwrap_or_else(|| PathBuf::from("(tiny random)"));
-    tokenizer.insert("temporal".to_string(), quality(pipe.tokenizer(), tok_path, &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
+    let shipped = crate::server::default_weights_dir().join(dw_pipeline::TOKENIZER_FILE);
+    let file = a.tokenizer.clone().or_else(|| model_dir.map(|d| d.join(dw_pipeline::TOKENIZER_FILE))).or_else(|| shipped.is_file().then_some(shipped));
+    let loaded = match &file {
+        Some(f) => Some(dw_tokenizer::load_with_stored_config(f, &Device::Cpu).with_context(|| format!("tokenizer {}", f.display()))?),
+        None => None,
+    };
+    let temporal = loaded.as_ref().unwrap_or(pipe.tokenizer());
+    let mut out = BTreeMap::new();
+    let bar = Progress::new((clips * (1 + a.per_frame_tokenizer.is_some() as usize)) as u64, "clips");
+    let name = file.clone().unwrap_or_else(|| PathBuf::from("(tiny random)"));
+    out.insert(if temporal.config().temporal { "temporal" } else { "per_frame" }.to_string(), quality(temporal, name, &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
     if let Some(pf) = &a.per_frame_tokenizer {
         let m = dw_tokenizer::load_with_stored_config(pf, &Device::Cpu).with_context(|| format!("--per-frame-tokenizer {}", pf.display()))?;
         ensure!(!m.config().temporal, "--per-frame-tokenizer {}: this tokenizer has temporal layers", pf.display());
-        tokenizer.insert("per_frame".to_string(), quality(&m, pf.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
+        out.insert("per_frame".to_string(), quality(&m, pf.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
     }
     bar.finish();
-
-    // 2. World model: controllability, path following, planning.
-    eprintln!("[2/6] controllability, path following, planning");
-    let world = evaluate(&world_args(&a, a.checkpoint.clone(), &plan, true))?;
-
-    // 3. Ablation variants (the model under test is the `model` row).
-    eprintln!("[3/6] ablation variants");
-    let mut ablation = BTreeMap::new();
-    ablation.insert("model".to_string(), world.fvd_at.clone());
-    for (name, dir, _) in &variants {
-        let r = evaluate(&world_args(&a, Some(dir.clone()), &plan, false)).with_context(|| format!("--variant {name}"))?;
-        ablation.insert(name.clone(), r.fvd_at);
+    if let Some(f) = &file {
+        let pf = a.per_frame_tokenizer.as_ref().map_or(String::new(), |p| format!(" --checkpoint {}", p.display()));
+        commands.push(format!("drivingworld eval tokenizer --checkpoint {}{pf} --data {} --clips {clips} --frames {frames} --json", f.display(), a.data.display()));
     }
+    Ok(out)
+}
 
-    // 4. Compute per frame against context length.
-    eprintln!("[4/6] compute per frame");
-    let cfg = pipe.world_config().clone();
-    let contexts: Vec<usize> = match a.quick {
+/// Fig. 6: computed and measured cost per frame for the model's config.
+fn compute_table(cfg: &dw_worldmodel::WorldModelConfig, quick: bool, frames: usize) -> Result<Vec<ComputeRow>> {
+    let contexts: Vec<usize> = match quick {
         true => vec![1, cfg.context_frames],
         false => (1..=cfg.context_frames).collect(),
     };
-    let ours: dw_worldmodel::DrivingWorld = dw_worldmodel::bench::random_model(&cfg, 0, &Device::Cpu)?;
-    let gpt2: Gpt2Baseline = dw_worldmodel::bench::random_model(&cfg, 0, &Device::Cpu)?;
-    let measured = dw_worldmodel::bench::bench_context_sweep(&ours, &gpt2, &contexts, plan.sweep_frames)?;
-    let compute: Vec<ComputeRow> = measured
+    let ours: dw_worldmodel::DrivingWorld = dw_worldmodel::bench::random_model(cfg, 0, &Device::Cpu)?;
+    let gpt2: Gpt2Baseline = dw_worldmodel::bench::random_model(cfg, 0, &Device::Cpu)?;
+    let measured = dw_worldmodel::bench::bench_context_sweep(&ours, &gpt2, &contexts, frames)?;
+    Ok(measured
         .iter()
         .map(|m| {
-            let (o, g) = (cost::drivingworld(&cfg, m.context), cost::gpt2(&cfg, m.context));
+            let (o, g) = (cost::drivingworld(cfg, m.context), cost::gpt2(cfg, m.context));
             ComputeRow {
                 context: m.context,
                 ours_gflop: o.flops / 1e9,
@@ -304,19 +381,21 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
                 gpt2_measured_cache_mb: m.gpt2_cache_bytes as f64 / 1e6,
             }
         })
-        .collect();
+        .collect())
+}
 
-    // 5. Attention dilution on test clips.
-    eprintln!("[5/6] attention dilution");
-    let tokens = test_tokens(&pipe, &a.data, plan.dilution_clips)?;
+/// Fig. 3: pose-token share per layer, as trained and with balanced attention switched.
+fn dilution_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, PathBuf, Pipeline)]) -> Result<DilutionTable> {
+    let cfg = pipe.world_config();
+    let tokens = test_tokens(pipe, &a.data, plan.dilution_clips)?;
     let trained_ba = cfg.balanced_attention;
     let model = pipe.world();
     let mut series = BTreeMap::new();
     let label = |on: bool, how: &str| format!("{} ({how})", if on { "with BA" } else { "without BA" });
     series.insert(label(trained_ba, "as trained"), drivingworld_pose_share(model, &tokens)?);
     series.insert(label(!trained_ba, "switched at inference"), drivingworld_pose_share(&model.with_balanced_attention(!trained_ba)?, &tokens)?);
-    for (name, _, p) in &variants {
-        if p.world_config().balanced_attention != trained_ba {
+    for (name, _, p) in variants {
+        if p.world_config().balanced_attention != trained_ba && p.world_config().frame_tokens() == cfg.frame_tokens() {
             series.insert(format!("{} (variant {name})", label(!trained_ba, "trained")), drivingworld_pose_share(p.world(), &tokens)?);
         }
     }
@@ -326,26 +405,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         series.insert("GPT-2 baseline".into(), gpt2_pose_share(&m, &tokens)?);
     }
     let dims = tokens.dims3()?;
-    let dilution = DilutionTable { series, clips: dims.0, frames: dims.1 };
-
-    eprintln!("[6/6] long rollouts");
-    let drift = drift(&a, &plan)?;
-
-    commands.push(format!("drivingworld eval world --data {} --clips {} --frames {} --json", a.data.display(), plan.world_clips, plan.world_frames));
-    if let Some(t) = &tok_file {
-        let pf = a.per_frame_tokenizer.as_ref().map_or(String::new(), |p| format!(" --checkpoint {}", p.display()));
-        commands.push(format!("drivingworld eval tokenizer --checkpoint {}{pf} --data {} --clips {clips} --frames {frames} --json", t.display(), a.data.display()));
-    }
-    let report = AllReport { quick: a.quick, model: model_name, tokenizer, world, ablation, compute, dilution, drift, commands };
-    std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
-    write_plots(&report, &a.out)?;
-    std::fs::write(a.out.join("README.md"), markdown(&report))?;
-    if a.json {
-        super::print_json(&report)?;
-    } else {
-        println!("report: {}", a.out.join("README.md").display());
-    }
-    Ok(())
+    Ok(DilutionTable { series, clips: dims.0, frames: dims.1 })
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
@@ -353,42 +413,73 @@ fn opt(v: Option<f64>, digits: usize) -> String {
 }
 
 fn write_plots(r: &AllReport, out: &Path) -> Result<()> {
-    let pts = |f: &dyn Fn(&ComputeRow) -> f64| r.compute.iter().map(|c| (c.context as f64, f(c))).collect::<Vec<_>>();
-    let (om, gm) = (pts(&|c| c.ours_ms), pts(&|c| c.gpt2_ms));
-    line_plot(&out.join("compute_ms.png"), "time per generated frame", "context frames", "ms", &[Series { name: "DrivingWorld", points: &om }, Series { name: "GPT-2", points: &gm }], false)?;
-    let (of, gf) = (pts(&|c| c.ours_gflop), pts(&|c| c.gpt2_gflop));
-    line_plot(&out.join("compute_gflop.png"), "computed GFLOP per generated frame", "context frames", "GFLOP", &[Series { name: "DrivingWorld", points: &of }, Series { name: "GPT-2", points: &gf }], false)?;
-    let curves: Vec<(String, Vec<(f64, f64)>)> = r.world.paths.iter().map(|(k, p)| (k.clone(), p.psnr_per_frame.iter().enumerate().map(|(i, &v)| ((i + 1) as f64, v)).collect())).collect();
-    let series: Vec<Series> = curves.iter().map(|(k, p)| Series { name: k, points: p }).collect();
-    line_plot(&out.join("controllability_psnr.png"), "generated vs true future along each path", "future frame", "PSNR (dB)", &series, false)?;
-    let mid = |w: &DriftWindow| (w.first + w.last) as f64 / 2.0;
-    let psnr: Vec<(f64, f64)> = r.drift.windows.iter().map(|w| (mid(w), w.psnr)).collect();
-    line_plot(&out.join("drift_psnr.png"), "long rollouts vs the true drive", "future frame (window centre)", "PSNR (dB)", &[Series { name: "PSNR", points: &psnr }], false)?;
-    let fvd: Vec<(f64, f64)> = r.drift.windows.iter().filter_map(|w| w.fvd.map(|v| (mid(w), v))).collect();
-    let fid: Vec<(f64, f64)> = r.drift.windows.iter().filter_map(|w| w.fid.map(|v| (mid(w), v))).collect();
-    if !fvd.is_empty() || !fid.is_empty() {
-        line_plot(&out.join("drift_fid_fvd.png"), "long rollouts vs the true drive", "future frame (window centre)", "distance", &[Series { name: "FID", points: &fid }, Series { name: "FVD", points: &fvd }], false)?;
+    if let Some(compute) = &r.compute {
+        let pts = |f: &dyn Fn(&ComputeRow) -> f64| compute.iter().map(|c| (c.context as f64, f(c))).collect::<Vec<_>>();
+        let (om, gm) = (pts(&|c| c.ours_ms), pts(&|c| c.gpt2_ms));
+        line_plot(&out.join("compute_ms.png"), "time per generated frame", "context frames", "ms", &[Series { name: "DrivingWorld", points: &om }, Series { name: "GPT-2", points: &gm }], false)?;
+        let (of, gf) = (pts(&|c| c.ours_gflop), pts(&|c| c.gpt2_gflop));
+        line_plot(&out.join("compute_gflop.png"), "computed GFLOP per generated frame", "context frames", "GFLOP", &[Series { name: "DrivingWorld", points: &of }, Series { name: "GPT-2", points: &gf }], false)?;
+    }
+    if let Some(world) = &r.world {
+        let curves: Vec<(String, Vec<(f64, f64)>)> = world.paths.iter().map(|(k, p)| (k.clone(), p.psnr_per_frame.iter().enumerate().map(|(i, &v)| ((i + 1) as f64, v)).collect())).collect();
+        let series: Vec<Series> = curves.iter().map(|(k, p)| Series { name: k, points: p }).collect();
+        line_plot(&out.join("controllability_psnr.png"), "generated vs true future along each path", "future frame", "PSNR (dB)", &series, false)?;
+    }
+    if let Some(drift) = &r.drift {
+        let mid = |w: &DriftWindow| (w.first + w.last) as f64 / 2.0;
+        let psnr: Vec<(f64, f64)> = drift.windows.iter().map(|w| (mid(w), w.psnr)).collect();
+        line_plot(&out.join("drift_psnr.png"), "long rollouts vs the true drive", "future frame (window centre)", "PSNR (dB)", &[Series { name: "PSNR", points: &psnr }], false)?;
+        let fvd: Vec<(f64, f64)> = drift.windows.iter().filter_map(|w| w.fvd.map(|v| (mid(w), v))).collect();
+        let fid: Vec<(f64, f64)> = drift.windows.iter().filter_map(|w| w.fid.map(|v| (mid(w), v))).collect();
+        if !fvd.is_empty() || !fid.is_empty() {
+            line_plot(&out.join("drift_fid_fvd.png"), "long rollouts vs the true drive", "future frame (window centre)", "distance", &[Series { name: "FID", points: &fid }, Series { name: "FVD", points: &fvd }], false)?;
+        }
     }
     Ok(())
 }
 
+/// What a report says of a section it did not run.
+const NOT_RUN: &str = "Not run in this report (see `--sections`).\n";
+
 fn markdown(r: &AllReport) -> String {
     let mut s = String::new();
-    let w = &r.world;
     let _ = writeln!(s, "# DrivingWorld Explorer: results on the bundled world\n");
     let _ = writeln!(s, "Model: `{}`{}. Regenerate with:\n\n```\n{}\n```\n", r.model, if r.quick { " (**quick mode: few clips, smoke-test numbers only**)" } else { "" }, r.commands[0]);
+    if r.commands.len() > 1 {
+        let _ = writeln!(s, "Parts on their own:\n\n```\n{}\n```\n", r.commands[1..].join("\n"));
+    }
+    tokenizer_md(&mut s, r);
+    world_md(&mut s, r);
+    ablation_md(&mut s, r);
+    compute_md(&mut s, r);
+    dilution_md(&mut s, r);
+    drift_md(&mut s, r);
+    s
+}
 
+fn tokenizer_md(s: &mut String, r: &AllReport) {
     let _ = writeln!(s, "## 1. Tokenizer (paper Table 1)\n");
+    let Some(tokenizer) = &r.tokenizer else {
+        let _ = writeln!(s, "{NOT_RUN}");
+        return;
+    };
     let _ = writeln!(s, "Held-out test clips, reconstruction against the original frames.\n");
     let _ = writeln!(s, "| tokenizer | FVD | FID | PSNR (dB) | SSIM | flicker (8-bit levels) | code usage |\n|---|---|---|---|---|---|---|");
-    for (name, q) in &r.tokenizer {
+    for (name, q) in tokenizer {
         let _ = writeln!(s, "| {name} | {} | {} | {:.2} | {:.4} | {:.2} | {:.1}% |", opt(q.fvd, 1), opt(q.fid, 1), q.psnr, q.ssim, q.flicker, 100.0 * q.code_usage);
     }
-    if !r.tokenizer.contains_key("per_frame") {
+    if !tokenizer.contains_key("per_frame") {
         let _ = writeln!(s, "\nThe per-frame baseline was not given (`--per-frame-tokenizer`), so its row is missing.");
     }
+    let _ = writeln!(s);
+}
 
-    let _ = writeln!(s, "\n## 2. Controllability against the true future\n");
+fn world_md(s: &mut String, r: &AllReport) {
+    let _ = writeln!(s, "## 2. Controllability against the true future\n");
+    let Some(w) = &r.world else {
+        let _ = writeln!(s, "{NOT_RUN}\n## 3. Planning (paper Table 2)\n\n{NOT_RUN}");
+        return;
+    };
     let _ = writeln!(
         s,
         "{} test contexts of {} frames, {} future frames per path, seed {}. The world renders the TRUE future along the same path; path error is the ego-motion estimator's reading of the generated video against the requested path (in brackets: the same estimator on the true frames, its own floor).\n",
@@ -414,23 +505,37 @@ fn markdown(r: &AllReport) -> String {
             let _ = writeln!(s, "The model does not drive itself: no planning numbers.");
         }
     }
+    let _ = writeln!(s);
+}
 
-    let _ = writeln!(s, "\n## 4. Ablation (paper Table 3): FVD by horizon\n");
+fn ablation_md(s: &mut String, r: &AllReport) {
+    let _ = writeln!(s, "## 4. Ablation (paper Table 3): FVD by horizon\n");
+    let Some(ablation) = &r.ablation else {
+        let _ = writeln!(s, "{NOT_RUN}");
+        return;
+    };
     let hs: Vec<String> = FVD_HORIZONS.iter().map(|h| format!("FVD {h}f")).collect();
     let _ = writeln!(s, "| variant | {} |\n|---|{}", hs.join(" | "), "---|".repeat(hs.len()));
-    for (name, at) in &r.ablation {
+    for (name, at) in ablation {
         let cells: Vec<String> = FVD_HORIZONS.iter().map(|h| opt(at.get(&h.to_string()).copied(), 1)).collect();
         let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
     }
     let _ = writeln!(s, "\n`model` is the model under test; the other rows are `--variant` checkpoints (`scripts/ablations.sh` trains full / no-ba / no-rms / neither at one equal budget, so compare those rows with each other).");
-    if r.ablation.len() == 1 {
+    if ablation.len() <= 1 {
         let _ = writeln!(s, "No ablation checkpoints were given (`--variant NAME=DIR`): only the model's row.");
     }
+    let _ = writeln!(s);
+}
 
-    let _ = writeln!(s, "\n## 5. Compute per generated frame (paper Fig. 6)\n");
+fn compute_md(s: &mut String, r: &AllReport) {
+    let _ = writeln!(s, "## 5. Compute per generated frame (paper Fig. 6)\n");
+    let Some(compute) = &r.compute else {
+        let _ = writeln!(s, "{NOT_RUN}");
+        return;
+    };
     let _ = writeln!(s, "Computed from the config (2 FLOPs per multiply-add of every matmul; f32 KV caches) and measured on this machine (random weights of the same config; one stream).\n");
     let _ = writeln!(s, "| context | GFLOP ours | GFLOP GPT-2 | ms ours | ms GPT-2 | GFLOP/s ours | cache MB ours (measured) | cache MB GPT-2 (measured) |\n|---|---|---|---|---|---|---|---|");
-    for c in &r.compute {
+    for c in compute {
         let _ = writeln!(
             s,
             "| {} | {:.3} | {:.3} | {:.1} | {:.1} | {:.1} | {:.2} ({:.2}) | {:.2} ({:.2}) |",
@@ -438,27 +543,40 @@ fn markdown(r: &AllReport) -> String {
         );
     }
     let _ = writeln!(s, "\n![ms per frame](compute_ms.png) ![GFLOP per frame](compute_gflop.png)\n");
+}
 
+fn dilution_md(s: &mut String, r: &AllReport) {
     let _ = writeln!(s, "## 6. Attention dilution (paper Fig. 3)\n");
-    let _ = writeln!(s, "Share of the attention of image-token queries that goes to the pose tokens, mean over heads, on {} test clips of {} frames. `uniform` is the share if every visible key got equal weight.\n", r.dilution.clips, r.dilution.frames);
-    if let Some(first) = r.dilution.series.values().next() {
+    let Some(dilution) = &r.dilution else {
+        let _ = writeln!(s, "{NOT_RUN}");
+        return;
+    };
+    let _ = writeln!(s, "Share of the attention of image-token queries that goes to the pose tokens, mean over heads, on {} test clips of {} frames. `uniform` is the share if every visible key got equal weight.\n", dilution.clips, dilution.frames);
+    if let Some(first) = dilution.series.values().next() {
         let layers: Vec<String> = first.iter().map(|p| format!("{:?} {}", p.kind, p.layer).to_lowercase()).collect();
         let _ = writeln!(s, "| series | {} |\n|---|{}", layers.join(" | "), "---|".repeat(layers.len()));
         let uni: Vec<String> = first.iter().map(|p| format!("{:.2}%", 100.0 * p.uniform)).collect();
         let _ = writeln!(s, "| uniform | {} |", uni.join(" | "));
-        for (name, rows) in &r.dilution.series {
+        for (name, rows) in &dilution.series {
             if rows.len() == first.len() {
                 let cells: Vec<String> = rows.iter().map(|p| format!("{:.2}%", 100.0 * p.share)).collect();
                 let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
             }
         }
-        for (name, rows) in r.dilution.series.iter().filter(|(_, rows)| rows.len() != first.len()) {
+        for (name, rows) in dilution.series.iter().filter(|(_, rows)| rows.len() != first.len()) {
             let cells: Vec<String> = rows.iter().map(|p| format!("layer {}: {:.2}% (uniform {:.2}%)", p.layer, 100.0 * p.share, 100.0 * p.uniform)).collect();
             let _ = writeln!(s, "\n{name}: {}", cells.join(", "));
         }
     }
-    let d = &r.drift;
-    let _ = writeln!(s, "\n## 7. Long rollouts: drift\n");
+    let _ = writeln!(s);
+}
+
+fn drift_md(s: &mut String, r: &AllReport) {
+    let _ = writeln!(s, "## 7. Long rollouts: drift\n");
+    let Some(d) = &r.drift else {
+        let _ = writeln!(s, "{NOT_RUN}");
+        return;
+    };
     let _ = writeln!(
         s,
         "{} new long drives of the data policy in test-split worlds; the model gets {} context frames and follows the drive's path for {} frames. Each {DRIFT_WINDOW}-frame window is scored against the same window of the true drive.\n",
@@ -469,5 +587,4 @@ fn markdown(r: &AllReport) -> String {
         let _ = writeln!(s, "| {}-{} | {:.2} | {} | {} |", w.first, w.last, w.psnr, opt(w.fid, 1), opt(w.fvd, 1));
     }
     let _ = writeln!(s, "\n![drift PSNR](drift_psnr.png){}", if d.windows.iter().any(|w| w.fid.is_some()) { " ![drift FID/FVD](drift_fid_fvd.png)" } else { "" });
-    s
 }
