@@ -9,6 +9,9 @@
 //   the new frame, so keys 1, 2 are the new pose and key 3 + m image token m (m < the
 //   cell: only what was generated before it);
 // - temporal: query = the cell's position; keys = the window frames, oldest first.
+//
+// Fusion and temporal weights belong to the next-frame module's input, the frame before
+// the one generated (so the caller draws that frame); internal ones to the new frame.
 
 const MAGMA = [[0, 0, 4], [59, 15, 112], [181, 54, 122], [251, 135, 97], [252, 253, 191]];
 
@@ -68,10 +71,10 @@ export function drawInspector(canvas, frame, matrix, grid, sel, cell) {
     });
     ctx.fillStyle = "#c8d0dc";
     ctx.font = "11px sans-serif";
-    ctx.fillText(`t−${L - 1}`, 2, H + strip - 3);
-    ctx.fillText("now", W - 24, H + strip - 3);
+    ctx.fillText(`t−${L}`, 2, H + strip - 3);
+    ctx.fillText("t−1", W - 24, H + strip - 3);
     const age = r.window.reduce((a, v, l) => a + v * (L - 1 - l), 0);
-    text = `${what}: ${where} looks over the last ${L} frames; mean age ${age.toFixed(1)} frames, ${pct(r.window[L - 1])} on the newest.`;
+    text = `${what}: ${where} (of the input frame t−1) looks over the window's ${L} frames t−${L}..t−1; mean age ${age.toFixed(1)} frames before t−1, ${pct(r.window[L - 1])} on t−1 itself.`;
   } else {
     const vis = r.image.filter((v) => v !== null);
     const max = Math.max(...vis, 1e-9);
@@ -98,7 +101,8 @@ export function drawInspector(canvas, frame, matrix, grid, sel, cell) {
       ctx.fillText(`${name} ${pct(r.pose[j])}`, W / 2 - 66 + j * (W / 2), H + strip / 2 + 4);
     });
     const share = r.pose[0] + r.pose[1];
-    text = `${what}: ${where} puts ${pct(share)} of its attention on the pose tokens (phi ${pct(r.pose[0])}, v ${pct(r.pose[1])}); equal weights would give ${pct(r.uniform)}.`;
+    const of = sel.kind === "fusion" ? " of the input frame t−1" : "";
+    text = `${what}: ${where}${of} puts ${pct(share)} of its attention on the pose tokens (phi ${pct(r.pose[0])}, v ${pct(r.pose[1])}); equal weights would give ${pct(r.uniform)}.`;
   }
   ctx.strokeStyle = "#27e0ff";
   ctx.lineWidth = 2;

@@ -80,13 +80,21 @@ export class Player {
     this.views.style.setProperty("--aspect", `${size.width} / ${size.height}`);
     this.rollout = null;
     this.index = 0;
+    this.clearInspect();
     this.layout();
+  }
+
+  /** Forget the inspected cell (a new context or rollout has other branches and frames). */
+  clearInspect() {
+    this.inspect = null;
+    if (this.inspector) this.inspector.drawn = null;
   }
 
   startRollout(started) {
     const n = started.branches.length, F = started.frames;
     const grid = () => Array.from({ length: n }, () => new Array(F).fill(null));
     this.rollout = { branches: started.branches, frames: F, gen: grid(), truth: grid(), genH: grid(), truthH: grid(), streaming: true };
+    this.clearInspect();
     this.pick = [`b0`, n > 1 ? `b1` : started.branches[0].truth ? `t0` : `b0`];
     this.follow = true;
     this.playing = true;
@@ -293,16 +301,25 @@ export class Player {
     const ins = this.inspector;
     if (!ins || !ins.box) return;
     const c = this.inspect;
-    const h = c && k !== null && this.rollout ? this.rollout.genH[c.branch][k] : null;
     const a = this.attention;
+    const r = this.rollout;
+    const shown = !!(c && a.on && r && c.branch < r.branches.length);
+    ins.box.hidden = !shown;
+    if (!shown) return;
+    const h = k !== null ? r.genH[c.branch][k] : null;
     const m = h && h._matrix && h._matrix[`${a.kind}/${a.layer}/${a.head}`];
-    ins.box.hidden = !c || !a.on;
-    if (!c || !a.on) return;
-    if (!m) { ins.info.textContent = k === null ? "Step into the generated frames to inspect them." : "This frame carries no attention for the selected block, layer and head: generate again with Overlay on."; return; }
-    const key = `${c.branch}/${k}/${a.kind}/${a.layer}/${a.head}/${c.row}/${c.col}`;
-    if (ins.drawn === key) return;
-    ins.drawn = key;
-    ins.info.textContent = drawInspector(ins.canvas, this.rollout.gen[c.branch][k], m, h._grid, a, c);
+    if (!m) {
+      ins.drawn = null;
+      ins.canvas.getContext("2d").clearRect(0, 0, ins.canvas.width, ins.canvas.height);
+      ins.info.textContent = k === null ? "Step into the generated frames to inspect them." : "This frame carries no attention for the selected block, layer and head: generate again with Overlay on.";
+      return;
+    }
+    // Temporal and fusion weights of frame k were computed on the frame before it (the
+    // last input of the next-frame module); internal ones inside frame k itself.
+    const input = a.kind === "internal" ? r.gen[c.branch][k] : k > 0 ? r.gen[c.branch][k - 1] : this.context[this.K - 1];
+    if (ins.drawn && ins.drawn.m === m && ins.drawn.input === input && ins.drawn.row === c.row && ins.drawn.col === c.col) return;
+    ins.drawn = { m, input, row: c.row, col: c.col };
+    ins.info.textContent = drawInspector(ins.canvas, input, m, h._grid, a, c);
     this.draws++;
   }
 

@@ -251,14 +251,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let (pipe, model_dir, model_name) = pipeline(a.checkpoint.as_deref())?;
-    let mut commands = vec![format!(
-        "drivingworld eval all --data {} --out {}{}{}{}",
-        a.data.display(),
-        a.out.display(),
-        if a.quick { " --quick" } else { "" },
-        a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display())),
-        a.sections.as_ref().map_or(String::new(), |s| format!(" --sections {s}"))
-    )];
+    let mut commands = vec![reproduce(&a)];
 
     let tokenizer = match on("tokenizer") {
         true => {
@@ -270,7 +263,8 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     let world = match on("world") {
         true => {
             eprintln!("[world] controllability, path following, planning");
-            commands.push(format!("drivingworld eval world --data {} --clips {} --frames {} --json", a.data.display(), plan.world_clips, plan.world_frames));
+            let ck = a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()));
+            commands.push(format!("drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --distribution {} --json", a.data.display(), plan.world_clips, plan.world_frames, a.seed, a.distribution));
             Some(evaluate(&world_args(&a, a.checkpoint.clone(), &plan, true))?)
         }
         false => None,
@@ -325,10 +319,37 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     Ok(())
 }
 
+/// The command line that regenerates this report.
+fn reproduce(a: &EvalAllArgs) -> String {
+    let mut c = format!("drivingworld eval all --data {} --out {}", a.data.display(), a.out.display());
+    let mut flag = |name: &str, v: Option<String>| {
+        if let Some(v) = v {
+            let _ = write!(c, " --{name} {v}");
+        }
+    };
+    let path = |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string());
+    flag("sections", a.sections.clone());
+    flag("checkpoint", path(&a.checkpoint));
+    flag("tokenizer", path(&a.tokenizer));
+    flag("per-frame-tokenizer", path(&a.per_frame_tokenizer));
+    for v in &a.variant {
+        flag("variant", Some(v.clone()));
+    }
+    flag("gpt2", path(&a.gpt2));
+    flag("motion", Some(a.motion.display().to_string()));
+    flag("distribution", (!a.distribution).then(|| "false".into()));
+    flag("seed", Some(a.seed.to_string()));
+    if a.quick {
+        c.push_str(" --quick");
+    }
+    c
+}
+
 /// Table 1: the temporal tokenizer (`--tokenizer`, else the checkpoint's, else the shipped
 /// one, else the pipeline's) and the per-frame baseline when given.
 fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, model_dir: Option<&Path>, commands: &mut Vec<String>) -> Result<BTreeMap<String, TokenizerQuality>> {
     let split = open_split(&a.data, "test")?;
+    ensure!(!split.is_empty(), "{}: the test split has no clips", a.data.display());
     let clips = plan.tokenizer_clips.min(split.len());
     let frames = (0..clips).map(|c| split.clip_len(c)).collect::<Result<Vec<_>, _>>()?.into_iter().min().unwrap_or(0).min(plan.tokenizer_frames);
     ensure!(frames >= 2, "{}: test clips are too short for the tokenizer table", a.data.display());
@@ -521,8 +542,14 @@ fn ablation_md(s: &mut String, r: &AllReport) {
         let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
     }
     let _ = writeln!(s, "\n`model` is the model under test; the other rows are `--variant` checkpoints (`scripts/ablations.sh` trains full / no-ba / no-rms / neither at one equal budget, so compare those rows with each other).");
-    if ablation.len() <= 1 {
-        let _ = writeln!(s, "No ablation checkpoints were given (`--variant NAME=DIR`): only the model's row.");
+    if !ablation.keys().any(|k| k != "model") {
+        let _ = writeln!(s, "No ablation checkpoints were given (`--variant NAME=DIR`).");
+    }
+    if !ablation.contains_key("model") {
+        let _ = writeln!(s, "The `world` section was not run, so the model under test has no row.");
+    }
+    if ablation.values().all(|at| at.is_empty()) {
+        let _ = writeln!(s, "No FVD was computed (`--distribution false`, or rollouts shorter than 10 frames).");
     }
     let _ = writeln!(s);
 }
@@ -552,21 +579,23 @@ fn dilution_md(s: &mut String, r: &AllReport) {
         return;
     };
     let _ = writeln!(s, "Share of the attention of image-token queries that goes to the pose tokens, mean over heads, on {} test clips of {} frames. `uniform` is the share if every visible key got equal weight.\n", dilution.clips, dilution.frames);
-    if let Some(first) = dilution.series.values().next() {
+    // The DrivingWorld series share one layer layout (fusion, then internal); GPT-2 has its own.
+    let ours = |rows: &[PoseShare]| rows.first().is_some_and(|p| p.kind != dw_worldmodel::AttentionKind::Gpt2);
+    if let Some(first) = dilution.series.values().find(|rows| ours(rows)) {
         let layers: Vec<String> = first.iter().map(|p| format!("{:?} {}", p.kind, p.layer).to_lowercase()).collect();
         let _ = writeln!(s, "| series | {} |\n|---|{}", layers.join(" | "), "---|".repeat(layers.len()));
         let uni: Vec<String> = first.iter().map(|p| format!("{:.2}%", 100.0 * p.uniform)).collect();
         let _ = writeln!(s, "| uniform | {} |", uni.join(" | "));
         for (name, rows) in &dilution.series {
-            if rows.len() == first.len() {
+            if ours(rows) && rows.len() == first.len() {
                 let cells: Vec<String> = rows.iter().map(|p| format!("{:.2}%", 100.0 * p.share)).collect();
                 let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
             }
         }
-        for (name, rows) in dilution.series.iter().filter(|(_, rows)| rows.len() != first.len()) {
-            let cells: Vec<String> = rows.iter().map(|p| format!("layer {}: {:.2}% (uniform {:.2}%)", p.layer, 100.0 * p.share, 100.0 * p.uniform)).collect();
-            let _ = writeln!(s, "\n{name}: {}", cells.join(", "));
-        }
+    }
+    for (name, rows) in dilution.series.iter().filter(|(_, rows)| !ours(rows)) {
+        let cells: Vec<String> = rows.iter().map(|p| format!("layer {}: {:.2}% (uniform {:.2}%)", p.layer, 100.0 * p.share, 100.0 * p.uniform)).collect();
+        let _ = writeln!(s, "\n{name} (queries that predict image tokens): {}", cells.join(", "));
     }
     let _ = writeln!(s);
 }

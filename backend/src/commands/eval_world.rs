@@ -195,7 +195,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     let mut counts = BTreeMap::<String, usize>::new();
     // Every generated and true rollout, for FID (frames) and FVD (clips).
     let (mut gen_clips, mut true_clips): (Vec<Vec<RgbImage>>, Vec<Vec<RgbImage>>) = (Vec::new(), Vec::new());
-    let (mut l2, mut plans, mut hits, mut logged_hits) = (Curve::default(), 0usize, 0usize, 0usize);
+    let (mut l2, mut plans, mut hits, mut logged_drives, mut logged_hits) = (Curve::default(), 0usize, 0usize, 0usize, 0usize);
     for c in 0..clips {
         let id = SceneId::Data { split: a.split.clone(), index: c };
         let ctx: Arc<Context> = catalog.context(&id, a.context, info.frame_size)?;
@@ -249,6 +249,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 }
                 let hit = |poses: &[Pose]| poses.iter().enumerate().any(|(k, p)| world.collision(p, ctx.future_time(k)).is_some());
                 logged_hits += hit(&logged[..logged.len().min(a.frames)]) as usize;
+                logged_drives += 1;
             }
             plans += 1;
             hits += predicted.iter().enumerate().any(|(k, p)| world.collision(p, ctx.future_time(k)).is_some()) as usize;
@@ -315,7 +316,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             rollouts: plans,
             l2_m: horizon_map(&l2),
             collision_rate: hits as f64 / plans as f64,
-            logged_collision_rate: logged_hits as f64 / plans as f64,
+            logged_collision_rate: logged_hits as f64 / logged_drives.max(1) as f64,
         }),
     };
     Ok(report)

@@ -7,7 +7,8 @@
 //! - fusion: queries at the image slots 2..S of a frame, keys phi and v (slots 0, 1);
 //! - internal-frame: queries that predict image slots (j >= 2), keys 1 and 2, which carry
 //!   the new frame's phi and v (key j holds token j-1);
-//! - GPT-2: queries at image positions of every frame, keys at every earlier pose position.
+//! - GPT-2: queries that predict image tokens (position p predicts token p + 1, so the v
+//!   slot and image slots but the last), keys at every earlier pose position.
 
 use crate::attention::AttentionKind;
 use crate::gpt2::Gpt2Baseline;
@@ -61,7 +62,8 @@ pub fn gpt2_pose_share(model: &Gpt2Baseline, tokens: &Tensor) -> Result<Vec<Pose
     let is_pose = |p: usize| p % s < 2;
     let key_mask: Vec<f32> = (0..l).map(|p| is_pose(p) as u8 as f32).collect();
     let key_mask = Tensor::from_vec(key_mask, (l, 1), tokens.device())?;
-    let queries: Vec<u32> = (0..l as u32).filter(|&p| !is_pose(p as usize)).collect();
+    let predicts_image = |p: usize| (1..=s - 2).contains(&(p % s));
+    let queries: Vec<u32> = (0..l as u32).filter(|&p| predicts_image(p as usize)).collect();
     let uniform = queries.iter().map(|&p| (0..=p as usize).filter(|&k| is_pose(k)).count() as f64 / (p + 1) as f64).sum::<f64>() / queries.len() as f64;
     let queries = Tensor::new(queries.as_slice(), tokens.device())?;
     let mut out = Vec::new();
