@@ -104,6 +104,8 @@ struct AllReport {
     world: Option<WorldReport>,
     ablation: Option<BTreeMap<String, BTreeMap<String, f64>>>,
     compute: Option<Vec<ComputeRow>>,
+    /// Which world-model config the compute table measured.
+    compute_config: String,
     dilution: Option<DilutionTable>,
     drift: Option<DriftReport>,
     commands: Vec<String>,
@@ -284,7 +286,14 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         }
         false => None,
     };
-    let cfg = pipe.world_config().clone();
+    // Speed depends on the architecture, not the weights: without a trained model (the tiny
+    // fallback) the table is for the shipped default's architecture, `small`.
+    let (cfg, compute_config) = match model_dir {
+        Some(_) => (pipe.world_config().clone(), "the model under test".to_string()),
+        None => {
+            (dw_worldmodel::WorldModelConfig::small(), "the `small` preset (no trained world model yet; speed does not depend on the weights)".to_string())
+        }
+    };
     let compute = match on("compute") {
         true => {
             eprintln!("[compute] per frame against context length");
@@ -307,7 +316,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         false => None,
     };
 
-    let report = AllReport { quick: a.quick, model: model_name, sections, tokenizer, world, ablation, compute, dilution, drift, commands };
+    let report = AllReport { quick: a.quick, model: model_name, sections, tokenizer, world, ablation, compute, compute_config, dilution, drift, commands };
     std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
     write_plots(&report, &a.out)?;
     std::fs::write(a.out.join("README.md"), markdown(&report))?;
@@ -560,7 +569,7 @@ fn compute_md(s: &mut String, r: &AllReport) {
         let _ = writeln!(s, "{NOT_RUN}");
         return;
     };
-    let _ = writeln!(s, "Computed from the config (2 FLOPs per multiply-add of every matmul; f32 KV caches) and measured on this machine (random weights of the same config; one stream).\n");
+    let _ = writeln!(s, "For {}: computed from the config (2 FLOPs per multiply-add of every matmul; f32 KV caches) and measured on this machine (random weights of the same config; one stream).\n", r.compute_config);
     let _ = writeln!(s, "| context | GFLOP ours | GFLOP GPT-2 | ms ours | ms GPT-2 | GFLOP/s ours | cache MB ours (measured) | cache MB GPT-2 (measured) |\n|---|---|---|---|---|---|---|---|");
     for c in compute {
         let _ = writeln!(
