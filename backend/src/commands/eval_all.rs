@@ -120,7 +120,7 @@ fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, Str
         let name = dir.display().to_string();
         return Ok((p, Some(dir), name));
     }
-    Ok((Pipeline::tiny_random(0)?, None, "tiny random model (no trained weights shipped)".into()))
+    Ok((Pipeline::tiny_random(0)?, None, "no trained world model shipped yet: the world-model sections use the tiny random pipeline".into()))
 }
 
 fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, planning: bool) -> EvalWorldArgs {
@@ -289,9 +289,9 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     // Speed depends on the architecture, not the weights: without a trained model (the tiny
     // fallback) the table is for the shipped default's architecture, `small`.
     let (cfg, compute_config) = match model_dir {
-        Some(_) => (pipe.world_config().clone(), "the model under test".to_string()),
+        Some(_) => (pipe.world_config().clone(), format!("the model under test ({} matmul thread(s))", dw_worldmodel::bench::matmul_threads())),
         None => {
-            (dw_worldmodel::WorldModelConfig::small(), "the `small` preset (no trained world model yet; speed does not depend on the weights)".to_string())
+            (dw_worldmodel::WorldModelConfig::small(), format!("the `small` preset ({} matmul thread(s); no trained world model yet, and speed does not depend on the weights)", dw_worldmodel::bench::matmul_threads()))
         }
     };
     let compute = match on("compute") {
@@ -493,7 +493,8 @@ fn tokenizer_md(s: &mut String, r: &AllReport) {
         let _ = writeln!(s, "{NOT_RUN}");
         return;
     };
-    let _ = writeln!(s, "Held-out test clips, reconstruction against the original frames.\n");
+    let files: Vec<String> = tokenizer.iter().map(|(n, q)| format!("{n}: `{}`", q.checkpoint.display())).collect();
+    let _ = writeln!(s, "Held-out test clips, reconstruction against the original frames ({}).\n", files.join(", "));
     let _ = writeln!(s, "| tokenizer | FVD | FID | PSNR (dB) | SSIM | flicker (8-bit levels) | code usage |\n|---|---|---|---|---|---|---|");
     for (name, q) in tokenizer {
         let _ = writeln!(s, "| {name} | {} | {} | {:.2} | {:.4} | {:.2} | {:.1}% |", opt(q.fvd, 1), opt(q.fid, 1), q.psnr, q.ssim, q.flicker, 100.0 * q.code_usage);
