@@ -171,6 +171,20 @@ fn tokenize_then_train_world_model_and_resume() {
     let o = train("4", &["--resume"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("resumed") && stderr(&o).contains("at step 4"), "{}", stderr(&o));
+    // Stopping early writes a snapshot that a fresh run warm-starts from at its step.
+    let (wm2, wm3) = (p("wm2"), p("wm3"));
+    let early = |out: &str, extra: &[&str]| {
+        let mut args = vec!["train", "world", "--tokens", &cache, "--preset", "tiny", "--out", out, "--steps", "4", "--batch", "2", "--frames", "4", "--val-every", "2", "--val-windows", "2"];
+        args.extend_from_slice(extra);
+        dw(&args)
+    };
+    let o = early(&wm2, &["--until", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let snap = format!("{wm2}/world-f16-step2.safetensors");
+    assert!(Path::new(&snap).is_file(), "{}", stderr(&o));
+    let o = early(&wm3, &["--resume", "--init-from", &snap]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("warm start") && stderr(&o).contains("at step 2"), "{}", stderr(&o));
     assert_eq!(std::fs::read_to_string(format!("{wm}/val.jsonl")).unwrap(), vals);
 
     // Bad inputs: wrong frame size for the tokenizer, not a cache, bad arch, bad frames.

@@ -171,7 +171,10 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
     }
     bar.finish();
     if tr.steps_done() < total {
-        eprintln!("stopped at step {} of {total} (--until); continue with --resume", tr.steps_done());
+        // A snapshot to ship or to warm-start from (`--init-from`: the step is in the file).
+        let snapshot = a.out.join(format!("world-f16-step{}.safetensors", tr.steps_done()));
+        tr.export_f16(&snapshot)?;
+        eprintln!("stopped at step {} of {total} (--until): {}; continue with --resume", tr.steps_done(), snapshot.display());
         return Ok(());
     }
     let export = a.out.join("world-f16.safetensors");
