@@ -20,15 +20,16 @@ mkdir -p "$RUNS"
 
 [ -f "$DATA/dataset.json" ] || "$BIN" data make --out "$DATA" --clips 1200 --frames 40 --seed 0
 
-# The step a shipped model was trained to (models/weights/manifest.json), or nothing.
-shipped_step() {
-    python3 -c "import json,sys; print(json.load(open('models/weights/manifest.json'))['$1']['steps'])" 2>/dev/null || true
+# A field of a JSON file (a python index such as "['steps']"), or nothing.
+json_field() {
+    python3 -c "import json; print(json.load(open('$1'))$2)" 2>/dev/null || true
 }
+MANIFEST=models/weights/manifest.json
 
 # Without its checkpoint (a fresh machine), the tokenizer continues from the shipped
 # weights at the step they reached.
 TOK="$RUNS/tok-small/tokenizer-f16.safetensors"
-step=$(shipped_step tokenizer.safetensors)
+step=$(json_field "$MANIFEST" "['tokenizer.safetensors']['steps']")
 if [ ! -f "$TOK" ] && [ -n "$step" ] && [ "$step" -ge "$TOKENIZER_STEPS" ]; then
     TOK=models/weights/tokenizer.safetensors
 elif [ ! -f "$TOK" ]; then
@@ -43,13 +44,13 @@ fi
 # Re-encode when the cache is missing or was made by another tokenizer.
 TOKENS="$DATA-tokens"
 want=$(sha256sum "$TOK" | cut -d' ' -f1)
-have=$(python3 -c "import json,sys; print(json.load(open('$TOKENS/tokens.json'))['tokenizer_sha256'])" 2>/dev/null || true)
+have=$(json_field "$TOKENS/tokens.json" "['tokenizer_sha256']")
 [ "$want" = "$have" ] || "$BIN" data tokenize --data "$DATA" --tokenizer "$TOK" --out "$TOKENS"
 
 # The world model likewise continues from the shipped weights, if they were trained on
 # this tokenizer's tokens.
-wstep=$(shipped_step world.safetensors)
-wtok=$(python3 -c "import json; print(json.load(open('models/weights/manifest.json'))['world.safetensors']['tokenizer_sha256'])" 2>/dev/null || true)
+wstep=$(json_field "$MANIFEST" "['world.safetensors']['steps']")
+wtok=$(json_field "$MANIFEST" "['world.safetensors']['tokenizer_sha256']")
 if [ ! -f "$RUNS/world-small/world-f16.safetensors" ] && ! { [ -n "$wstep" ] && [ "$wstep" -ge "$WORLD_STEPS" ]; }; then
     warm=()
     [ -n "$wstep" ] && [ "$wtok" = "$want" ] && warm=(--init-from models/weights/world.safetensors)

@@ -95,11 +95,7 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
     }
     let (fid, fvd) = match distribution && clips >= 2 {
         true => {
-            let opts = dw_metrics::EvalOptions::default();
-            let flat = |c: &[Vec<image::RgbImage>]| c.iter().flatten().cloned().collect::<Vec<_>>();
-            let fid = dw_metrics::fid(&flat(&recons), &flat(&originals), &opts, &mut |_| {})?;
-            // I3D needs 9 frames at least.
-            let fvd = (frames >= 9).then(|| dw_metrics::fvd(&recons, &originals, &opts, &mut |_| {})).transpose()?;
+            let (fid, fvd) = super::eval_world::fid_fvd(&recons, &originals)?;
             (Some(fid), fvd)
         }
         false => (None, None),

@@ -112,15 +112,14 @@ struct AllReport {
 }
 
 /// The model the report is about: `--checkpoint`, else the shipped weights, else tiny random.
-/// Returns the pipeline, its folder (None for the tiny model) and a name for the report.
+/// The model under test, its folder (None for the tiny model) and a name for the report.
 fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, String)> {
-    let dir = checkpoint.map(Path::to_path_buf).unwrap_or_else(crate::server::default_weights_dir);
-    if checkpoint.is_some() || dw_pipeline::files_exist(&dir) {
-        let p = Pipeline::load(&dir, &Device::Cpu).with_context(|| format!("checkpoint {}", dir.display()))?;
-        let name = dir.display().to_string();
-        return Ok((p, Some(dir), name));
-    }
-    Ok((Pipeline::tiny_random(0)?, None, "no trained world model shipped yet: the world-model sections use the tiny random pipeline".into()))
+    let (p, dir) = crate::server::default_pipeline(checkpoint)?;
+    let name = match &dir {
+        Some(d) => d.display().to_string(),
+        None => "no trained world model shipped yet: the world-model sections use the tiny random pipeline".into(),
+    };
+    Ok((p, dir, name))
 }
 
 fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, planning: bool) -> EvalWorldArgs {
@@ -187,7 +186,6 @@ fn drift(a: &EvalAllArgs, plan: &Plan) -> Result<DriftReport> {
         bar.inc(1);
     }
     bar.finish();
-    let opts = dw_metrics::EvalOptions::default();
     let mut windows = Vec::new();
     for start in (0..plan.drift_frames).step_by(DRIFT_WINDOW) {
         let end = (start + DRIFT_WINDOW).min(plan.drift_frames);
@@ -197,9 +195,7 @@ fn drift(a: &EvalAllArgs, plan: &Plan) -> Result<DriftReport> {
         let psnr = pairs.iter().sum::<f64>() / pairs.len().max(1) as f64;
         let (fid, fvd) = match a.distribution && g.len() >= 2 {
             true => {
-                let flat = |c: &[Vec<image::RgbImage>]| c.iter().flatten().cloned().collect::<Vec<_>>();
-                let fid = dw_metrics::fid(&flat(&g), &flat(&t), &opts, &mut |_| {})?;
-                let fvd = (end - start >= 9).then(|| dw_metrics::fvd(&g, &t, &opts, &mut |_| {})).transpose()?;
+                let (fid, fvd) = super::eval_world::fid_fvd(&g, &t)?;
                 (Some(fid), fvd)
             }
             false => (None, None),

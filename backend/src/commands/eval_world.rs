@@ -119,6 +119,17 @@ pub fn psnr_u8(a: &RgbImage, b: &RgbImage) -> f64 {
     10.0 * (255.0f64 * 255.0 / mse(a, b).max(1e-10)).log10()
 }
 
+/// FID of all frames and FVD of the clips (None when clips are shorter than the 9 frames
+/// the I3D needs) of `a` against `b`, each at least 2 clips.
+pub(crate) fn fid_fvd(a: &[Vec<RgbImage>], b: &[Vec<RgbImage>]) -> Result<(f64, Option<f64>)> {
+    let opts = dw_metrics::EvalOptions::default();
+    let frames = |clips: &[Vec<RgbImage>]| clips.iter().flatten().cloned().collect::<Vec<_>>();
+    let fid = dw_metrics::fid(&frames(a), &frames(b), &opts, &mut |_| {})?;
+    let long = a.iter().chain(b).all(|c| c.len() >= 9);
+    let fvd = long.then(|| dw_metrics::fvd(a, b, &opts, &mut |_| {})).transpose()?;
+    Ok((fid, fvd))
+}
+
 /// Runs one rollout to the end, collecting every branch's frames.
 pub(crate) fn collect(generator: &dyn Generator, req: &RolloutRequest) -> Result<Vec<Vec<BranchFrame>>> {
     let mut stream = generator.start(req)?;
@@ -259,20 +270,14 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     bar.finish();
     let (fid, fvd, fvd_at) = match a.distribution && gen_clips.len() >= 2 {
         true => {
-            let opts = dw_metrics::EvalOptions::default();
-            let frames = |clips: &[Vec<RgbImage>]| clips.iter().flatten().cloned().collect::<Vec<_>>();
-            let fid = dw_metrics::fid(&frames(&gen_clips), &frames(&true_clips), &opts, &mut |_| {})?;
-            let fvd = match a.frames >= 9 {
-                true => Some(dw_metrics::fvd(&gen_clips, &true_clips, &opts, &mut |_| {})?),
-                false => None, // I3D needs 9 frames at least
-            };
+            let (fid, fvd) = fid_fvd(&gen_clips, &true_clips)?;
             // FVD of the first h frames of every rollout, for each horizon the rollouts reach.
             let mut fvd_at = BTreeMap::new();
             for h in FVD_HORIZONS.into_iter().filter(|&h| h <= a.frames) {
                 let head = |clips: &[Vec<RgbImage>]| clips.iter().map(|c| c[..h].to_vec()).collect::<Vec<_>>();
                 let v = match h == a.frames {
                     true => fvd.context("FVD of the full rollouts")?,
-                    false => dw_metrics::fvd(&head(&gen_clips), &head(&true_clips), &opts, &mut |_| {})?,
+                    false => dw_metrics::fvd(&head(&gen_clips), &head(&true_clips), &dw_metrics::EvalOptions::default(), &mut |_| {})?,
                 };
                 fvd_at.insert(h.to_string(), v);
             }

@@ -217,20 +217,29 @@ pub fn default_weights_dir() -> PathBuf {
     }
 }
 
-/// The world model `serve` and `generate` use: `checkpoint` if given, else the shipped
-/// weights when both files exist, else the tiny random model (seed 0).
-pub fn load_model_generator(checkpoint: Option<&Path>, max_frames: usize) -> Result<ModelGenerator> {
+/// The pipeline of the default world model: `checkpoint` if given, else the shipped
+/// weights when both files exist, else the tiny random model (seed 0); with the folder it
+/// was loaded from (None for the tiny model).
+pub fn default_pipeline(checkpoint: Option<&Path>) -> Result<(dw_pipeline::Pipeline, Option<PathBuf>)> {
+    let load = |dir: &Path| dw_pipeline::Pipeline::load(dir, &candle_core::Device::Cpu);
     match checkpoint {
-        Some(dir) => ModelGenerator::load(dir, max_frames).with_context(|| format!("--checkpoint {}", dir.display())),
+        Some(dir) => Ok((load(dir).with_context(|| format!("--checkpoint {}", dir.display()))?, Some(dir.to_path_buf()))),
         None => {
             let shipped = default_weights_dir();
             if dw_pipeline::files_exist(&shipped) {
-                ModelGenerator::load(&shipped, max_frames).with_context(|| format!("the shipped weights in {}", shipped.display()))
+                Ok((load(&shipped).with_context(|| format!("the shipped weights in {}", shipped.display()))?, Some(shipped)))
             } else {
-                ModelGenerator::tiny(0, max_frames)
+                Ok((dw_pipeline::Pipeline::tiny_random(0).context("cannot build the tiny random model")?, None))
             }
         }
     }
+}
+
+/// The world model `serve` and `generate` use: the [`default_pipeline`] as a generator.
+pub fn load_model_generator(checkpoint: Option<&Path>, max_frames: usize) -> Result<ModelGenerator> {
+    let (pipeline, dir) = default_pipeline(checkpoint)?;
+    let id = if dir.is_some() { ModelGenerator::ID } else { ModelGenerator::TINY_ID };
+    Ok(ModelGenerator::new(id, pipeline, max_frames))
 }
 
 /// The generators `serve` offers for these flags, the default first: the world model

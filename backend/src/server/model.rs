@@ -16,7 +16,6 @@ use super::generator::{
 };
 use anyhow::{Context as _, Result};
 use dw_pipeline::{AttentionRequest, AttentionWeights, BranchPlan, Pipeline, PipelineRollout, PipelineSource, RolloutSettings, SamplerConfig};
-use std::path::Path;
 
 /// The most branches one rollout may ask for (they are batched in one forward pass).
 const MAX_BRANCHES: usize = 8;
@@ -37,12 +36,6 @@ impl ModelGenerator {
     pub const ID: &'static str = "drivingworld";
     /// The id of the tiny random model (no weights needed).
     pub const TINY_ID: &'static str = "tiny";
-
-    /// Loads a checkpoint folder as the `drivingworld` generator.
-    pub fn load(dir: &Path, max_frames: usize) -> Result<Self> {
-        let pipeline = Pipeline::load(dir, &candle_core::Device::Cpu)?;
-        Ok(Self::new(Self::ID, pipeline, max_frames))
-    }
 
     /// The tiny random pipeline of `seed` as the `tiny` generator.
     pub fn tiny(seed: u64, max_frames: usize) -> Result<Self> {
@@ -190,10 +183,11 @@ impl RolloutStream for ModelStream {
         step.branches
             .into_iter()
             .map(|b| {
-                let (attention, matrices) = match (self.select, &b.attention) {
+                let (attention, matrices) = match (self.select, b.attention) {
                     (Some(sel), Some(a)) => {
-                        let full = AttentionMap { kind: sel.kind, layer: sel.layer, head: sel.head, rows: a.rows as u32, cols: a.cols as u32, values: a.values.clone() };
-                        (vec![grid_map(sel, a, h, w)?], vec![full])
+                        let map = grid_map(sel, &a, h, w)?;
+                        let full = AttentionMap { kind: sel.kind, layer: sel.layer, head: sel.head, rows: a.rows as u32, cols: a.cols as u32, values: a.values };
+                        (vec![map], vec![full])
                     }
                     _ => (Vec::new(), Vec::new()),
                 };
