@@ -57,7 +57,7 @@ export function drawInspector(canvas, frame, matrix, grid, sel, cell) {
   if (frame) ctx.drawImage(frame, 0, 0, W, H);
   const cw = W / grid.w, ch = H / grid.h;
   const where = `token (row ${cell.row + 1}, col ${cell.col + 1})`;
-  const what = `${sel.kind} layer ${sel.layer} head ${sel.head}`;
+  const what = `${sel.kind} layer ${sel.layer} ${typeof sel.head === "number" ? `head ${sel.head}` : `${sel.head} of heads`}`;
   let text;
   if (sel.kind === "temporal") {
     const L = r.window.length, bw = W / L, max = Math.max(...r.window, 1e-9);

@@ -273,6 +273,7 @@ async function loadScene() {
   state.paths.forEach(recomputePath);
   pathsChanged();
   setStatus(`Context · ${scene.context_frames} frames · ${(scene.context_frames / scene.fps).toFixed(1)} s`);
+  loadPoseShare().catch((e) => console.error(e));
   window.__dw.ready = true;
 }
 
@@ -321,11 +322,49 @@ function fillAttentionSelects() {
   const layers = !att ? 0 : a.kind === "internal" ? (att.internal_layers ?? att.layers) : att.layers;
   for (const [id, n, key] of [["attention-layer", layers, "layer"], ["attention-head", att ? att.heads : 0, "head"]]) {
     const s = $(id);
-    s.replaceChildren(...Array.from({ length: n }, (_, i) => new Option(String(i), String(i))));
+    const options = Array.from({ length: n }, (_, i) => new Option(String(i), String(i)));
+    // Heads can also be reduced: the mean shows the layer as a whole, the max where any head looks.
+    if (key === "head" && n > 1) options.push(new Option("mean", "mean"), new Option("max", "max"));
+    s.replaceChildren(...options);
     s.disabled = !att;
-    if (a[key] >= n) a[key] = 0;
+    if (typeof a[key] === "number" && a[key] >= n) a[key] = 0;
     s.value = String(a[key]);
   }
+}
+
+/** The pose-token share per layer with balanced attention on and off, over this context. */
+async function loadPoseShare() {
+  const g = gen();
+  const box = $("pose-share");
+  if (!g || !g.attention || !state.scene || state.context < 2 || !$("attention-panel").open) { box.hidden = true; return; }
+  const want = `${g.id}/${sceneId}/${state.context}`;
+  if (box.dataset.loaded === want) { box.hidden = false; return; }
+  box.dataset.loaded = want;
+  const res = await fetch(`/api/scenes/${encodeURIComponent(sceneId)}/pose-share?context=${state.context}&generator=${encodeURIComponent(g.id)}`);
+  const r = await res.json();
+  if (!res.ok) { box.hidden = false; $("pose-share-note").textContent = r.error || `HTTP ${res.status}`; return; }
+  const pct = (v) => `${(100 * v).toFixed(1)}%`;
+  const bar = (v, top, cls) => {
+    const td = document.createElement("td");
+    const b = document.createElement("span");
+    b.className = `share-bar ${cls}`;
+    b.style.width = `${Math.max(1, Math.round(60 * v / top))}px`;
+    td.append(b, document.createTextNode(` ${pct(v)}`));
+    return td;
+  };
+  const top = Math.max(...r.layers.flatMap((l) => [l.with_ba, l.without_ba, l.uniform]), 1e-9);
+  const rows = r.layers.map((l) => {
+    const tr = document.createElement("tr");
+    tr.dataset.kind = l.kind;
+    const name = document.createElement("td");
+    name.textContent = `${l.kind} ${l.layer}`;
+    tr.append(name, bar(l.with_ba, top, "on"), bar(l.without_ba, top, "off"), bar(l.uniform, top, "uniform"));
+    return tr;
+  });
+  $("pose-share-table").tBodies[0].replaceChildren(...rows);
+  $("pose-share-note").textContent = `Mean attention that image-token queries pay to the two pose tokens (phi, v), over the ${r.frames} context frames and all heads. `
+    + `This model was trained ${r.trained_with_ba ? "with" : "without"} balanced attention; the other column is the same weights with the bias switched at inference.`;
+  box.hidden = false;
 }
 
 // ---------- rollouts ----------
@@ -583,7 +622,8 @@ for (const b of document.querySelectorAll("#attention-kinds button")) {
   });
 }
 $("attention-layer").addEventListener("change", (e) => { player.attention.layer = +e.target.value; });
-$("attention-head").addEventListener("change", (e) => { player.attention.head = +e.target.value; });
+$("attention-head").addEventListener("change", (e) => { const v = e.target.value; player.attention.head = /^\d+$/.test(v) ? +v : v; });
+$("attention-panel").addEventListener("toggle", () => { loadPoseShare().catch((e) => console.error(e)); });
 $("attention-on").addEventListener("change", (e) => { player.attention.on = e.target.checked; });
 $("drive-itself").addEventListener("change", () => { renderPathList(); });
 $("speed").addEventListener("input", (e) => {

@@ -226,7 +226,11 @@ async fn model_attention(browser: &Browser, shots: &Path) -> Result<()> {
             })()"#,
         )
         .await?;
-    ensure!(ui == serde_json::json!({ "generator": "tiny", "layers": 1, "heads": 4, "on": true }), "attention controls for the tiny model: {ui}");
+    ensure!(ui == serde_json::json!({ "generator": "tiny", "layers": 1, "heads": 6, "on": true }), "attention controls for the tiny model (4 heads, mean, max): {ui}");
+    // Opening the panel loads the pose-token share of every fusion and internal layer.
+    page.wait_for("document.querySelectorAll('#pose-share-table tbody tr').length === 3 && !document.querySelector('#pose-share').hidden", Duration::from_secs(60), "the pose-share table").await?;
+    let share = page.eval("[...document.querySelectorAll('#pose-share-table tbody tr')].map(r => r.cells[0].textContent + ' ' + r.cells.length)").await?;
+    ensure!(share == serde_json::json!(["fusion 0 4", "fusion 1 4", "internal 0 4"]), "pose-share rows: {share}");
     page.click("#generate").await?;
     page.wait_for("window.__dw.stats.done && window.__dw.stats.done.status === 'complete'", Duration::from_secs(120), "the model rollout").await?;
     let got = page
@@ -270,6 +274,13 @@ async fn model_attention(browser: &Browser, shots: &Path) -> Result<()> {
     ensure!(!with.is_null() && with != without, "the attention overlay changes the frame ({with} vs {without})");
     let hidden = page.eval("document.querySelector('#attention-inspector').hidden").await?;
     ensure!(hidden == true, "the inspector hides with the overlay off");
+    // The mean over heads is a map of its own: generate again with it and inspect a cell.
+    page.eval("(() => { const p = window.__dw.player; const s = document.querySelector('#attention-head'); s.value = 'mean'; s.dispatchEvent(new Event('change')); document.querySelector('#attention-on').checked = true; p.attention.on = true; return true; })()").await?;
+    page.click("#generate").await?;
+    page.wait_for("window.__dw.stats.done && window.__dw.stats.done.status === 'complete' && window.__dw.player.rollout.genH.flat().length === 80 && window.__dw.player.rollout.genH.flat().every(h => h._attention && h._attention['internal/0/mean'])", Duration::from_secs(120), "the rollout with the head mean").await?;
+    page.eval("(() => { const p = window.__dw.player; p.pause(); p.seek(p.K + 5); return true; })()").await?;
+    let m = inspect(0.5, 0.5).await?;
+    ensure!(m["info"].as_str().unwrap_or("").contains("internal layer 0 mean of heads"), "inspector text for the head mean: {m}");
     server.stop().await?;
     Ok(())
 }

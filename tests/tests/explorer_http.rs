@@ -136,6 +136,34 @@ fn the_tiny_model_is_listed_with_its_attention_and_context_limits() {
         assert_eq!(st, StatusCode::OK, "{}", String::from_utf8_lossy(&b));
         let scene = json(&b);
         assert_eq!((scene["context_frames"].as_u64(), scene["max_context"].as_u64()), (Some(10), Some(15)));
+
+        // The pose share per layer (paper Fig. 3): every fusion and internal layer, shares
+        // in (0, 1), and balanced attention raising the first fusion layer's share.
+        let (st, _, b) = call(&state, "GET", "/api/scenes/w1-c0/pose-share?generator=tiny&context=4", None).await;
+        assert_eq!(st, StatusCode::OK, "{}", String::from_utf8_lossy(&b));
+        let r = json(&b);
+        assert_eq!((r["trained_with_ba"].as_bool(), r["frames"].as_u64()), (Some(true), Some(4)));
+        let layers = r["layers"].as_array().unwrap();
+        let kinds: Vec<(&str, u64)> = layers.iter().map(|l| (l["kind"].as_str().unwrap(), l["layer"].as_u64().unwrap())).collect();
+        assert_eq!(kinds, [("fusion", 0), ("fusion", 1), ("internal", 0)]);
+        for l in layers {
+            for k in ["with_ba", "without_ba", "uniform"] {
+                let v = l[k].as_f64().unwrap();
+                assert!(v > 0.0 && v < 1.0, "{k} = {v} in {l}");
+            }
+        }
+        assert!(layers[0]["with_ba"].as_f64() > layers[0]["without_ba"].as_f64(), "{}", layers[0]);
+        for (uri, want) in [
+            ("/api/scenes/w1-c0/pose-share?generator=ground-truth", StatusCode::BAD_REQUEST),
+            ("/api/scenes/w1-c0/pose-share?generator=tiny&context=1", StatusCode::BAD_REQUEST),
+            ("/api/scenes/w1-c0/pose-share?generator=tiny&context=16", StatusCode::BAD_REQUEST),
+            ("/api/scenes/w1-c0/pose-share?generator=nope", StatusCode::NOT_FOUND),
+            ("/api/scenes/d-test-0/pose-share?generator=tiny", StatusCode::NOT_FOUND),
+        ] {
+            let (st, _, b) = call(&state, "GET", uri, None).await;
+            assert_eq!(st, want, "{uri}: {}", String::from_utf8_lossy(&b));
+            assert!(json(&b)["error"].as_str().is_some_and(|e| !e.is_empty()), "{uri}");
+        }
         state.begin_shutdown();
     });
 }

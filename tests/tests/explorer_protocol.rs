@@ -7,7 +7,7 @@ mod support;
 use drivingworld::protocol::{ErrorCode, ServerMessage};
 use futures_util::SinkExt;
 use drivingworld::{
-    spawn, AttentionInfo, AttentionKind, AttentionMap, BranchFrame, BranchSpec, ContextLimits, Generator, GeneratorInfo, Limits,
+    spawn, AttentionInfo, AttentionKind, AttentionMap, Head, BranchFrame, BranchSpec, ContextLimits, Generator, GeneratorInfo, Limits,
     PoseSource, RolloutRequest, RolloutStream,
 };
 use std::sync::atomic::Ordering;
@@ -238,7 +238,7 @@ impl RolloutStream for SlowStream {
                     pose: p[k],
                     pose_source: PoseSource::Given,
                     attention: if self.attention {
-                        (0..2).map(|layer| AttentionMap { kind: AttentionKind::Temporal, layer, head: 0, rows: 4, cols: 8, values: (0..32).map(|v| v as f32 * 0.1).collect() }).collect()
+                        (0..2).map(|layer| AttentionMap { kind: AttentionKind::Temporal, layer, head: Head::Index(0), rows: 4, cols: 8, values: (0..32).map(|v| v as f32 * 0.1).collect() }).collect()
                     } else {
                         Vec::new()
                     },
@@ -564,9 +564,11 @@ fn model_attention_maps_arrive_for_the_chosen_block_layer_and_head() {
         let server = spawn(tiny_config(Limits::default()), "127.0.0.1:0").await.unwrap();
         let (mut c, _) = WsClient::connect(&server.ws_url()).await.unwrap();
         for (sel, want) in [
-            (None, (AttentionKind::Temporal, 0, 0)),
-            (Some(serde_json::json!({ "kind": "internal", "layer": 0, "head": 3 })), (AttentionKind::Internal, 0, 3)),
-            (Some(serde_json::json!({ "kind": "fusion", "layer": 1, "head": 2 })), (AttentionKind::Fusion, 1, 2)),
+            (None, (AttentionKind::Temporal, 0, Head::Index(0))),
+            (Some(serde_json::json!({ "kind": "internal", "layer": 0, "head": 3 })), (AttentionKind::Internal, 0, Head::Index(3))),
+            (Some(serde_json::json!({ "kind": "fusion", "layer": 1, "head": 2 })), (AttentionKind::Fusion, 1, Head::Index(2))),
+            (Some(serde_json::json!({ "kind": "fusion", "layer": 0, "head": "mean" })), (AttentionKind::Fusion, 0, Head::MEAN)),
+            (Some(serde_json::json!({ "kind": "internal", "layer": 0, "head": "max" })), (AttentionKind::Internal, 0, Head::MAX)),
         ] {
             let mut req = rollout("att", "w0-c0", 3, &[0.0, 0.02]);
             req["attention"] = serde_json::json!(true);
@@ -615,6 +617,10 @@ fn model_attention_maps_arrive_for_the_chosen_block_layer_and_head() {
         req["attention_map"] = serde_json::json!({ "kind": "temporal", "layer": 0, "head": 9 });
         c.send_json(&req).await.unwrap();
         assert_eq!(c.error().await.unwrap().at.as_deref(), Some("attention_map.head"));
+        req["attention_map"] = serde_json::json!({ "kind": "temporal", "layer": 0, "head": "median" });
+        c.send_json(&req).await.unwrap();
+        let e = c.error().await.unwrap();
+        assert!(e.code == ErrorCode::BadRequest && e.message.contains("\"mean\" or \"max\""), "{e:?}");
         c.alive().await.unwrap();
         server.stop().await.unwrap();
     });

@@ -3,6 +3,7 @@
 //! yields one frame per branch per call. The server owns everything else (queueing,
 //! cancellation, PNG encoding, ground truth, PSNR, storage for exports).
 
+pub use dw_pipeline::Head;
 use dw_data::{FrameSize, Pose};
 use dw_world::World;
 use image::RgbImage;
@@ -74,17 +75,18 @@ impl AttentionInfo {
     /// The map a request with `attention: true` and no `attention_map` gets: the first
     /// kind, layer 0, head 0.
     pub fn default_select(&self) -> AttentionSelect {
-        AttentionSelect { kind: self.kinds.first().copied().unwrap_or(AttentionKind::Temporal), layer: 0, head: 0 }
+        AttentionSelect { kind: self.kinds.first().copied().unwrap_or(AttentionKind::Temporal), layer: 0, head: Head::Index(0) }
     }
 }
 
-/// Which attention map to return with every frame: block, layer, head (0-based).
+/// Which attention map to return with every frame: block, layer (0-based) and head (an
+/// index, or `"mean"` / `"max"` over the layer's heads).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AttentionSelect {
     pub kind: AttentionKind,
     pub layer: u32,
-    pub head: u32,
+    pub head: Head,
 }
 
 /// The attention blocks of DrivingWorld that a map can come from.
@@ -217,7 +219,7 @@ pub enum PoseSource {
 pub struct AttentionMap {
     pub kind: AttentionKind,
     pub layer: u32,
-    pub head: u32,
+    pub head: Head,
     pub rows: u32,
     pub cols: u32,
     pub values: Vec<f32>,
@@ -245,6 +247,37 @@ pub trait Generator: Send + Sync {
 
     /// Start a rollout (the context is already at `info().frame_size`).
     fn start(&self, req: &RolloutRequest) -> anyhow::Result<Box<dyn RolloutStream>>;
+
+    /// How much of the attention of image-token queries goes to the pose tokens over this
+    /// context, per layer, with balanced attention on and off (paper Fig. 3); `None` for
+    /// generators without attention.
+    fn pose_share(&self, _context: &Context) -> anyhow::Result<Option<PoseShareReport>> {
+        Ok(None)
+    }
+}
+
+/// The pose-token share of one attention layer, as a fraction of the attention mass.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseShareRow {
+    pub kind: AttentionKind,
+    pub layer: u32,
+    /// With balanced attention (eq. 6) in the logits.
+    pub with_ba: f64,
+    /// Without it: the same weights, the bias switched off (or on) at inference.
+    pub without_ba: f64,
+    /// The share if every visible key got equal weight.
+    pub uniform: f64,
+}
+
+/// [`Generator::pose_share`] over one context.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseShareReport {
+    /// Whether the model was trained with balanced attention (the other column is the
+    /// same weights with it switched at inference, not a separately trained model).
+    pub trained_with_ba: bool,
+    /// Context frames the shares average over (queries of every frame but the first).
+    pub frames: usize,
+    pub layers: Vec<PoseShareRow>,
 }
 
 /// A running rollout: each call of `next_frame` yields one frame per branch, in the

@@ -29,7 +29,7 @@ pub mod ws;
 pub use self::bench::{load_bench, load_bench_blocking, LoadBenchOptions, LoadBenchReport};
 pub use self::generator::{
     AttentionInfo, AttentionKind, AttentionMap, AttentionSelect, BranchFrame, BranchSpec, CancelToken, Context, ContextLimits,
-    Generator, GeneratorInfo, PoseSource, RolloutRequest, RolloutStream, Sampling,
+    Generator, GeneratorInfo, Head, PoseShareReport, PoseShareRow, PoseSource, RolloutRequest, RolloutStream, Sampling,
 };
 pub use self::ground_truth::GroundTruth;
 pub use self::model::ModelGenerator;

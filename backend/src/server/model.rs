@@ -11,9 +11,10 @@
 //!   (phi and v), i.e. how strongly the pose steers that part of the frame.
 
 use super::generator::{
-    AttentionInfo, AttentionKind, AttentionMap, AttentionSelect, BranchFrame, BranchSpec, ContextLimits, Generator,
-    GeneratorInfo, PoseSource, RolloutRequest, RolloutStream, Sampling,
+    AttentionInfo, AttentionKind, AttentionMap, AttentionSelect, BranchFrame, BranchSpec, Context, ContextLimits, Generator,
+    GeneratorInfo, PoseShareReport, PoseShareRow, PoseSource, RolloutRequest, RolloutStream, Sampling,
 };
+use dw_worldmodel::dilution::drivingworld_pose_share;
 use anyhow::{Context as _, Result};
 use dw_pipeline::{AttentionRequest, AttentionWeights, BranchPlan, Pipeline, PipelineRollout, PipelineSource, RolloutSettings, SamplerConfig};
 
@@ -93,7 +94,7 @@ pub fn attention_request(sel: AttentionSelect) -> AttentionRequest {
         AttentionKind::Fusion => dw_pipeline::AttentionKind::Fusion,
         AttentionKind::Internal => dw_pipeline::AttentionKind::Internal,
     };
-    AttentionRequest { kind, layer: sel.layer as usize, head: sel.head as usize }
+    AttentionRequest { kind, layer: sel.layer as usize, head: sel.head }
 }
 
 /// One branch's captured weights as an `h x w` map over the image grid (see the module docs).
@@ -168,6 +169,30 @@ impl Generator for ModelGenerator {
         let w = self.pipeline.world_config();
         Ok(Box::new(ModelStream { rollout, select, grid: (w.image_h, w.image_w) }))
     }
+
+    fn pose_share(&self, ctx: &Context) -> Result<Option<PoseShareReport>> {
+        anyhow::ensure!(ctx.frames.len() >= 2, "the pose share needs at least 2 context frames, got {}", ctx.frames.len());
+        let cfg = self.pipeline.world_config();
+        let tokens = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
+        let tokens = dw_worldmodel::tokens::tokens_from_frames(cfg, &[tokens], &candle_core::Device::Cpu)?;
+        let model = self.pipeline.world();
+        let trained = cfg.balanced_attention;
+        let as_trained = drivingworld_pose_share(model, &tokens)?;
+        let switched = drivingworld_pose_share(&model.with_balanced_attention(!trained)?, &tokens)?;
+        let layers = as_trained
+            .iter()
+            .zip(&switched)
+            .map(|(a, b)| {
+                let kind = match a.kind {
+                    dw_pipeline::AttentionKind::Internal => AttentionKind::Internal,
+                    _ => AttentionKind::Fusion,
+                };
+                let (with_ba, without_ba) = if trained { (a.share, b.share) } else { (b.share, a.share) };
+                PoseShareRow { kind, layer: a.layer as u32, with_ba, without_ba, uniform: a.uniform }
+            })
+            .collect();
+        Ok(Some(PoseShareReport { trained_with_ba: trained, frames: ctx.frames.len(), layers }))
+    }
 }
 
 struct ModelStream {
@@ -202,12 +227,13 @@ impl RolloutStream for ModelStream {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Head;
 
     #[test]
     fn grid_maps_reduce_the_captured_weights_as_documented() {
         let (h, w) = (1, 2);
         let s = h * w + 2;
-        let sel = |kind| AttentionSelect { kind, layer: 1, head: 2 };
+        let sel = |kind| AttentionSelect { kind, layer: 1, head: Head::Index(2) };
         // Temporal: 3 window frames; image token 0 looks only at the oldest (age 2), token 1
         // half at the newest and half at the middle one (mean age 0.5).
         let mut t = vec![0f32; s * 3];
@@ -216,7 +242,7 @@ mod tests {
         t[3 * 3 + 2] = 0.5;
         let a = AttentionWeights { request: attention_request(sel(AttentionKind::Temporal)), rows: s, cols: 3, values: t };
         let m = grid_map(sel(AttentionKind::Temporal), &a, h, w).unwrap();
-        assert_eq!((m.rows, m.cols, m.layer, m.head, m.values.clone()), (1, 2, 1, 2, vec![2.0, 0.5]));
+        assert_eq!((m.rows, m.cols, m.layer, m.head, m.values.clone()), (1, 2, 1, Head::Index(2), vec![2.0, 0.5]));
         // Internal: image token 1's query puts 0.25 + 0.5 on the pose keys.
         let mut i = vec![0f32; s * s];
         i[3 * s + 1] = 0.25;

@@ -3,7 +3,7 @@
 //! Frames go to the client as one binary message each: a little-endian u32 header
 //! length, the JSON header, then the parts (PNG image, attention maps) it lists.
 
-use super::generator::{AttentionSelect, BranchSpec, GeneratorInfo, Sampling};
+use super::generator::{AttentionSelect, BranchSpec, GeneratorInfo, Head, Sampling};
 use super::scenes::SceneId;
 use dw_data::Pose;
 use serde::{Deserialize, Serialize};
@@ -315,8 +315,10 @@ pub fn validate_rollout(p: RolloutParams, limits: &Limits, generators: &[Generat
             if sel.layer >= layers {
                 return Err(bad("attention_map.layer", format!("layer {} out of range: {:?} maps of {} have layers 0..{layers}", sel.layer, sel.kind, info.id)));
             }
-            if sel.head >= a.heads {
-                return Err(bad("attention_map.head", format!("head {} out of range: {} has heads 0..{}", sel.head, info.id, a.heads)));
+            if let Head::Index(h) = sel.head {
+                if h >= a.heads as usize {
+                    return Err(bad("attention_map.head", format!("head {h} out of range: {} has heads 0..{} (or \"mean\", \"max\")", info.id, a.heads)));
+                }
             }
             Some(sel)
         }
@@ -579,7 +581,7 @@ pub struct FramePart {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub layer: Option<u32>,
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub head: Option<u32>,
+    pub head: Option<Head>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max: Option<f32>,
 }

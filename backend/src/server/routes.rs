@@ -35,6 +35,7 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/scenes/{id}/thumb.png", get(thumb_png))
         .route("/api/scenes/{id}/map.png", get(map_png))
         .route("/api/scenes/{id}/check", post(check))
+        .route("/api/scenes/{id}/pose-share", get(pose_share))
         .route("/api/rollouts/{key}/export.gif", get(export::gif))
         .route("/api/rollouts/{key}/sidecar.json", get(export::sidecar))
         .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, Duration::from_secs(120)))
@@ -388,6 +389,29 @@ pub async fn check(State(state): State<Arc<AppState>>, Path(id): Path<String>, b
         let off_road: Vec<usize> = points.iter().enumerate().filter(|(_, p)| !p.on_road).map(|(i, _)| i).collect();
         let collisions: Vec<usize> = points.iter().enumerate().filter(|(_, p)| p.collision.is_some()).map(|(i, _)| i).collect();
         Ok(Json(serde_json::json!({ "available": true, "points": points, "off_road": off_road, "collisions": collisions })))
+    })
+    .await
+}
+
+/// `GET /api/scenes/{id}/pose-share?context=K&generator=ID`: the pose-token share of the
+/// generator's image-token attention over the scene's context, per layer, with balanced
+/// attention on and off (paper Fig. 3). 400 for a generator without attention.
+pub async fn pose_share(State(state): State<Arc<AppState>>, Path(id): Path<String>, Query(q): Query<SceneQuery>) -> Result<Json<super::PoseShareReport>, AppError> {
+    let scene = parse_scene(&id)?;
+    let e = state.engine().clone();
+    let info = q.generator(&e.infos)?.clone();
+    let k = q.context(&info);
+    if info.attention.is_none() {
+        return Err(AppError::bad_request(format!("generator {} has no attention, so no pose share", info.id)));
+    }
+    if k < 2 || k > info.context.max {
+        return Err(AppError::bad_request(format!("context must be in 2..={} for the pose share of {}", info.context.max, info.id)));
+    }
+    let generator = e.generators[e.infos.iter().position(|i| i.id == info.id).expect("the generator was found above")].clone();
+    heavy(&state, move || {
+        let ctx = e.catalog.context(&scene, k, info.frame_size).map_err(AppError::not_found)?;
+        let report = generator.pose_share(&ctx)?;
+        report.map(Json).ok_or_else(|| AppError::bad_request(format!("generator {} has no pose share", info.id)))
     })
     .await
 }

@@ -8,7 +8,7 @@ use dw_data::{Pose, PoseTokenizer, PoseTokenizerConfig};
 use image::RgbImage;
 
 use crate::{
-    tiny_tokenizer_config, tiny_world_config, write_random_checkpoint, AttentionKind, AttentionRequest, BranchPlan, Pipeline,
+    tiny_tokenizer_config, tiny_world_config, write_random_checkpoint, AttentionKind, AttentionRequest, BranchPlan, Head, Pipeline,
     RolloutSettings, SamplerConfig, StepOutput,
 };
 
@@ -181,7 +181,7 @@ fn attention_of_every_kind_comes_back_per_branch_with_its_shape() {
     let p = pipeline();
     let s = p.world_config().frame_tokens();
     for kind in [AttentionKind::Temporal, AttentionKind::Fusion, AttentionKind::Internal] {
-        let capture = Some(AttentionRequest { kind, layer: 0, head: 1 });
+        let capture = Some(AttentionRequest { kind, layer: 0, head: Head::Index(1) });
         let (_, poses) = context(&p, 6);
         let plans = vec![follow(&p, arc(poses[5], 3, 8.0, 0.0), poses[5]), BranchPlan::DriveItself];
         let steps = run(&p, plans, 3, RolloutSettings { capture, ..RolloutSettings::default() });
@@ -275,7 +275,7 @@ fn a_bad_rollout_request_is_an_error() {
     let e = p.rollout(&ctx, poses[2], vec![short], 5, RolloutSettings::default()).err().unwrap().to_string();
     assert!(e.contains("branch 0: 2 poses"), "{e}");
     assert!(p.rollout(&ctx, poses[2], vec![], 5, RolloutSettings::default()).is_err());
-    let bad = RolloutSettings { capture: Some(AttentionRequest { kind: AttentionKind::Internal, layer: 5, head: 0 }), ..RolloutSettings::default() };
+    let bad = RolloutSettings { capture: Some(AttentionRequest { kind: AttentionKind::Internal, layer: 5, head: Head::Index(0) }), ..RolloutSettings::default() };
     let e = p.rollout(&ctx, poses[2], vec![BranchPlan::DriveItself], 1, bad).err().unwrap().to_string();
     assert!(e.contains("layer 5 out of range"), "{e}");
 }

@@ -24,6 +24,55 @@ pub enum AttentionKind {
     Gpt2,
 }
 
+/// How the heads of a layer are reduced to one map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadReduce {
+    /// The mean over heads: what the layer does as a whole.
+    Mean,
+    /// The element-wise max over heads: where any head looks.
+    Max,
+}
+
+/// Which head's weights a capture returns: one head, or all heads reduced. In JSON a
+/// head index is a number, a reduction `"mean"` or `"max"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(untagged, expecting = "a head index (0, 1, ...), \"mean\" or \"max\"")]
+pub enum Head {
+    Index(usize),
+    Reduce(HeadReduce),
+}
+
+impl Head {
+    pub const MEAN: Head = Head::Reduce(HeadReduce::Mean);
+    pub const MAX: Head = Head::Reduce(HeadReduce::Max);
+
+    /// Picks (or reduces) the head dimension `dim` of attention weights; the result lacks it.
+    pub fn pick(self, w: &Tensor, dim: usize) -> Result<Tensor> {
+        Ok(match self {
+            Head::Index(h) => w.narrow(dim, h, 1)?.squeeze(dim)?,
+            Head::Reduce(HeadReduce::Mean) => w.mean(dim)?,
+            Head::Reduce(HeadReduce::Max) => w.max(dim)?,
+        })
+    }
+}
+
+impl From<usize> for Head {
+    fn from(h: usize) -> Self {
+        Head::Index(h)
+    }
+}
+
+impl std::fmt::Display for Head {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Head::Index(h) => write!(f, "{h}"),
+            Head::Reduce(HeadReduce::Mean) => f.write_str("mean"),
+            Head::Reduce(HeadReduce::Max) => f.write_str("max"),
+        }
+    }
+}
+
 /// A request to return the attention weights of one layer and head.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct AttentionRequest {
@@ -31,8 +80,8 @@ pub struct AttentionRequest {
     pub kind: AttentionKind,
     /// Block index within its module (0-based).
     pub layer: usize,
-    /// Head index (0-based).
-    pub head: usize,
+    /// A head index (0-based) or a reduction over heads.
+    pub head: Head,
 }
 
 impl AttentionRequest {
@@ -41,8 +90,10 @@ impl AttentionRequest {
         if self.layer >= layers {
             bail!("attention request {:?}: layer {} out of range ({layers} layers)", self.kind, self.layer);
         }
-        if self.head >= cfg.n_head {
-            bail!("attention request {:?}: head {} out of range ({} heads)", self.kind, self.head, cfg.n_head);
+        if let Head::Index(h) = self.head {
+            if h >= cfg.n_head {
+                bail!("attention request {:?}: head {h} out of range ({} heads)", self.kind, cfg.n_head);
+            }
         }
         Ok(())
     }

@@ -11,7 +11,7 @@ use anyhow::{bail, Result};
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::attention::{causal_mask, AttnBias, Attention, AttentionKind, AttentionRequest, Qkv, BLOCKED};
+use crate::attention::{causal_mask, AttnBias, Attention, AttentionKind, AttentionRequest, Head, Qkv, BLOCKED};
 use crate::cache::LayerKv;
 use crate::config::WorldModelConfig;
 use crate::layers::{linear, LayerNorm, Linear, Mlp, Pass};
@@ -251,13 +251,13 @@ impl Gpt2Baseline {
             bail!("the GPT-2 baseline only has AttentionKind::Gpt2, got {:?}", request.kind);
         }
         request.check(&self.cfg, self.cfg.depth())?;
-        Ok(self.attention_heads(tokens, request.layer)?.i((.., request.head))?)
+        request.head.pick(&self.attention_heads(tokens, request.layer)?, 1)
     }
 
     /// All heads of one layer's full causal attention: (B, H, T*S, T*S).
     pub fn attention_heads(&self, tokens: &Tensor, layer: usize) -> Result<Tensor> {
         check_tokens(&self.cfg, tokens, 1)?;
-        AttentionRequest { kind: AttentionKind::Gpt2, layer, head: 0 }.check(&self.cfg, self.cfg.depth())?;
+        AttentionRequest { kind: AttentionKind::Gpt2, layer, head: Head::Index(0) }.check(&self.cfg, self.cfg.depth())?;
         let (_h, w) = self.hidden(tokens, Pass::Infer, Some(layer))?;
         w.ok_or_else(|| anyhow::anyhow!("attention was not captured"))
     }

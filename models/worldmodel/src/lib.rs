@@ -77,7 +77,7 @@ pub mod token_cache;
 pub mod tokens;
 pub mod train;
 
-pub use attention::{AttentionKind, AttentionRequest};
+pub use attention::{AttentionKind, AttentionRequest, Head, HeadReduce};
 pub use cache::{FrameCache, TemporalCache};
 pub use checkpoint::{load_model, load_weights, read_meta, CheckpointMeta, TrainerState};
 pub use config::{ParamCount, RmsConfig, WorldModelConfig};

@@ -11,7 +11,7 @@ use anyhow::{bail, Result};
 use candle_core::{DType, Device, IndexOp, Module, Tensor};
 use candle_nn::{Embedding, Init, VarBuilder};
 
-use crate::attention::{fusion_bias, internal_bias, AttnBias, AttentionKind, AttentionRequest};
+use crate::attention::{fusion_bias, internal_bias, AttnBias, AttentionKind, AttentionRequest, Head};
 use crate::cache::{FrameCache, TemporalCache};
 use crate::config::WorldModelConfig;
 use crate::internal_frame::InternalFrameBlock;
@@ -281,7 +281,7 @@ impl DrivingWorld {
     pub fn attention(&self, tokens: &Tensor, request: AttentionRequest) -> Result<Tensor> {
         request.check(&self.cfg, usize::MAX)?; // the head; attention_heads checks the layer
         let w = self.attention_heads(tokens, request.kind, request.layer)?;
-        Ok(w.i((.., .., request.head))?.contiguous()?)
+        Ok(request.head.pick(&w, 2)?.contiguous()?)
     }
 
     /// All heads of one layer's attention in a teacher-forced forward: temporal
@@ -293,7 +293,7 @@ impl DrivingWorld {
             AttentionKind::Internal => self.cfg.n_internal_layers,
             AttentionKind::Gpt2 => bail!("the Gpt2 attention kind belongs to the GPT-2 baseline"),
         };
-        let request = AttentionRequest { kind, layer, head: 0 };
+        let request = AttentionRequest { kind, layer, head: Head::Index(0) };
         request.check(&self.cfg, layers)?;
         let (_h, captured) = self.hidden(tokens, self.cfg.context_frames, Pass::Infer, Some(request))?;
         let w = captured.ok_or_else(|| anyhow::anyhow!("attention {request:?} was not captured"))?; // (N, H, Lq, Lk)
@@ -334,11 +334,11 @@ impl DrivingWorld {
         let weights = match (capture, weights) {
             (Some(r), Some(w)) if r.kind == AttentionKind::Temporal => {
                 let tq = w.dim(2)?;
-                Some(w.i((.., r.head, tq - 1, ..))?.reshape((b, s, t))?)
+                Some(r.head.pick(&w, 1)?.i((.., tq - 1, ..))?.reshape((b, s, t))?)
             }
             (Some(r), Some(w)) => {
                 let tq = w.dim(0)? / b;
-                Some(w.i((.., r.head))?.reshape((b, tq, s, s))?.i((.., tq - 1))?)
+                Some(r.head.pick(&w, 1)?.reshape((b, tq, s, s))?.i((.., tq - 1))?)
             }
             _ => None,
         };
@@ -372,10 +372,10 @@ impl DrivingWorld {
                 let mut order: Vec<u32> = (0..dist.len() as u32).collect();
                 order.sort_by_key(|&p| std::cmp::Reverse(dist[p as usize]));
                 let order = Tensor::new(order.as_slice(), &self.device)?;
-                let w = w.i((.., r.head, 0))?.contiguous()?.index_select(&order, 1)?; // (B*S, L)
+                let w = r.head.pick(&w, 1)?.i((.., 0))?.contiguous()?.index_select(&order, 1)?; // (B*S, L)
                 Some(w.reshape((b, self.cfg.frame_tokens(), dist.len()))?)
             }
-            (Some(r), Some(w)) => Some(w.i((.., r.head))?), // fusion: (B, S, S)
+            (Some(r), Some(w)) => Some(r.head.pick(&w, 1)?), // fusion: (B, S, S)
             _ => None,
         };
         Ok(StepOut { f, weights })
@@ -438,7 +438,7 @@ impl DrivingWorld {
                 let want = matches!(want_layer, Some(r) if r.layer == i);
                 let out = block.step(&h, &bias, cache, i, want)?;
                 if let (Some(buf), Some(w), Some(r)) = (attn_rows.as_mut(), out.weights, want_layer) {
-                    let w = w.i((.., r.head))?.to_dtype(DType::F32)?.to_vec3::<f32>()?; // (B, l, pos+l)
+                    let w = r.head.pick(&w, 1)?.to_dtype(DType::F32)?.to_vec3::<f32>()?; // (B, l, pos+l)
                     for (bi, rows_b) in w.iter().enumerate() {
                         for (qi, row) in rows_b.iter().enumerate() {
                             let at = (bi * s + pos + qi) * s;

@@ -93,15 +93,17 @@ impl AdamW {
         let scale_v = 1.0 / (1.0 - b2.powi(self.step_t as i32));
         for p in &mut self.params {
             let Some(g) = grads.get(p.var.as_tensor()) else { continue };
-            let g = if grad_scale == 1.0 { g.clone() } else { (g * grad_scale)? };
+            // Gradients carry the backward graph (and through it the forward activations):
+            // detached, the moments do not chain every step's graph onto the next.
+            let g = if grad_scale == 1.0 { g.detach() } else { (g.detach() * grad_scale)? };
             let m = ((&p.m * b1)? + (&g * (1.0 - b1))?)?;
             let v = ((&p.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let update = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + self.cfg.eps)?)?;
             let decay = if p.decay { 1.0 - lr * self.cfg.weight_decay } else { 1.0 };
             let theta = ((p.var.as_tensor() * decay)? - (update * lr)?)?;
             p.var.set(&theta)?;
-            p.m = m;
-            p.v = v;
+            p.m = m.detach();
+            p.v = v.detach();
         }
         Ok(())
     }
@@ -131,6 +133,31 @@ impl AdamW {
             bail!("optimizer state has {} tensors, expected {}", state.len(), 2 * self.params.len());
         }
         self.step_t = steps;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn the_moments_hold_no_graph_after_a_step() -> Result<()> {
+        // Moments that kept the backward graph would keep every step's activations alive
+        // (memory grew by GBs per step before they were detached).
+        let varmap = VarMap::new();
+        let w = varmap.get((3, 4), "w", candle_nn::Init::Const(0.5), DType::F32, &Device::Cpu)?;
+        let mut opt = AdamW::new(&varmap, AdamWConfig::default())?;
+        for scale in [1.0, 0.5] {
+            let x = Tensor::ones((4, 2), DType::F32, &Device::Cpu)?;
+            let loss = w.matmul(&x)?.sqr()?.sum_all()?;
+            let grads = loss.backward()?;
+            opt.step(&grads, 1e-2, scale)?;
+            for t in opt.state().values() {
+                assert!(!t.track_op(), "a moment tracks its graph");
+            }
+        }
         Ok(())
     }
 }

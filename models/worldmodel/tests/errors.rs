@@ -3,7 +3,7 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor};
-use dw_worldmodel::{
+use dw_worldmodel::{Head, 
     AttentionKind, AttentionRequest, PoseTokens, Rollout, RolloutConfig, SamplerConfig, TrainConfig, Trainer, WorldModelConfig,
 };
 use dw_worldmodel::{DrivingWorld, Sampler};
@@ -76,9 +76,9 @@ fn bad_rollout_requests() {
         let e = err(Rollout::new(&model, &ctx, RolloutConfig { window: Some(window), ..Default::default() }));
         assert!(e.contains("window"), "{e}");
     }
-    let capture = AttentionRequest { kind: AttentionKind::Fusion, layer: cfg.n_next_frame_layers, head: 0 };
+    let capture = AttentionRequest { kind: AttentionKind::Fusion, layer: cfg.n_next_frame_layers, head: Head::Index(0) };
     assert!(err(Rollout::new(&model, &ctx, RolloutConfig { capture: Some(capture), ..Default::default() })).contains("layer"));
-    let capture = AttentionRequest { kind: AttentionKind::Internal, layer: 0, head: cfg.n_head };
+    let capture = AttentionRequest { kind: AttentionKind::Internal, layer: 0, head: Head::Index(cfg.n_head) };
     assert!(err(Rollout::new(&model, &ctx, RolloutConfig { capture: Some(capture), ..Default::default() })).contains("head"));
     let mut r = Rollout::new(&model, &ctx, RolloutConfig::default()).unwrap();
     let e = err(r.next_frame(Some(&[PoseTokens { phi: 0, v: 0 }])));

@@ -4,7 +4,7 @@
 mod common;
 
 use candle_core::Tensor;
-use dw_worldmodel::{AttentionKind, AttentionRequest, FrameTokens, PoseTokens};
+use dw_worldmodel::{AttentionKind, AttentionRequest, FrameTokens, Head, PoseTokens};
 
 #[test]
 fn cached_generation_matches_uncached_logits() {
@@ -38,14 +38,14 @@ fn full_attention_matrix_is_causal_and_cache_grows_with_context() {
     let (cfg, model) = common::tiny_gpt2();
     let s = cfg.frame_tokens();
     let tokens = common::tokens(&cfg, 1, 3, 2);
-    let w = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Gpt2, layer: 2, head: 1 }).unwrap();
+    let w = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Gpt2, layer: 2, head: Head::Index(1) }).unwrap();
     assert_eq!(w.dims(), &[1, 3 * s, 3 * s]);
     let w = w.get(0).unwrap().to_vec2::<f32>().unwrap();
     for (i, row) in w.iter().enumerate() {
         assert!(row[i + 1..].iter().all(|&x| x == 0.0));
         assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-4);
     }
-    assert!(model.attention(&tokens, AttentionRequest { kind: AttentionKind::Fusion, layer: 0, head: 0 }).is_err());
+    assert!(model.attention(&tokens, AttentionRequest { kind: AttentionKind::Fusion, layer: 0, head: Head::Index(0) }).is_err());
     let bytes: Vec<usize> = (1..4)
         .map(|c| model.start(&common::tokens(&cfg, 1, c, 1), c + 1).unwrap().cache().used_bytes())
         .collect();

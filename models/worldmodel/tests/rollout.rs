@@ -3,7 +3,7 @@
 
 mod common;
 
-use dw_worldmodel::{
+use dw_worldmodel::{Head, 
     AttentionKind, AttentionRequest, BranchNoise, PoseTokens, Rollout, RolloutConfig, SamplerConfig, WindowMode,
 };
 
@@ -122,7 +122,7 @@ fn attention_capture_only_when_asked_with_normalised_rows() {
     let mut plain = Rollout::new(&model, &ctx, RolloutConfig::default()).unwrap();
     assert!(plain.next_frame(None).unwrap().attention.is_none());
     for (kind, layer) in [(AttentionKind::Temporal, 1), (AttentionKind::Fusion, 0), (AttentionKind::Internal, 0)] {
-        let request = AttentionRequest { kind, layer, head: 2 };
+        let request = AttentionRequest { kind, layer, head: Head::Index(2) };
         let mut r = Rollout::new(&model, &ctx, RolloutConfig { capture: Some(request), ..Default::default() }).unwrap();
         for frame in 0..3 {
             let out = r.next_frame(None).unwrap();
@@ -150,13 +150,39 @@ fn model_attention_maps_have_documented_shapes() {
     let (cfg, model) = common::tiny();
     let s = cfg.frame_tokens();
     let tokens = common::tokens(&cfg, 2, 4, 6);
-    let t = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Temporal, layer: 0, head: 0 }).unwrap();
+    let t = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Temporal, layer: 0, head: Head::Index(0) }).unwrap();
     assert_eq!(t.dims(), &[2, s, 3, 3]);
     // Causal in time: frame 0 attends only to itself.
     let row0 = t.get(0).unwrap().get(s - 1).unwrap().get(0).unwrap().to_vec1::<f32>().unwrap();
     assert!((row0[0] - 1.0).abs() < 1e-5 && row0[1] == 0.0 && row0[2] == 0.0);
-    let f = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Fusion, layer: 1, head: 3 }).unwrap();
+    let f = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Fusion, layer: 1, head: Head::Index(3) }).unwrap();
     assert_eq!(f.dims(), &[2, 3, s, s]);
-    let i = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Internal, layer: 0, head: 1 }).unwrap();
+    let i = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Internal, layer: 0, head: Head::Index(1) }).unwrap();
     assert_eq!(i.dims(), &[2, 3, s, s]);
+}
+
+#[test]
+fn head_mean_and_max_reduce_the_per_head_captures() {
+    let (cfg, model) = common::tiny();
+    let ctx = common::tokens(&cfg, 1, 3, 9);
+    let capture = |kind, head| {
+        let request = AttentionRequest { kind, layer: 0, head };
+        let mut r = Rollout::new(&model, &ctx, RolloutConfig { capture: Some(request), ..Default::default() }).unwrap();
+        r.next_frame(None).unwrap().attention.unwrap().weights.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    for kind in [AttentionKind::Temporal, AttentionKind::Fusion, AttentionKind::Internal] {
+        let heads: Vec<Vec<f32>> = (0..cfg.n_head).map(|h| capture(kind, Head::Index(h))).collect();
+        let (mean, max) = (capture(kind, Head::MEAN), capture(kind, Head::MAX));
+        assert_ne!(heads[0], heads[1], "{kind:?}: heads differ, so the reductions are not trivial");
+        for i in 0..mean.len() {
+            let m = heads.iter().map(|h| h[i]).sum::<f32>() / cfg.n_head as f32;
+            let x = heads.iter().map(|h| h[i]).fold(f32::MIN, f32::max);
+            assert!((mean[i] - m).abs() < 1e-5 && (max[i] - x).abs() < 1e-6, "{kind:?} weight {i}: {} vs {m}, {} vs {x}", mean[i], max[i]);
+        }
+    }
+    // In JSON a head is an index or a reduction.
+    let parse = |s: &str| serde_json::from_str::<Head>(s);
+    assert_eq!((parse("2").unwrap(), parse("\"mean\"").unwrap(), parse("\"max\"").unwrap()), (Head::Index(2), Head::MEAN, Head::MAX));
+    assert!(parse("\"median\"").is_err() && parse("-1").is_err());
+    assert_eq!(serde_json::to_string(&Head::MEAN).unwrap(), "\"mean\"");
 }
