@@ -235,6 +235,17 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(std::fs::read(&again).unwrap(), bytes);
 
+    // MP4 with ffmpeg on the machine (CI installs it), else a message saying how to get it.
+    let mp4 = p("clip.mp4");
+    let o = dw(&["generate", "--frames", "3", "--context", "2", "--out", &mp4]);
+    if drivingworld::video::mp4_available() {
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(&std::fs::read(&mp4).unwrap()[4..8], b"ftyp", "an MP4 file");
+        assert!(dir.path().join("clip.json").exists(), "the MP4's sidecar");
+    } else {
+        assert!(!o.status.success() && stderr(&o).contains("MP4 needs ffmpeg"), "{}", stderr(&o));
+    }
+
     // The model drives itself into a folder of PNGs.
     let out = format!("{}/", p("frames"));
     let o = dw(&["generate", "--seed", "1", "--path", "drive", "--frames", "3", "--out", &out]);
@@ -271,7 +282,6 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
         (base(&["--checkpoint", "/nonexistent/weights"]), "does not exist"),
         (base(&["--context", "99"]), "--context must be in 1..=15"),
         (own(&["generate", "--frames", "641", "--out", &o_gif]), "--frames must be in 1..=640"),
-        (own(&["generate", "--frames", "3", "--out", "x.mp4"]), "MP4 is not supported"),
     ];
     assert_fails_with(cases.iter().map(|(args, needle)| (args.iter().map(String::as_str).collect(), *needle)).collect());
 }

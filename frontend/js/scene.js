@@ -523,7 +523,7 @@ function fillPickers(m) {
 }
 
 function setExports(done) {
-  const links = [$("export-gif"), $("export-sbs"), $("export-json")];
+  const links = [$("export-gif"), $("export-mp4"), $("export-sbs"), $("export-sbs-mp4"), $("export-json")];
   if (!done) {
     for (const a of links) { a.setAttribute("aria-disabled", "true"); a.removeAttribute("href"); }
     $("copy-link").disabled = true;
@@ -531,18 +531,28 @@ function setExports(done) {
     return;
   }
   const n = state.rollout.started.branches.length;
-  const updateGif = () => {
-    $("export-gif").href = `${done.exports.gif}?branches=${$("export-branch").value || 0}`;
-    $("export-gif").setAttribute("download", `${sceneId}-branch${$("export-branch").value}.gif`);
+  const all = Array.from({ length: n }, (_, i) => i).join(",");
+  // MP4 links only when the server can encode them (it reports an mp4 URL).
+  const videos = [["gif", "export-gif", "export-sbs"], ["mp4", "export-mp4", "export-sbs-mp4"]];
+  const updateOne = () => {
+    for (const [ext, one] of videos) {
+      if (!done.exports[ext]) continue;
+      $(one).href = `${done.exports[ext]}?branches=${$("export-branch").value || 0}`;
+      $(one).setAttribute("download", `${sceneId}-branch${$("export-branch").value}.${ext}`);
+    }
   };
-  updateGif();
-  $("export-branch").onchange = updateGif;
-  $("export-sbs").href = `${done.exports.gif}?branches=${Array.from({ length: n }, (_, i) => i).join(",")}`;
-  $("export-sbs").setAttribute("download", `${sceneId}-side-by-side.gif`);
+  updateOne();
+  $("export-branch").onchange = updateOne;
+  for (const [ext, , sbs] of videos) {
+    if (!done.exports[ext]) continue;
+    $(sbs).href = `${done.exports[ext]}?branches=${all}`;
+    $(sbs).setAttribute("download", `${sceneId}-side-by-side.${ext}`);
+  }
   $("export-json").href = done.exports.sidecar;
   $("export-json").setAttribute("download", `${sceneId}-rollout.json`);
-  for (const a of links) a.setAttribute("aria-disabled", "false");
-  $("export-sbs").setAttribute("aria-disabled", n > 1 ? "false" : "true");
+  for (const a of links) a.setAttribute("aria-disabled", a.hasAttribute("href") ? "false" : "true");
+  if (n < 2) for (const id of ["export-sbs", "export-sbs-mp4"]) $(id).setAttribute("aria-disabled", "true");
+  for (const id of ["export-mp4", "export-sbs-mp4"]) $(id).title = done.exports.mp4 ? "" : "MP4 needs ffmpeg on the server";
   $("copy-link").disabled = false;
 }
 

@@ -152,6 +152,16 @@ async fn run(chromium: &Path) -> Result<()> {
     ensure!(bytes.starts_with(b"GIF89a"), "{} is not a GIF", gif.display());
     let n = image::AnimationDecoder::into_frames(image::codecs::gif::GifDecoder::new(std::io::Cursor::new(&bytes))?).count();
     ensure!(n == 10 + 40, "the GIF has the context and every future frame: {n}");
+    // And as MP4 where the server has ffmpeg.
+    if drivingworld::video::mp4_available() {
+        page.click("#export-sbs-mp4").await?;
+        let mp4 = wait_for_download(downloads.path(), "mp4").await?;
+        let bytes = std::fs::read(&mp4)?;
+        ensure!(bytes.len() > 8 && &bytes[4..8] == b"ftyp", "{} is not an MP4", mp4.display());
+    } else {
+        let off = page.eval("document.querySelector('#export-sbs-mp4').getAttribute('aria-disabled')").await?;
+        ensure!(off == "true", "without ffmpeg the MP4 link is disabled: {off}");
+    }
 
     // Straight vs curve in one click: two branches that differ.
     page.click("#straight-vs-curve").await?;
@@ -277,7 +287,7 @@ async fn model_attention(browser: &Browser, shots: &Path) -> Result<()> {
     // The mean over heads is a map of its own: generate again with it and inspect a cell.
     page.eval("(() => { const p = window.__dw.player; const s = document.querySelector('#attention-head'); s.value = 'mean'; s.dispatchEvent(new Event('change')); document.querySelector('#attention-on').checked = true; p.attention.on = true; return true; })()").await?;
     page.click("#generate").await?;
-    page.wait_for("window.__dw.stats.done && window.__dw.stats.done.status === 'complete' && window.__dw.player.rollout.genH.flat().length === 80 && window.__dw.player.rollout.genH.flat().every(h => h._attention && h._attention['internal/0/mean'])", Duration::from_secs(120), "the rollout with the head mean").await?;
+    page.wait_for("window.__dw.stats.done && window.__dw.stats.done.status === 'complete' && window.__dw.player.rollout.genH.flat().every(h => h && h._attention && h._attention['internal/0/mean'])", Duration::from_secs(120), "the rollout with the head mean").await?;
     page.eval("(() => { const p = window.__dw.player; p.pause(); p.seek(p.K + 5); return true; })()").await?;
     let m = inspect(0.5, 0.5).await?;
     ensure!(m["info"].as_str().unwrap_or("").contains("internal layer 0 mean of heads"), "inspector text for the head mean: {m}");

@@ -63,6 +63,16 @@ fn a_rollout_streams_every_frame_with_truth_then_a_summary_and_exports() {
         let frames = image::codecs::gif::GifDecoder::new(std::io::Cursor::new(&gif)).unwrap();
         let n = image::AnimationDecoder::into_frames(frames).count();
         assert_eq!(n, 10 + 6, "context frames then the future");
+        // The same frames as MP4 when the server has ffmpeg (CI installs it); 501 without.
+        let mp4_url = format!("{}?branches=0,1", exports.gif.replace("export.gif", "export.mp4"));
+        let (st, ctype, mp4) = http_get(server.addr, &mp4_url).await.unwrap();
+        match &exports.mp4 {
+            Some(url) => {
+                assert_eq!(url, &exports.gif.replace("export.gif", "export.mp4"));
+                assert_eq!((st, ctype.as_str(), &mp4[4..8]), (200, "video/mp4", &b"ftyp"[..]));
+            }
+            None => assert_eq!(st, 501, "{}", String::from_utf8_lossy(&mp4)),
+        }
         let (st, _, json) = http_get(server.addr, &exports.sidecar).await.unwrap();
         assert_eq!(st, 200);
         let side: serde_json::Value = serde_json::from_slice(&json).unwrap();

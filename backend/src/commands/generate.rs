@@ -20,6 +20,7 @@ const SIDECAR_FORMAT: &str = "drivingworld-generate";
 /// Where the frames go.
 enum Output {
     Gif(PathBuf),
+    Mp4(PathBuf),
     Frames(PathBuf),
 }
 
@@ -31,14 +32,17 @@ impl Output {
         }
         match out.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
             Some("gif") => Ok(Output::Gif(out.to_path_buf())),
-            Some("mp4") => bail!("--out {s}: MP4 is not supported (no encoder without ffmpeg); use OUT.gif, or DIR/ for PNG frames"),
-            _ => bail!("--out {s}: give OUT.gif for an animated GIF or DIR/ (trailing slash) for PNG frames"),
+            Some("mp4") if !drivingworld::video::mp4_available() => {
+                bail!("--out {s}: MP4 needs ffmpeg (apt install ffmpeg, or DW_FFMPEG=/path/to/ffmpeg); use OUT.gif, or DIR/ for PNG frames")
+            }
+            Some("mp4") => Ok(Output::Mp4(out.to_path_buf())),
+            _ => bail!("--out {s}: give OUT.gif (animated GIF), OUT.mp4 (H.264, needs ffmpeg) or DIR/ (trailing slash) for PNG frames"),
         }
     }
 
     fn sidecar(&self) -> PathBuf {
         match self {
-            Output::Gif(p) => p.with_extension("json"),
+            Output::Gif(p) | Output::Mp4(p) => p.with_extension("json"),
             Output::Frames(d) => d.join("sidecar.json"),
         }
     }
@@ -199,6 +203,12 @@ pub fn run(a: GenerateArgs) -> Result<()> {
         Output::Gif(p) => {
             let all: Vec<&RgbImage> = ctx.frames.iter().chain(frames.iter().map(|f| &f.image)).collect();
             write_gif(p, &all)?;
+            p.display().to_string()
+        }
+        Output::Mp4(p) => {
+            let all: Vec<RgbImage> = ctx.frames.iter().cloned().chain(frames.iter().map(|f| f.image.clone())).collect();
+            let bytes = drivingworld::video::mp4_bytes(&all, ctx.fps)?;
+            std::fs::write(p, bytes).with_context(|| format!("writing {}", p.display()))?;
             p.display().to_string()
         }
         Output::Frames(dir) => {

@@ -1,5 +1,6 @@
-//! Exports of a stored rollout: an animated GIF of any branches side by side (with
-//! their ground truth under them) and a JSON sidecar with everything needed to replay it.
+//! Exports of a stored rollout: an animated GIF or an MP4 of any branches side by side
+//! (with their ground truth under them) and a JSON sidecar with everything needed to
+//! replay it.
 
 use super::routes::{heavy, AppError};
 use super::store::RolloutRecord;
@@ -44,9 +45,9 @@ fn hex_colour(s: &str) -> Rgb<u8> {
     Rgb([(v >> 16) as u8, (v >> 8) as u8, v as u8])
 }
 
-/// Encode the GIF (10 frames/s, looping).
-pub fn gif_bytes(rec: &RolloutRecord, spec: &GifSpec) -> anyhow::Result<Vec<u8>> {
-    use image::codecs::gif::{GifEncoder, Repeat};
+/// The export's frames: the chosen branches side by side, each coloured strip on top, the
+/// truth under it, and a progress bar.
+pub fn export_frames(rec: &RolloutRecord, spec: &GifSpec) -> anyhow::Result<Vec<RgbImage>> {
     anyhow::ensure!(!spec.branches.is_empty(), "no branches to export");
     for &b in &spec.branches {
         anyhow::ensure!(b < rec.branches.len(), "branch {b} does not exist (the rollout has {})", rec.branches.len());
@@ -107,6 +108,13 @@ pub fn gif_bytes(rec: &RolloutRecord, spec: &GifSpec) -> anyhow::Result<Vec<u8>>
         }
         canvases.push(img);
     }
+    Ok(canvases)
+}
+
+/// Encode the GIF (10 frames/s, looping).
+pub fn gif_bytes(rec: &RolloutRecord, spec: &GifSpec) -> anyhow::Result<Vec<u8>> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    let canvases = export_frames(rec, spec)?;
     let mut out = Vec::new();
     {
         let mut enc = GifEncoder::new_with_speed(&mut out, 10);
@@ -156,8 +164,31 @@ fn record(state: &AppState, key: &str) -> Result<Arc<std::sync::Mutex<RolloutRec
         .ok_or_else(|| AppError::new(StatusCode::GONE, format!("rollout {key} is no longer kept (the server keeps recent ones only): generate it again")))
 }
 
+/// Encode the MP4 (H.264 at the scene's frame rate; needs ffmpeg, see [`super::video`]).
+pub fn mp4_bytes(rec: &RolloutRecord, spec: &GifSpec) -> anyhow::Result<Vec<u8>> {
+    super::video::mp4_bytes(&export_frames(rec, spec)?, rec.context.fps)
+}
+
 /// `GET /api/rollouts/{key}/export.gif`
-pub async fn gif(State(state): State<Arc<AppState>>, Path(key): Path<String>, Query(q): Query<GifQuery>) -> Result<Response, AppError> {
+pub async fn gif(state: State<Arc<AppState>>, key: Path<String>, q: Query<GifQuery>) -> Result<Response, AppError> {
+    video(state, key, q, Format::Gif).await
+}
+
+/// `GET /api/rollouts/{key}/export.mp4` (501 without ffmpeg on the server).
+pub async fn mp4(state: State<Arc<AppState>>, key: Path<String>, q: Query<GifQuery>) -> Result<Response, AppError> {
+    if !super::video::mp4_available() {
+        return Err(AppError::new(StatusCode::NOT_IMPLEMENTED, "MP4 export needs ffmpeg on the server (apt install ffmpeg); the GIF export works without it"));
+    }
+    video(state, key, q, Format::Mp4).await
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Format {
+    Gif,
+    Mp4,
+}
+
+async fn video(State(state): State<Arc<AppState>>, Path(key): Path<String>, Query(q): Query<GifQuery>, format: Format) -> Result<Response, AppError> {
     let rec = record(&state, &key)?;
     let n = rec.lock().unwrap().branches.len();
     let branches = match &q.branches {
@@ -172,13 +203,24 @@ pub async fn gif(State(state): State<Arc<AppState>>, Path(key): Path<String>, Qu
     let name = {
         let r = rec.lock().unwrap();
         let which = if branches.len() == 1 { format!("b{}", branches[0]) } else { "side-by-side".into() };
-        format!("{}-{}-{which}.gif", r.scene, sanitize(&r.id))
+        let ext = match format {
+            Format::Gif => "gif",
+            Format::Mp4 => "mp4",
+        };
+        format!("{}-{}-{which}.{ext}", r.scene, sanitize(&r.id))
     };
     // Encode from a snapshot: a rollout still streaming must not wait for the encoder.
     let snapshot = rec.lock().unwrap().clone();
-    let bytes = heavy(&state, move || gif_bytes(&snapshot, &spec).map_err(|e| AppError::bad_request(format!("{e:#}")))).await?;
+    let (bytes, mime) = heavy(&state, move || {
+        let encoded = match format {
+            Format::Gif => gif_bytes(&snapshot, &spec).map(|b| (b, "image/gif")),
+            Format::Mp4 => mp4_bytes(&snapshot, &spec).map(|b| (b, "video/mp4")),
+        };
+        encoded.map_err(|e| AppError::bad_request(format!("{e:#}")))
+    })
+    .await?;
     Ok((
-        [(header::CONTENT_TYPE, "image/gif".to_string()), (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{name}\""))],
+        [(header::CONTENT_TYPE, mime.to_string()), (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{name}\""))],
         bytes,
     )
         .into_response())

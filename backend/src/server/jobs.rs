@@ -264,7 +264,11 @@ fn send_done_without_frames(engine: &Engine, job: &Job, status: &str) {
 
 /// Export URLs of rollout `key`.
 pub fn exports_of(key: &str) -> Exports {
-    Exports { gif: format!("/api/rollouts/{key}/export.gif"), sidecar: format!("/api/rollouts/{key}/sidecar.json") }
+    Exports {
+        gif: format!("/api/rollouts/{key}/export.gif"),
+        mp4: super::video::mp4_available().then(|| format!("/api/rollouts/{key}/export.mp4")),
+        sidecar: format!("/api/rollouts/{key}/sidecar.json"),
+    }
 }
 
 fn run_job(engine: &Engine, job: Job) {

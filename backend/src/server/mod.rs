@@ -24,6 +24,7 @@ pub mod scenes;
 pub mod store;
 // User studies (issue #7).
 pub mod study;
+pub mod video;
 pub mod ws;
 
 pub use self::bench::{load_bench, load_bench_blocking, LoadBenchOptions, LoadBenchReport};

@@ -531,6 +531,9 @@ pub enum ServerMessage {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Exports {
     pub gif: String,
+    /// Present when the server can encode MP4 (it has ffmpeg).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mp4: Option<String>,
     pub sidecar: String,
 }
 

@@ -37,6 +37,7 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/scenes/{id}/check", post(check))
         .route("/api/scenes/{id}/pose-share", get(pose_share))
         .route("/api/rollouts/{key}/export.gif", get(export::gif))
+        .route("/api/rollouts/{key}/export.mp4", get(export::mp4))
         .route("/api/rollouts/{key}/sidecar.json", get(export::sidecar))
         .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, Duration::from_secs(120)))
         .layer(DefaultBodyLimit::max(state.limits.max_message_bytes));
