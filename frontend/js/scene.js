@@ -332,6 +332,40 @@ function fillAttentionSelects() {
   }
 }
 
+/** The GPT-2 baseline's full attention matrix over the first frames of this context. */
+async function loadGpt2() {
+  const g = gen();
+  const box = $("gpt2-box");
+  if (!g || !g.attention || !state.scene || !$("attention-panel").open) { box.hidden = true; return; }
+  box.hidden = false;
+  const heads = $("gpt2-head");
+  if (heads.options.length !== g.attention.heads + 2) {
+    const opts = Array.from({ length: g.attention.heads }, (_, i) => new Option(String(i), String(i)));
+    heads.replaceChildren(...opts, new Option("mean", "mean"), new Option("max", "max"));
+    heads.value = "mean";
+  }
+  const k = Math.min(+$("gpt2-frames").value, state.scene.max_context);
+  const q = `context=${k}&generator=${encodeURIComponent(g.id)}&layer=${$("gpt2-layer").value}&head=${heads.value}`;
+  const res = await fetch(`/api/scenes/${encodeURIComponent(sceneId)}/gpt2-attention.png?${q}`);
+  if (!res.ok) { $("gpt2-note").textContent = (await res.json()).error || `HTTP ${res.status}`; return; }
+  const h = (name) => res.headers.get(`x-dw-${name}`);
+  const layers = +h("layers");
+  const sel = $("gpt2-layer");
+  if (sel.options.length !== layers) {
+    const keep = sel.value;
+    sel.replaceChildren(...Array.from({ length: layers }, (_, i) => new Option(String(i), String(i))));
+    sel.value = +keep < layers ? keep : "0";
+  }
+  const img = $("gpt2-img");
+  if (img.src) URL.revokeObjectURL(img.src);
+  img.src = URL.createObjectURL(await res.blob());
+  img.hidden = false;
+  const pct = (v) => `${(100 * v).toFixed(1)}%`;
+  $("gpt2-note").textContent = `${h("frames")} frames x ${h("frame-tokens")} tokens in one sequence; rows are queries, columns keys, each row scaled to its maximum; orange: pose tokens. `
+    + `Queries that predict image tokens put ${pct(+h("pose-share"))} of their attention on pose tokens (equal weights: ${pct(+h("uniform"))}). `
+    + (h("trained") === "true" ? `Trained baseline: ${h("source")}.` : `Weights: ${h("source")}; train one with train world --arch gpt2 and start serve with --gpt2 FILE.`);
+}
+
 /** The pose-token share per layer with balanced attention on and off, over this context. */
 async function loadPoseShare() {
   const g = gen();
@@ -633,7 +667,11 @@ for (const b of document.querySelectorAll("#attention-kinds button")) {
 }
 $("attention-layer").addEventListener("change", (e) => { player.attention.layer = +e.target.value; });
 $("attention-head").addEventListener("change", (e) => { const v = e.target.value; player.attention.head = /^\d+$/.test(v) ? +v : v; });
-$("attention-panel").addEventListener("toggle", () => { loadPoseShare().catch((e) => console.error(e)); });
+$("attention-panel").addEventListener("toggle", () => {
+  loadPoseShare().catch((e) => console.error(e));
+  if ($("gpt2-img").hidden) loadGpt2().catch((e) => console.error(e));
+});
+$("gpt2-show").addEventListener("click", () => { loadGpt2().catch((e) => console.error(e)); });
 $("attention-on").addEventListener("change", (e) => { player.attention.on = e.target.checked; });
 $("drive-itself").addEventListener("change", () => { renderPathList(); });
 $("speed").addEventListener("input", (e) => {

@@ -241,6 +241,10 @@ async fn model_attention(browser: &Browser, shots: &Path) -> Result<()> {
     page.wait_for("document.querySelectorAll('#pose-share-table tbody tr').length === 3 && !document.querySelector('#pose-share').hidden", Duration::from_secs(60), "the pose-share table").await?;
     let share = page.eval("[...document.querySelectorAll('#pose-share-table tbody tr')].map(r => r.cells[0].textContent + ' ' + r.cells.length)").await?;
     ensure!(share == serde_json::json!(["fusion 0 4", "fusion 1 4", "internal 0 4"]), "pose-share rows: {share}");
+    // And the GPT-2 baseline's full matrix over 3 context frames (3 x 34 tokens + edge strips).
+    page.wait_for("(() => { const i = document.querySelector('#gpt2-img'); return !i.hidden && i.complete && i.naturalWidth === 108; })()", Duration::from_secs(60), "the GPT-2 matrix").await?;
+    let note = page.eval("document.querySelector('#gpt2-note').textContent + ' | layers ' + document.querySelectorAll('#gpt2-layer option').length").await?;
+    ensure!(note.as_str().is_some_and(|n| n.contains("random initialisation") && n.ends_with("layers 3")), "GPT-2 note: {note}");
     page.click("#generate").await?;
     page.wait_for("window.__dw.stats.done && window.__dw.stats.done.status === 'complete'", Duration::from_secs(120), "the model rollout").await?;
     let got = page

@@ -21,6 +21,16 @@ async fn call(state: &Arc<AppState>, method: &str, uri: &str, body: Option<&str>
     (status, ctype, bytes)
 }
 
+/// A GET with the response headers (a lookup that gives "" for a missing header).
+async fn call_h(state: &Arc<AppState>, uri: &str) -> (StatusCode, String, Vec<u8>, impl Fn(&str) -> String) {
+    let req = Request::builder().method("GET").uri(uri).body(Body::empty()).unwrap();
+    let res = app(state.clone()).oneshot(req).await.unwrap();
+    let (status, headers) = (res.status(), res.headers().clone());
+    let bytes = axum::body::to_bytes(res.into_body(), 64 << 20).await.unwrap().to_vec();
+    let get = move |k: &str| headers.get(k).map(|v| v.to_str().unwrap().to_string()).unwrap_or_default();
+    (status, get("content-type"), bytes, get)
+}
+
 fn json(b: &[u8]) -> serde_json::Value {
     serde_json::from_slice(b).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(b)))
 }
@@ -153,7 +163,26 @@ fn the_tiny_model_is_listed_with_its_attention_and_context_limits() {
             }
         }
         assert!(layers[0]["with_ba"].as_f64() > layers[0]["without_ba"].as_f64(), "{}", layers[0]);
+        // The GPT-2 baseline's full matrix: 3 frames of 34 tokens (+6 px of edge strips);
+        // random weights here, labelled so.
+        let (st, ctype, b, h) = call_h(&state, "/api/scenes/w1-c0/gpt2-attention.png?generator=tiny&context=3&layer=1&head=mean").await;
+        assert_eq!((st, ctype.as_str()), (StatusCode::OK, "image/png"), "{}", String::from_utf8_lossy(&b));
+        let img = image::load_from_memory(&b).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (3 * 34 + 6, 3 * 34 + 6));
+        assert_eq!((h("x-dw-trained").as_str(), h("x-dw-frames").as_str(), h("x-dw-frame-tokens").as_str(), h("x-dw-layers").as_str()), ("false", "3", "34", "3"));
+        assert!(h("x-dw-source").contains("random"));
+        let (share, uniform): (f64, f64) = (h("x-dw-pose-share").parse().unwrap(), h("x-dw-uniform").parse().unwrap());
+        assert!(share > 0.0 && (share - uniform).abs() < 0.5 * uniform, "random weights attend about evenly: {share} vs {uniform}");
+        let px = |k: u32, q: u32| img.get_pixel(6 + k, 6 + q).0;
+        assert_eq!(px(3 * 34 - 1, 0), [11, 14, 19], "causal: nothing above the diagonal");
+        assert!(px(0, 0)[0] == 255 && px(0, 0)[2] < 100, "the first query's only key is a pose token: full weight, tinted orange: {:?}", px(0, 0));
+        assert!(px(5, 40)[0] == px(5, 40)[2] && px(5, 40)[0] > 0, "image keys are grey: {:?}", px(5, 40));
         for (uri, want) in [
+            ("/api/scenes/w1-c0/gpt2-attention.png?generator=tiny&layer=3", StatusCode::BAD_REQUEST),
+            ("/api/scenes/w1-c0/gpt2-attention.png?generator=tiny&head=4", StatusCode::BAD_REQUEST),
+            ("/api/scenes/w1-c0/gpt2-attention.png?generator=tiny&head=median", StatusCode::BAD_REQUEST),
+            ("/api/scenes/w1-c0/gpt2-attention.png?generator=tiny&context=9", StatusCode::BAD_REQUEST),
+            ("/api/scenes/w1-c0/gpt2-attention.png?generator=ground-truth", StatusCode::BAD_REQUEST),
             ("/api/scenes/w1-c0/pose-share?generator=ground-truth", StatusCode::BAD_REQUEST),
             ("/api/scenes/w1-c0/pose-share?generator=tiny&context=1", StatusCode::BAD_REQUEST),
             ("/api/scenes/w1-c0/pose-share?generator=tiny&context=16", StatusCode::BAD_REQUEST),

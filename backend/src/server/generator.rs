@@ -254,6 +254,45 @@ pub trait Generator: Send + Sync {
     fn pose_share(&self, _context: &Context) -> anyhow::Result<Option<PoseShareReport>> {
         Ok(None)
     }
+
+    /// The GPT-2 baseline's full causal attention over this context flattened into one
+    /// token sequence (paper Fig. 3), for one layer and head; `None` without a baseline.
+    fn gpt2_attention(&self, _context: &Context, _layer: u32, _head: Head) -> anyhow::Result<Option<Gpt2Attention>> {
+        Ok(None)
+    }
+}
+
+/// [`Generator::gpt2_attention`]: the (L, L) weights of L = frames x frame_tokens tokens,
+/// frame by frame `[phi, v, image tokens]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gpt2Attention {
+    /// Trained baseline weights, or a random initialisation of the same architecture.
+    pub trained: bool,
+    /// Where the weights come from (a file, or "random, seed N").
+    pub source: String,
+    pub layers: u32,
+    pub heads: u32,
+    pub frames: usize,
+    pub frame_tokens: usize,
+    /// Row-major (L, L), each row a query's weights over the keys (causal: zero above the diagonal).
+    pub weights: Vec<f32>,
+}
+
+impl Gpt2Attention {
+    /// Mean weight on pose keys of the queries that predict image tokens (the dilution
+    /// measure of `dw_worldmodel::dilution`), and the same under equal weights.
+    pub fn pose_share(&self) -> (f64, f64) {
+        let (s, l) = (self.frame_tokens, self.frames * self.frame_tokens);
+        let is_pose = |k: usize| k % s < 2;
+        let (mut share, mut uniform, mut n) = (0.0, 0.0, 0usize);
+        for q in (0..l).filter(|q| (1..=s - 2).contains(&(q % s))) {
+            let row = &self.weights[q * l..(q + 1) * l];
+            share += (0..=q).filter(|&k| is_pose(k)).map(|k| row[k] as f64).sum::<f64>();
+            uniform += (0..=q).filter(|&k| is_pose(k)).count() as f64 / (q + 1) as f64;
+            n += 1;
+        }
+        (share / n.max(1) as f64, uniform / n.max(1) as f64)
+    }
 }
 
 /// The pose-token share of one attention layer, as a fraction of the attention mass.
@@ -284,4 +323,27 @@ pub struct PoseShareReport {
 /// order of `RolloutRequest::branches`; `None` when done.
 pub trait RolloutStream: Send {
     fn next_frame(&mut self) -> anyhow::Result<Option<Vec<BranchFrame>>>;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gpt2_pose_share_of_equal_causal_weights_is_the_reference() {
+        // 2 frames of 4 tokens [phi, v, q1, q2]; every query spreads evenly over keys 0..=q.
+        let (s, frames) = (4, 2);
+        let l = s * frames;
+        let mut weights = vec![0f32; l * l];
+        for q in 0..l {
+            for k in 0..=q {
+                weights[q * l + k] = 1.0 / (q + 1) as f32;
+            }
+        }
+        let a = Gpt2Attention { trained: false, source: String::new(), layers: 1, heads: 1, frames, frame_tokens: s, weights };
+        let (share, uniform) = a.pose_share();
+        // Queries 1, 2 (frame 0: predict q1, q2) and 5, 6 (frame 1): pose keys 2/2, 2/3, 4/6, 4/7.
+        let want = (1.0 + 2.0 / 3.0 + 4.0 / 6.0 + 4.0 / 7.0) / 4.0;
+        assert!((share - want).abs() < 1e-6 && (uniform - want).abs() < 1e-12, "{share} {uniform} {want}");
+    }
 }

@@ -30,7 +30,7 @@ pub mod ws;
 pub use self::bench::{load_bench, load_bench_blocking, LoadBenchOptions, LoadBenchReport};
 pub use self::generator::{
     AttentionInfo, AttentionKind, AttentionMap, AttentionSelect, BranchFrame, BranchSpec, CancelToken, Context, ContextLimits,
-    Generator, GeneratorInfo, Head, PoseShareReport, PoseShareRow, PoseSource, RolloutRequest, RolloutStream, Sampling,
+    Generator, GeneratorInfo, Gpt2Attention, Head, PoseShareReport, PoseShareRow, PoseSource, RolloutRequest, RolloutStream, Sampling,
 };
 pub use self::ground_truth::GroundTruth;
 pub use self::model::ModelGenerator;
@@ -61,6 +61,11 @@ pub struct ServeArgs {
     /// variants (e.g. `no-ba=runs/world-noba/export`) for comparisons and user studies.
     #[arg(long = "variant", value_name = "ID=DIR")]
     pub variants: Vec<String>,
+    /// A trained GPT-2 baseline (`train world --arch gpt2`) whose full attention matrix the
+    /// attention panel shows beside the world model's (default: `models/weights/gpt2.safetensors`
+    /// if it exists, else a random initialisation, labelled as such).
+    #[arg(long)]
+    pub gpt2: Option<PathBuf>,
     /// Dataset folder (from `data make`) whose clips become scenes `d-<split>-<index>`.
     #[arg(long)]
     pub data: Option<PathBuf>,
@@ -247,7 +252,11 @@ pub fn load_model_generator(checkpoint: Option<&Path>, max_frames: usize) -> Res
 /// (see [`load_model_generator`]), then the ground-truth renderer.
 pub fn load_generators(a: &ServeArgs, camera: &dw_world::Camera, limits: &Limits) -> Result<Vec<Arc<dyn Generator>>> {
     // Scenes render their contexts at each generator's frame size, so the sizes may differ.
-    let model = load_model_generator(a.checkpoint.as_deref(), limits.max_frames)?;
+    let mut model = load_model_generator(a.checkpoint.as_deref(), limits.max_frames)?;
+    let shipped = Path::new("models/weights/gpt2.safetensors");
+    if let Some(g) = a.gpt2.as_deref().or(shipped.exists().then_some(shipped)) {
+        model = model.with_gpt2(g)?;
+    }
     let mut out: Vec<Arc<dyn Generator>> = vec![Arc::new(model)];
     for v in &a.variants {
         let (id, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected ID=DIR"))?;

@@ -12,9 +12,11 @@
 
 use super::generator::{
     AttentionInfo, AttentionKind, AttentionMap, AttentionSelect, BranchFrame, BranchSpec, Context, ContextLimits, Generator,
-    GeneratorInfo, PoseShareReport, PoseShareRow, PoseSource, RolloutRequest, RolloutStream, Sampling,
+    GeneratorInfo, Gpt2Attention, Head, PoseShareReport, PoseShareRow, PoseSource, RolloutRequest, RolloutStream, Sampling,
 };
 use dw_worldmodel::dilution::drivingworld_pose_share;
+use dw_worldmodel::Gpt2Baseline;
+use std::sync::OnceLock;
 use anyhow::{Context as _, Result};
 use dw_pipeline::{AttentionRequest, AttentionWeights, BranchPlan, Pipeline, PipelineRollout, PipelineSource, RolloutSettings, SamplerConfig};
 
@@ -30,7 +32,19 @@ pub struct ModelGenerator {
     description: String,
     pipeline: Pipeline,
     max_frames: usize,
+    /// The GPT-2 baseline for its attention matrix: given, or a random one made on first use.
+    gpt2: OnceLock<Baseline>,
 }
+
+/// A GPT-2 baseline on the pipeline's tokens.
+struct Baseline {
+    model: Gpt2Baseline,
+    trained: bool,
+    source: String,
+}
+
+/// Seed of the random baseline shown when no trained one is given.
+const RANDOM_GPT2_SEED: u64 = 0;
 
 impl ModelGenerator {
     /// The id of a trained checkpoint (`models/weights/` or `--checkpoint DIR`).
@@ -67,7 +81,32 @@ impl ModelGenerator {
                 ("DrivingWorld".to_string(), format!("{}Trained world model from {}: {size}{step}.", shown.unwrap_or_default(), dir.display()))
             }
         };
-        ModelGenerator { id: id.to_string(), name, description, pipeline, max_frames: max_frames.max(1) }
+        ModelGenerator { id: id.to_string(), name, description, pipeline, max_frames: max_frames.max(1), gpt2: OnceLock::new() }
+    }
+
+    /// Shows this trained GPT-2 baseline's attention (it must share the world model's
+    /// token grid and vocabularies).
+    pub fn with_gpt2(self, path: &std::path::Path) -> Result<Self> {
+        let model: Gpt2Baseline = dw_worldmodel::load_model(path, &candle_core::Device::Cpu).with_context(|| format!("GPT-2 baseline {}", path.display()))?;
+        let (a, b) = (model.config(), self.pipeline.world_config());
+        anyhow::ensure!(
+            (a.image_h, a.image_w, a.codebook_size, a.phi_vocab, a.v_vocab) == (b.image_h, b.image_w, b.codebook_size, b.phi_vocab, b.v_vocab),
+            "GPT-2 baseline {}: trained on other tokens ({}x{} of {} codes) than the world model ({}x{} of {})",
+            path.display(), a.image_h, a.image_w, a.codebook_size, b.image_h, b.image_w, b.codebook_size
+        );
+        let baseline = Baseline { model, trained: true, source: path.display().to_string() };
+        let _ = self.gpt2.set(baseline);
+        Ok(self)
+    }
+
+    fn baseline(&self) -> Result<&Baseline> {
+        if let Some(b) = self.gpt2.get() {
+            return Ok(b);
+        }
+        let cfg = self.pipeline.world_config();
+        let model = dw_worldmodel::bench::random_model::<Gpt2Baseline>(cfg, RANDOM_GPT2_SEED, &candle_core::Device::Cpu)?;
+        let _ = self.gpt2.set(Baseline { model, trained: false, source: format!("random initialisation, seed {RANDOM_GPT2_SEED} (no trained baseline given)") });
+        Ok(self.gpt2.get().expect("just set"))
     }
 
     /// The pipeline it runs.
@@ -193,6 +232,25 @@ impl Generator for ModelGenerator {
             .collect();
         Ok(Some(PoseShareReport { trained_with_ba: trained, frames: ctx.frames.len(), layers }))
     }
+
+    fn gpt2_attention(&self, ctx: &Context, layer: u32, head: Head) -> Result<Option<Gpt2Attention>> {
+        let b = self.baseline()?;
+        let cfg = b.model.config();
+        let tokens = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
+        let frames = tokens.len();
+        let tokens = dw_worldmodel::tokens::tokens_from_frames(cfg, &[tokens], &candle_core::Device::Cpu)?;
+        let request = AttentionRequest { kind: dw_pipeline::AttentionKind::Gpt2, layer: layer as usize, head };
+        let w = b.model.attention(&tokens, request)?.squeeze(0)?.to_dtype(candle_core::DType::F32)?; // (L, L)
+        Ok(Some(Gpt2Attention {
+            trained: b.trained,
+            source: b.source.clone(),
+            layers: cfg.depth() as u32,
+            heads: cfg.n_head as u32,
+            frames,
+            frame_tokens: cfg.frame_tokens(),
+            weights: w.flatten_all()?.to_vec1::<f32>()?,
+        }))
+    }
 }
 
 struct ModelStream {
@@ -227,7 +285,6 @@ impl RolloutStream for ModelStream {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::Head;
 
     #[test]
     fn grid_maps_reduce_the_captured_weights_as_documented() {

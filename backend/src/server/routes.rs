@@ -36,6 +36,7 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/scenes/{id}/map.png", get(map_png))
         .route("/api/scenes/{id}/check", post(check))
         .route("/api/scenes/{id}/pose-share", get(pose_share))
+        .route("/api/scenes/{id}/gpt2-attention.png", get(gpt2_attention))
         .route("/api/rollouts/{key}/export.gif", get(export::gif))
         .route("/api/rollouts/{key}/export.mp4", get(export::mp4))
         .route("/api/rollouts/{key}/sidecar.json", get(export::sidecar))
@@ -415,4 +416,102 @@ pub async fn pose_share(State(state): State<Arc<AppState>>, Path(id): Path<Strin
         report.map(Json).ok_or_else(|| AppError::bad_request(format!("generator {} has no pose share", info.id)))
     })
     .await
+}
+
+/// `?context=K&generator=ID&layer=L&head=H|mean|max`
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gpt2Query {
+    pub context: Option<usize>,
+    pub generator: Option<String>,
+    pub layer: Option<u32>,
+    pub head: Option<String>,
+}
+
+/// Most context frames the GPT-2 matrix is drawn for (L = 8 x 130 tokens: a 1040 px square).
+const GPT2_MAX_FRAMES: usize = 8;
+/// Width of the strips on the top and left edges that mark each token's kind.
+const GPT2_MARGIN: u32 = 6;
+
+/// `GET /api/scenes/{id}/gpt2-attention.png?context=K&generator=ID&layer=L&head=H`: the GPT-2
+/// baseline's full causal attention over the scene's context flattened into one sequence
+/// (paper Fig. 3). One pixel per (query row, key column), each row scaled to its own
+/// maximum; pose-token columns tinted orange, and the edge strips mark pose tokens
+/// (orange) and each frame's image tokens (alternating greys). Headers: `x-dw-trained`,
+/// `x-dw-source`, `x-dw-pose-share`, `x-dw-uniform`, `x-dw-layers`, `x-dw-heads`,
+/// `x-dw-frames`, `x-dw-frame-tokens`.
+pub async fn gpt2_attention(State(state): State<Arc<AppState>>, Path(id): Path<String>, Query(q): Query<Gpt2Query>) -> Result<Response, AppError> {
+    let scene = parse_scene(&id)?;
+    let e = state.engine().clone();
+    let sq = SceneQuery { context: q.context, generator: q.generator.clone() };
+    let info = sq.generator(&e.infos)?.clone();
+    let k = q.context.unwrap_or(4);
+    if info.attention.is_none() {
+        return Err(AppError::bad_request(format!("generator {} has no attention, so no GPT-2 baseline beside it", info.id)));
+    }
+    if k == 0 || k > GPT2_MAX_FRAMES.min(info.context.max) {
+        return Err(AppError::bad_request(format!("context must be in 1..={} for the GPT-2 matrix", GPT2_MAX_FRAMES.min(info.context.max))));
+    }
+    let head = match q.head.as_deref() {
+        None => super::Head::Index(0),
+        Some(h) => serde_json::from_str::<super::Head>(h)
+            .or_else(|_| serde_json::from_value::<super::Head>(serde_json::Value::String(h.to_string())))
+            .map_err(|_| AppError::bad_request(format!("head must be a head index, mean or max; got `{h}`")))?,
+    };
+    let layer = q.layer.unwrap_or(0);
+    let generator = e.generators[e.infos.iter().position(|i| i.id == info.id).expect("the generator was found above")].clone();
+    let (png, a) = heavy(&state, move || {
+        let ctx = e.catalog.context(&scene, k, info.frame_size).map_err(AppError::not_found)?;
+        let a = generator.gpt2_attention(&ctx, layer, head).map_err(|err| AppError::bad_request(format!("{err:#}")))?;
+        let a = a.ok_or_else(|| AppError::bad_request(format!("generator {} has no GPT-2 baseline", info.id)))?;
+        Ok((gpt2_png(&a)?, a))
+    })
+    .await?;
+    let (share, uniform) = a.pose_share();
+    let ascii = |s: &str| s.chars().map(|c| if c.is_ascii_graphic() || c == ' ' { c } else { '_' }).collect::<String>();
+    let headers = [
+        ("x-dw-trained", a.trained.to_string()),
+        ("x-dw-source", ascii(&a.source)),
+        ("x-dw-pose-share", format!("{share:.6}")),
+        ("x-dw-uniform", format!("{uniform:.6}")),
+        ("x-dw-layers", a.layers.to_string()),
+        ("x-dw-heads", a.heads.to_string()),
+        ("x-dw-frames", a.frames.to_string()),
+        ("x-dw-frame-tokens", a.frame_tokens.to_string()),
+    ];
+    let mut res = ([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "no-cache")], png).into_response();
+    for (k, v) in headers {
+        res.headers_mut().insert(k, HeaderValue::from_str(&v).map_err(|e| AppError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?);
+    }
+    Ok(res)
+}
+
+/// Draws the matrix of [`gpt2_attention`].
+fn gpt2_png(a: &super::Gpt2Attention) -> Result<Vec<u8>, AppError> {
+    let (s, l) = (a.frame_tokens, a.frames * a.frame_tokens);
+    if a.weights.len() != l * l {
+        return Err(AppError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("GPT-2 weights: {} values for {l}x{l}", a.weights.len())));
+    }
+    let m = GPT2_MARGIN;
+    let side = l as u32 + m;
+    let kind_colour = |t: usize| if t % s < 2 { image::Rgb([255, 139, 61]) } else if (t / s) % 2 == 0 { image::Rgb([120, 126, 138]) } else { image::Rgb([70, 75, 86]) };
+    let mut img = image::RgbImage::from_pixel(side, side, image::Rgb([11, 14, 19]));
+    for t in 0..l {
+        for d in 0..m - 1 {
+            img.put_pixel(m + t as u32, d, kind_colour(t));
+            img.put_pixel(d, m + t as u32, kind_colour(t));
+        }
+    }
+    for q in 0..l {
+        let row = &a.weights[q * l..(q + 1) * l];
+        let max = row.iter().copied().fold(0f32, f32::max).max(1e-12);
+        for (k, &w) in row.iter().enumerate().take(q + 1) {
+            let v = (w / max).clamp(0.0, 1.0).sqrt(); // sqrt: small weights stay visible
+            let px = if k % s < 2 { [255.0 * v, 160.0 * v, 60.0 * v] } else { [255.0 * v; 3] };
+            img.put_pixel(m + k as u32, m + q as u32, image::Rgb(px.map(|c| c.round() as u8)));
+        }
+    }
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).map_err(|e| AppError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    Ok(out.into_inner())
 }
