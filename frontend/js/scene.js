@@ -274,6 +274,7 @@ async function loadScene() {
   pathsChanged();
   setStatus(`Context · ${scene.context_frames} frames · ${(scene.context_frames / scene.fps).toFixed(1)} s`);
   loadPoseShare().catch((e) => console.error(e));
+  loadGpt2().catch((e) => console.error(e));
   window.__dw.ready = true;
 }
 
@@ -327,43 +328,58 @@ function fillAttentionSelects() {
     if (key === "head" && n > 1) options.push(new Option("mean", "mean"), new Option("max", "max"));
     s.replaceChildren(...options);
     s.disabled = !att;
-    if (typeof a[key] === "number" && a[key] >= n) a[key] = 0;
+    if (typeof a[key] === "number" ? a[key] >= n : n <= 1) a[key] = 0;
     s.value = String(a[key]);
   }
 }
 
 /** The GPT-2 baseline's full attention matrix over the first frames of this context. */
+let gpt2Request = 0;
 async function loadGpt2() {
   const g = gen();
   const box = $("gpt2-box");
+  const img = $("gpt2-img");
   if (!g || !g.attention || !state.scene || !$("attention-panel").open) { box.hidden = true; return; }
   box.hidden = false;
-  const heads = $("gpt2-head");
-  if (heads.options.length !== g.attention.heads + 2) {
-    const opts = Array.from({ length: g.attention.heads }, (_, i) => new Option(String(i), String(i)));
-    heads.replaceChildren(...opts, new Option("mean", "mean"), new Option("max", "max"));
-    heads.value = "mean";
-  }
+  const mine = ++gpt2Request;
   const k = Math.min(+$("gpt2-frames").value, state.scene.max_context);
-  const q = `context=${k}&generator=${encodeURIComponent(g.id)}&layer=${$("gpt2-layer").value}&head=${heads.value}`;
-  const res = await fetch(`/api/scenes/${encodeURIComponent(sceneId)}/gpt2-attention.png?${q}`);
-  if (!res.ok) { $("gpt2-note").textContent = (await res.json()).error || `HTTP ${res.status}`; return; }
-  const h = (name) => res.headers.get(`x-dw-${name}`);
-  const layers = +h("layers");
-  const sel = $("gpt2-layer");
-  if (sel.options.length !== layers) {
-    const keep = sel.value;
-    sel.replaceChildren(...Array.from({ length: layers }, (_, i) => new Option(String(i), String(i))));
-    sel.value = +keep < layers ? keep : "0";
+  const q = `context=${k}&generator=${encodeURIComponent(g.id)}&layer=${$("gpt2-layer").value}&head=${$("gpt2-head").value}`;
+  let res;
+  try {
+    res = await fetch(`/api/scenes/${encodeURIComponent(sceneId)}/gpt2-attention.png?${q}`);
+  } catch (e) {
+    res = { ok: false, status: 0, text: async () => String(e) };
   }
-  const img = $("gpt2-img");
+  if (mine !== gpt2Request) return; // a newer request is under way
+  if (!res.ok) {
+    const body = await res.text();
+    let msg = body || `HTTP ${res.status}`;
+    try { msg = JSON.parse(body).error || msg; } catch (_) { /* not JSON */ }
+    img.hidden = true;
+    $("gpt2-note").textContent = msg;
+    return;
+  }
+  const h = (name) => res.headers.get(`x-dw-${name}`);
+  // Layer and head choices are the baseline's own (a trained one may differ from the model).
+  const indices = (n) => Array.from({ length: n }, (_, i) => String(i));
+  const heads = +h("heads");
+  for (const [id, names] of [["gpt2-layer", indices(+h("layers"))], ["gpt2-head", indices(heads).concat(heads > 1 ? ["mean", "max"] : [])]]) {
+    const sel = $(id);
+    if ([...sel.options].map((o) => o.value).join() !== names.join()) {
+      const keep = sel.value;
+      sel.replaceChildren(...names.map((v) => new Option(v, v)));
+      sel.value = names.includes(keep) ? keep : names[0];
+    }
+  }
+  const blob = await res.blob();
+  if (mine !== gpt2Request) return;
   if (img.src) URL.revokeObjectURL(img.src);
-  img.src = URL.createObjectURL(await res.blob());
+  img.src = URL.createObjectURL(blob);
   img.hidden = false;
   const pct = (v) => `${(100 * v).toFixed(1)}%`;
   $("gpt2-note").textContent = `${h("frames")} frames x ${h("frame-tokens")} tokens in one sequence; rows are queries, columns keys, each row scaled to its maximum; orange: pose tokens. `
     + `Queries that predict image tokens put ${pct(+h("pose-share"))} of their attention on pose tokens (equal weights: ${pct(+h("uniform"))}). `
-    + (h("trained") === "true" ? `Trained baseline: ${h("source")}.` : `Weights: ${h("source")}; train one with train world --arch gpt2 and start serve with --gpt2 FILE.`);
+    + (h("trained") === "true" ? `Weights: ${h("source")}.` : `Weights: ${h("source")}; train one with train world --arch gpt2 and start serve with --gpt2 FILE.`);
 }
 
 /** The pose-token share per layer with balanced attention on and off, over this context. */
@@ -374,9 +390,23 @@ async function loadPoseShare() {
   const want = `${g.id}/${sceneId}/${state.context}`;
   if (box.dataset.loaded === want) { box.hidden = false; return; }
   box.dataset.loaded = want;
-  const res = await fetch(`/api/scenes/${encodeURIComponent(sceneId)}/pose-share?context=${state.context}&generator=${encodeURIComponent(g.id)}`);
-  const r = await res.json();
-  if (!res.ok) { box.hidden = false; $("pose-share-note").textContent = r.error || `HTTP ${res.status}`; return; }
+  const fail = (msg) => {
+    if (box.dataset.loaded !== want) return;
+    delete box.dataset.loaded; // try again next time
+    $("pose-share-table").tBodies[0].replaceChildren();
+    $("pose-share-note").textContent = msg;
+    box.hidden = false;
+  };
+  let res, r;
+  try {
+    res = await fetch(`/api/scenes/${encodeURIComponent(sceneId)}/pose-share?context=${state.context}&generator=${encodeURIComponent(g.id)}`);
+    const body = await res.text();
+    try { r = JSON.parse(body); } catch (_) { r = { error: body }; }
+  } catch (e) {
+    return fail(String(e));
+  }
+  if (box.dataset.loaded !== want) return; // the context or generator changed meanwhile
+  if (!res.ok) return fail(r.error || `HTTP ${res.status}`);
   const pct = (v) => `${(100 * v).toFixed(1)}%`;
   const bar = (v, top, cls) => {
     const td = document.createElement("td");
@@ -669,7 +699,7 @@ $("attention-layer").addEventListener("change", (e) => { player.attention.layer 
 $("attention-head").addEventListener("change", (e) => { const v = e.target.value; player.attention.head = /^\d+$/.test(v) ? +v : v; });
 $("attention-panel").addEventListener("toggle", () => {
   loadPoseShare().catch((e) => console.error(e));
-  if ($("gpt2-img").hidden) loadGpt2().catch((e) => console.error(e));
+  if ($("gpt2-img").hidden || $("gpt2-box").hidden) loadGpt2().catch((e) => console.error(e));
 });
 $("gpt2-show").addEventListener("click", () => { loadGpt2().catch((e) => console.error(e)); });
 $("attention-on").addEventListener("change", (e) => { player.attention.on = e.target.checked; });

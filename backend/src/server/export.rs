@@ -113,8 +113,11 @@ pub fn export_frames(rec: &RolloutRecord, spec: &GifSpec) -> anyhow::Result<Vec<
 
 /// Encode the GIF (10 frames/s, looping).
 pub fn gif_bytes(rec: &RolloutRecord, spec: &GifSpec) -> anyhow::Result<Vec<u8>> {
+    encode_gif(export_frames(rec, spec)?)
+}
+
+fn encode_gif(canvases: Vec<RgbImage>) -> anyhow::Result<Vec<u8>> {
     use image::codecs::gif::{GifEncoder, Repeat};
-    let canvases = export_frames(rec, spec)?;
     let mut out = Vec::new();
     {
         let mut enc = GifEncoder::new_with_speed(&mut out, 10);
@@ -164,11 +167,6 @@ fn record(state: &AppState, key: &str) -> Result<Arc<std::sync::Mutex<RolloutRec
         .ok_or_else(|| AppError::new(StatusCode::GONE, format!("rollout {key} is no longer kept (the server keeps recent ones only): generate it again")))
 }
 
-/// Encode the MP4 (H.264 at the scene's frame rate; needs ffmpeg, see [`super::video`]).
-pub fn mp4_bytes(rec: &RolloutRecord, spec: &GifSpec) -> anyhow::Result<Vec<u8>> {
-    super::video::mp4_bytes(&export_frames(rec, spec)?, rec.context.fps)
-}
-
 /// `GET /api/rollouts/{key}/export.gif`
 pub async fn gif(state: State<Arc<AppState>>, key: Path<String>, q: Query<GifQuery>) -> Result<Response, AppError> {
     video(state, key, q, Format::Gif).await
@@ -176,6 +174,7 @@ pub async fn gif(state: State<Arc<AppState>>, key: Path<String>, q: Query<GifQue
 
 /// `GET /api/rollouts/{key}/export.mp4` (501 without ffmpeg on the server).
 pub async fn mp4(state: State<Arc<AppState>>, key: Path<String>, q: Query<GifQuery>) -> Result<Response, AppError> {
+    record(&state, &key)?; // an unknown rollout is 410 either way
     if !super::video::mp4_available() {
         return Err(AppError::new(StatusCode::NOT_IMPLEMENTED, "MP4 export needs ffmpeg on the server (apt install ffmpeg); the GIF export works without it"));
     }
@@ -212,11 +211,13 @@ async fn video(State(state): State<Arc<AppState>>, Path(key): Path<String>, Quer
     // Encode from a snapshot: a rollout still streaming must not wait for the encoder.
     let snapshot = rec.lock().unwrap().clone();
     let (bytes, mime) = heavy(&state, move || {
+        // Laying out the frames fails on the request (say, no frames yet); encoding them, on the server.
+        let frames = export_frames(&snapshot, &spec).map_err(|e| AppError::bad_request(format!("{e:#}")))?;
         let encoded = match format {
-            Format::Gif => gif_bytes(&snapshot, &spec).map(|b| (b, "image/gif")),
-            Format::Mp4 => mp4_bytes(&snapshot, &spec).map(|b| (b, "video/mp4")),
+            Format::Gif => encode_gif(frames).map(|b| (b, "image/gif")),
+            Format::Mp4 => super::video::mp4_bytes(&frames, snapshot.context.fps).map(|b| (b, "video/mp4")),
         };
-        encoded.map_err(|e| AppError::bad_request(format!("{e:#}")))
+        encoded.map_err(|e| AppError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("{e:#}")))
     })
     .await?;
     Ok((

@@ -280,14 +280,16 @@ pub struct Gpt2Attention {
 
 impl Gpt2Attention {
     /// Mean weight on pose keys of the queries that predict image tokens (the dilution
-    /// measure of `dw_worldmodel::dilution`), and the same under equal weights.
+    /// measure of `dw_worldmodel::dilution`), and the same under equal weights. Each row
+    /// counts as a fraction of its sum, so the max over heads gives a share too.
     pub fn pose_share(&self) -> (f64, f64) {
         let (s, l) = (self.frame_tokens, self.frames * self.frame_tokens);
         let is_pose = |k: usize| k % s < 2;
         let (mut share, mut uniform, mut n) = (0.0, 0.0, 0usize);
         for q in (0..l).filter(|q| (1..=s - 2).contains(&(q % s))) {
             let row = &self.weights[q * l..(q + 1) * l];
-            share += (0..=q).filter(|&k| is_pose(k)).map(|k| row[k] as f64).sum::<f64>();
+            let total = row[..=q].iter().map(|&w| w as f64).sum::<f64>().max(1e-12);
+            share += (0..=q).filter(|&k| is_pose(k)).map(|k| row[k] as f64).sum::<f64>() / total;
             uniform += (0..=q).filter(|&k| is_pose(k)).count() as f64 / (q + 1) as f64;
             n += 1;
         }
@@ -314,7 +316,8 @@ pub struct PoseShareReport {
     /// Whether the model was trained with balanced attention (the other column is the
     /// same weights with it switched at inference, not a separately trained model).
     pub trained_with_ba: bool,
-    /// Context frames the shares average over (queries of every frame but the first).
+    /// Context frames the shares come from (fusion queries: the input frames 0..K-1;
+    /// internal-frame queries: the predicted frames 1..K).
     pub frames: usize,
     pub layers: Vec<PoseShareRow>,
 }

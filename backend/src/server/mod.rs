@@ -253,9 +253,15 @@ pub fn load_model_generator(checkpoint: Option<&Path>, max_frames: usize) -> Res
 pub fn load_generators(a: &ServeArgs, camera: &dw_world::Camera, limits: &Limits) -> Result<Vec<Arc<dyn Generator>>> {
     // Scenes render their contexts at each generator's frame size, so the sizes may differ.
     let mut model = load_model_generator(a.checkpoint.as_deref(), limits.max_frames)?;
-    let shipped = Path::new("models/weights/gpt2.safetensors");
-    if let Some(g) = a.gpt2.as_deref().or(shipped.exists().then_some(shipped)) {
-        model = model.with_gpt2(g)?;
+    let shipped = default_weights_dir().join("gpt2.safetensors");
+    if let Some(g) = &a.gpt2 {
+        model.attach_gpt2(g)?;
+    } else if shipped.exists() {
+        // A shipped baseline that does not fit the model in use (e.g. the tiny random one)
+        // is left out rather than stopping the server.
+        if let Err(e) = model.attach_gpt2(&shipped) {
+            tracing::warn!(error = %format!("{e:#}"), "the shipped GPT-2 baseline is not used");
+        }
     }
     let mut out: Vec<Arc<dyn Generator>> = vec![Arc::new(model)];
     for v in &a.variants {

@@ -85,8 +85,8 @@ impl ModelGenerator {
     }
 
     /// Shows this trained GPT-2 baseline's attention (it must share the world model's
-    /// token grid and vocabularies).
-    pub fn with_gpt2(self, path: &std::path::Path) -> Result<Self> {
+    /// token grid and vocabularies); on an error the generator is unchanged.
+    pub fn attach_gpt2(&mut self, path: &std::path::Path) -> Result<()> {
         let model: Gpt2Baseline = dw_worldmodel::load_model(path, &candle_core::Device::Cpu).with_context(|| format!("GPT-2 baseline {}", path.display()))?;
         let (a, b) = (model.config(), self.pipeline.world_config());
         anyhow::ensure!(
@@ -94,9 +94,9 @@ impl ModelGenerator {
             "GPT-2 baseline {}: trained on other tokens ({}x{} of {} codes) than the world model ({}x{} of {})",
             path.display(), a.image_h, a.image_w, a.codebook_size, b.image_h, b.image_w, b.codebook_size
         );
-        let baseline = Baseline { model, trained: true, source: path.display().to_string() };
-        let _ = self.gpt2.set(baseline);
-        Ok(self)
+        let source = format!("trained baseline {}", path.file_name().map_or_else(|| "(unnamed)".into(), |n| n.to_string_lossy().into_owned()));
+        self.gpt2 = OnceLock::from(Baseline { model, trained: true, source });
+        Ok(())
     }
 
     fn baseline(&self) -> Result<&Baseline> {
@@ -143,8 +143,12 @@ pub fn grid_map(sel: AttentionSelect, a: &AttentionWeights, h: usize, w: usize) 
     anyhow::ensure!(a.rows == s && a.values.len() == a.rows * a.cols, "attention weights {}x{} do not fit a frame of {s} tokens", a.rows, a.cols);
     let row = |q: usize| &a.values[q * a.cols..(q + 1) * a.cols];
     let values: Vec<f32> = match sel.kind {
+        // Divided by the row sum: 1 for a head or the mean, not for the max over heads.
         AttentionKind::Temporal => (0..n)
-            .map(|i| row(2 + i).iter().enumerate().map(|(l, &p)| p * (a.cols - 1 - l) as f32).sum())
+            .map(|i| {
+                let r = row(2 + i);
+                r.iter().enumerate().map(|(l, &p)| p * (a.cols - 1 - l) as f32).sum::<f32>() / r.iter().sum::<f32>().max(1e-12)
+            })
             .collect(),
         AttentionKind::Fusion => {
             anyhow::ensure!(a.cols == s, "fusion weights must be {s}x{s}, got {}x{}", a.rows, a.cols);

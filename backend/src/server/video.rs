@@ -12,10 +12,13 @@ fn ffmpeg() -> String {
     std::env::var("DW_FFMPEG").unwrap_or_else(|_| "ffmpeg".into())
 }
 
-/// Whether MP4 encoding can work here (ffmpeg runs); probed once per process.
+/// Whether MP4 encoding can work here (ffmpeg runs and has libx264); probed once per process.
 pub fn mp4_available() -> bool {
     static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *AVAILABLE.get_or_init(|| Command::new(ffmpeg()).arg("-version").stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success()))
+    *AVAILABLE.get_or_init(|| {
+        let out = Command::new(ffmpeg()).args(["-hide_banner", "-encoders"]).stdin(Stdio::null()).stderr(Stdio::null()).output();
+        out.is_ok_and(|o| o.status.success() && String::from_utf8_lossy(&o.stdout).contains("libx264"))
+    })
 }
 
 /// Encodes equally sized frames as an H.264 MP4 at `fps` (yuv420p, `+faststart`, so

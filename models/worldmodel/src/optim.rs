@@ -146,13 +146,17 @@ mod tests {
     fn the_moments_hold_no_graph_after_a_step() -> Result<()> {
         // Moments that kept the backward graph would keep every step's activations alive
         // (memory grew by GBs per step before they were detached).
+        // Two layers: the second's gradient is made from the first's output (an activation,
+        // tracked), so candle hands it over with its graph, as for every weight in training.
         let varmap = VarMap::new();
-        let w = varmap.get((3, 4), "w", candle_nn::Init::Const(0.5), DType::F32, &Device::Cpu)?;
+        let w1 = varmap.get((3, 4), "w1", candle_nn::Init::Const(0.5), DType::F32, &Device::Cpu)?;
+        let w2 = varmap.get((4, 2), "w2", candle_nn::Init::Const(0.25), DType::F32, &Device::Cpu)?;
         let mut opt = AdamW::new(&varmap, AdamWConfig::default())?;
         for scale in [1.0, 0.5] {
-            let x = Tensor::ones((4, 2), DType::F32, &Device::Cpu)?;
-            let loss = w.matmul(&x)?.sqr()?.sum_all()?;
+            let x = Tensor::ones((2, 3), DType::F32, &Device::Cpu)?;
+            let loss = x.matmul(&w1)?.tanh()?.matmul(&w2)?.sqr()?.sum_all()?;
             let grads = loss.backward()?;
+            assert!(grads.get(&w2).unwrap().track_op(), "the gradient carries its graph (else this test tests nothing)");
             opt.step(&grads, 1e-2, scale)?;
             for t in opt.state().values() {
                 assert!(!t.track_op(), "a moment tracks its graph");

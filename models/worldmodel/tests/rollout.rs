@@ -165,10 +165,15 @@ fn model_attention_maps_have_documented_shapes() {
 fn head_mean_and_max_reduce_the_per_head_captures() {
     let (cfg, model) = common::tiny();
     let ctx = common::tokens(&cfg, 1, 3, 9);
+    // Two frames: the first from the prefill, the second from the cached step.
     let capture = |kind, head| {
         let request = AttentionRequest { kind, layer: 0, head };
         let mut r = Rollout::new(&model, &ctx, RolloutConfig { capture: Some(request), ..Default::default() }).unwrap();
-        r.next_frame(None).unwrap().attention.unwrap().weights.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        let mut w = Vec::new();
+        for _ in 0..2 {
+            w.extend(r.next_frame(None).unwrap().attention.unwrap().weights.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        }
+        w
     };
     for kind in [AttentionKind::Temporal, AttentionKind::Fusion, AttentionKind::Internal] {
         let heads: Vec<Vec<f32>> = (0..cfg.n_head).map(|h| capture(kind, Head::Index(h))).collect();
@@ -180,6 +185,14 @@ fn head_mean_and_max_reduce_the_per_head_captures() {
             assert!((mean[i] - m).abs() < 1e-5 && (max[i] - x).abs() < 1e-6, "{kind:?} weight {i}: {} vs {m}, {} vs {x}", mean[i], max[i]);
         }
     }
+    // The teacher-forced maps reduce the same way (heads on dim 2 there).
+    let tokens = common::tokens(&cfg, 1, 3, 4);
+    let all = model.attention_heads(&tokens, AttentionKind::Fusion, 1).unwrap();
+    let mean = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Fusion, layer: 1, head: Head::MEAN }).unwrap();
+    let max = model.attention(&tokens, AttentionRequest { kind: AttentionKind::Fusion, layer: 1, head: Head::MAX }).unwrap();
+    assert_eq!(mean.dims(), &[1, 2, cfg.frame_tokens(), cfg.frame_tokens()]);
+    let diff = |a: &candle_core::Tensor, b: candle_core::Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff(&mean, all.mean(2).unwrap()) < 1e-6 && diff(&max, all.max(2).unwrap()) < 1e-6);
     // In JSON a head is an index or a reduction.
     let parse = |s: &str| serde_json::from_str::<Head>(s);
     assert_eq!((parse("2").unwrap(), parse("\"mean\"").unwrap(), parse("\"max\"").unwrap()), (Head::Index(2), Head::MEAN, Head::MAX));
