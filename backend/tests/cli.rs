@@ -379,7 +379,8 @@ fn eval_all_quick_writes_every_table() {
     assert!(r["tokenizer"].is_null() && r["compute"].is_array(), "{r}");
 }
 
-/// `eval world` on the tiny random model: every table part is there and bad flags are named.
+/// `eval world` on the default model (the shipped weights, else the tiny random model):
+/// every table part is there and bad flags are named.
 #[test]
 fn eval_world_reports_controllability_path_following_and_planning() {
     let dir = tempfile::tempdir().unwrap();
@@ -399,7 +400,8 @@ fn eval_world_reports_controllability_path_following_and_planning() {
     let o = dw(&ok.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));
     let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(r["generator"], "tiny");
+    let shipped = dw_pipeline::files_exist(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights")));
+    assert_eq!(r["generator"], if shipped { "drivingworld" } else { "tiny" });
     for k in ["straight", "left"] {
         let p = &r["paths"][k];
         assert_eq!(p["psnr_per_frame"].as_array().unwrap().len(), 5, "{p}");

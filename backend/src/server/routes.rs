@@ -120,6 +120,13 @@ impl SceneQuery {
         }
     }
 
+    /// The chosen generator itself, with its info.
+    fn generator_arc(&self, e: &super::jobs::Engine) -> Result<(GeneratorInfo, Arc<dyn super::Generator>), AppError> {
+        let info = self.generator(&e.infos)?;
+        let i = e.infos.iter().position(|x| x.id == info.id).expect("the info came from this list");
+        Ok((info.clone(), e.generators[i].clone()))
+    }
+
     fn context(&self, info: &GeneratorInfo) -> usize {
         self.context.unwrap_or(info.context.default)
     }
@@ -401,7 +408,7 @@ pub async fn check(State(state): State<Arc<AppState>>, Path(id): Path<String>, b
 pub async fn pose_share(State(state): State<Arc<AppState>>, Path(id): Path<String>, Query(q): Query<SceneQuery>) -> Result<Json<super::PoseShareReport>, AppError> {
     let scene = parse_scene(&id)?;
     let e = state.engine().clone();
-    let info = q.generator(&e.infos)?.clone();
+    let (info, generator) = q.generator_arc(&e)?;
     let k = q.context(&info);
     if info.attention.is_none() {
         return Err(AppError::bad_request(format!("generator {} has no attention, so no pose share", info.id)));
@@ -409,7 +416,6 @@ pub async fn pose_share(State(state): State<Arc<AppState>>, Path(id): Path<Strin
     if k < 2 || k > info.context.max {
         return Err(AppError::bad_request(format!("context must be in 2..={} for the pose share of {}", info.context.max, info.id)));
     }
-    let generator = e.generators[e.infos.iter().position(|i| i.id == info.id).expect("the generator was found above")].clone();
     heavy(&state, move || {
         let ctx = e.catalog.context(&scene, k, info.frame_size).map_err(AppError::not_found)?;
         let report = generator.pose_share(&ctx)?;
@@ -443,8 +449,7 @@ const GPT2_MARGIN: u32 = 6;
 pub async fn gpt2_attention(State(state): State<Arc<AppState>>, Path(id): Path<String>, Query(q): Query<Gpt2Query>) -> Result<Response, AppError> {
     let scene = parse_scene(&id)?;
     let e = state.engine().clone();
-    let sq = SceneQuery { context: q.context, generator: q.generator.clone() };
-    let info = sq.generator(&e.infos)?.clone();
+    let (info, generator) = SceneQuery { context: q.context, generator: q.generator.clone() }.generator_arc(&e)?;
     let k = q.context.unwrap_or(4);
     if info.attention.is_none() {
         return Err(AppError::bad_request(format!("generator {} has no attention, so no GPT-2 baseline beside it", info.id)));
@@ -459,7 +464,6 @@ pub async fn gpt2_attention(State(state): State<Arc<AppState>>, Path(id): Path<S
             .map_err(|_| AppError::bad_request(format!("head must be a head index, mean or max; got `{h}`")))?,
     };
     let layer = q.layer.unwrap_or(0);
-    let generator = e.generators[e.infos.iter().position(|i| i.id == info.id).expect("the generator was found above")].clone();
     let (png, a) = heavy(&state, move || {
         let ctx = e.catalog.context(&scene, k, info.frame_size).map_err(AppError::not_found)?;
         let a = generator.gpt2_attention(&ctx, layer, head).map_err(|err| AppError::bad_request(format!("{err:#}")))?;
