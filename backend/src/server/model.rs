@@ -109,6 +109,12 @@ impl ModelGenerator {
         Ok(self.gpt2.get().expect("just set"))
     }
 
+    /// A context as one (1, K, S) token tensor for the attention probes.
+    fn context_tokens(&self, ctx: &Context) -> Result<candle_core::Tensor> {
+        let tokens = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
+        dw_worldmodel::tokens::tokens_from_frames(self.pipeline.world_config(), &[tokens], &candle_core::Device::Cpu)
+    }
+
     /// The pipeline it runs.
     pub fn pipeline(&self) -> &Pipeline {
         &self.pipeline
@@ -216,8 +222,7 @@ impl Generator for ModelGenerator {
     fn pose_share(&self, ctx: &Context) -> Result<Option<PoseShareReport>> {
         anyhow::ensure!(ctx.frames.len() >= 2, "the pose share needs at least 2 context frames, got {}", ctx.frames.len());
         let cfg = self.pipeline.world_config();
-        let tokens = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
-        let tokens = dw_worldmodel::tokens::tokens_from_frames(cfg, &[tokens], &candle_core::Device::Cpu)?;
+        let tokens = self.context_tokens(ctx)?;
         let model = self.pipeline.world();
         let trained = cfg.balanced_attention;
         let as_trained = drivingworld_pose_share(model, &tokens)?;
@@ -240,9 +245,7 @@ impl Generator for ModelGenerator {
     fn gpt2_attention(&self, ctx: &Context, layer: u32, head: Head) -> Result<Option<Gpt2Attention>> {
         let b = self.baseline()?;
         let cfg = b.model.config();
-        let tokens = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
-        let frames = tokens.len();
-        let tokens = dw_worldmodel::tokens::tokens_from_frames(cfg, &[tokens], &candle_core::Device::Cpu)?;
+        let tokens = self.context_tokens(ctx)?;
         let request = AttentionRequest { kind: dw_pipeline::AttentionKind::Gpt2, layer: layer as usize, head };
         let w = b.model.attention(&tokens, request)?.squeeze(0)?.to_dtype(candle_core::DType::F32)?; // (L, L)
         Ok(Some(Gpt2Attention {
@@ -250,7 +253,7 @@ impl Generator for ModelGenerator {
             source: b.source.clone(),
             layers: cfg.depth() as u32,
             heads: cfg.n_head as u32,
-            frames,
+            frames: ctx.frames.len(),
             frame_tokens: cfg.frame_tokens(),
             weights: w.flatten_all()?.to_vec1::<f32>()?,
         }))

@@ -459,9 +459,7 @@ pub async fn gpt2_attention(State(state): State<Arc<AppState>>, Path(id): Path<S
     }
     let head = match q.head.as_deref() {
         None => super::Head::Index(0),
-        Some(h) => serde_json::from_str::<super::Head>(h)
-            .or_else(|_| serde_json::from_value::<super::Head>(serde_json::Value::String(h.to_string())))
-            .map_err(|_| AppError::bad_request(format!("head must be a head index, mean or max; got `{h}`")))?,
+        Some(h) => h.parse().map_err(AppError::bad_request)?,
     };
     let layer = q.layer.unwrap_or(0);
     let (png, a) = heavy(&state, move || {

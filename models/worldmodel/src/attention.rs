@@ -63,6 +63,19 @@ impl From<usize> for Head {
     }
 }
 
+/// Parses what [`Head`]'s `Display` writes: an index, `mean` or `max` (e.g. from a URL query).
+impl std::str::FromStr for Head {
+    type Err = anyhow::Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "mean" => Ok(Head::MEAN),
+            "max" => Ok(Head::MAX),
+            _ => s.parse().map(Head::Index).map_err(|_| anyhow::anyhow!("a head is an index (0, 1, ...), mean or max; got `{s}`")),
+        }
+    }
+}
+
 impl std::fmt::Display for Head {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {

@@ -198,4 +198,9 @@ fn head_mean_and_max_reduce_the_per_head_captures() {
     assert_eq!((parse("2").unwrap(), parse("\"mean\"").unwrap(), parse("\"max\"").unwrap()), (Head::Index(2), Head::MEAN, Head::MAX));
     assert!(parse("\"median\"").is_err() && parse("-1").is_err());
     assert_eq!(serde_json::to_string(&Head::MEAN).unwrap(), "\"mean\"");
+    // And as text (URL queries), the way Display writes it.
+    for h in [Head::Index(3), Head::MEAN, Head::MAX] {
+        assert_eq!(h.to_string().parse::<Head>().unwrap(), h);
+    }
+    assert!("median".parse::<Head>().is_err() && "-1".parse::<Head>().is_err());
 }
