@@ -114,6 +114,23 @@ pub struct TrainMotionArgs {
     pub val_clips: usize,
     #[arg(long, default_value_t = 5.0)]
     pub ckpt_minutes: f64,
+    /// Token cache of the same dataset (`data tokenize`): a share of the pairs are then
+    /// the tokenizer's reconstructions, the frames a world model's decoder makes, so the
+    /// estimator reads generated video as well as rendered video. Pass again on --resume.
+    #[arg(long)]
+    pub tokens: Option<PathBuf>,
+    /// The tokenizer that made --tokens (its SHA-256 is checked against the cache).
+    #[arg(long, default_value = "models/weights/tokenizer.safetensors")]
+    pub tokenizer: PathBuf,
+    /// Share of each batch taken from the reconstructions (with --tokens).
+    #[arg(long, default_value_t = 0.5)]
+    pub recon_share: f64,
+    /// Fine-tune these estimator weights (e.g. the shipped one) instead of starting fresh.
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
+    /// Network size: small (the shipped estimator) or tiny (tests; 2 convs).
+    #[arg(long, default_value = "small")]
+    pub preset: String,
 }
 
 #[derive(Debug, Args)]
@@ -183,6 +200,13 @@ pub struct EvalMotionArgs {
     pub split: String,
     #[arg(long, default_value_t = 120)]
     pub clips: usize,
+    /// Read the frames decoded from this token cache of --data (the tokenizer's
+    /// reconstructions, as a world model's video) instead of the rendered frames.
+    #[arg(long)]
+    pub tokens: Option<PathBuf>,
+    /// The tokenizer that made --tokens.
+    #[arg(long, default_value = "models/weights/tokenizer.safetensors")]
+    pub tokenizer: PathBuf,
     #[arg(long)]
     pub json: bool,
 }
@@ -304,6 +328,13 @@ pub struct EvalAllArgs {
     /// FID / FVD (needs `eval setup`'s networks, fetched on first use).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub distribution: bool,
+    /// Test contexts of the controllability, planning and ablation tables (default 30, 2
+    /// with --quick); the report states the number used.
+    #[arg(long)]
+    pub world_clips: Option<usize>,
+    /// Long rollouts of the drift table (default 4, 2 with --quick).
+    #[arg(long)]
+    pub drift_clips: Option<usize>,
     /// Sampling seed of the first context.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

@@ -153,6 +153,33 @@ fn tokenize_then_train_world_model_and_resume() {
     let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(format!("{cache}/tokens.json")).unwrap()).unwrap();
     assert_eq!((manifest["image_h"].as_u64(), manifest["image_w"].as_u64(), manifest["codebook_size"].as_u64()), (Some(8), Some(16), Some(64)));
 
+    // The motion estimator trains on a mix of rendered frames and the tokenizer's
+    // reconstructions, reports both, fine-tunes from its export and evaluates on either.
+    let motion = p("motion");
+    let o = dw(&["train", "motion", "--data", &ds, "--out", &motion, "--preset", "tiny", "--steps", "2", "--batch", "4", "--val-every", "2", "--val-clips", "1", "--tokens", &cache, "--tokenizer", &weights]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("on the tokenizer's reconstructions"), "{}", stderr(&o));
+    let log = std::fs::read_to_string(format!("{motion}/log.jsonl")).unwrap();
+    let val: serde_json::Value = serde_json::from_str(log.lines().last().unwrap()).unwrap();
+    assert!(val["val_reconstructed"]["dx_mae_m"].as_f64().unwrap().is_finite(), "{log}");
+    let est = format!("{motion}/motion-f16.safetensors");
+    let o = dw(&["train", "motion", "--data", &ds, "--out", &p("motion-ft"), "--steps", "2", "--batch", "4", "--val-every", "2", "--val-clips", "1", "--init-from", &est]);
+    assert!(o.status.success() && stderr(&o).contains("fine-tuning"), "{}", stderr(&o));
+    let eval_motion = |extra: &[&str]| {
+        let mut args = vec!["eval", "motion", "--weights", &est, "--data", &ds, "--clips", "2", "--json"];
+        args.extend_from_slice(extra);
+        dw(&args)
+    };
+    let (rendered, decoded) = (eval_motion(&[]), eval_motion(&["--tokens", &cache, "--tokenizer", &weights]));
+    assert!(rendered.status.success() && decoded.status.success(), "{}{}", stderr(&rendered), stderr(&decoded));
+    let dx = |o: &std::process::Output| serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["dx_mae_m"].as_f64().unwrap();
+    assert_ne!(dx(&rendered), dx(&decoded), "the decoded frames are other frames");
+    // A cache read with another tokenizer is refused by name, not decoded into noise.
+    let other = format!("{}/tokenizer-f16.safetensors", p("tok-warm"));
+    let o = eval_motion(&["--tokens", &cache, "--tokenizer", &other]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("was made by tokenizer"), "{}", stderr(&o));
+
     let train = |steps: &str, extra: &[&str]| {
         let mut args = vec!["train", "world", "--tokens", &cache, "--preset", "tiny", "--out", &wm, "--steps", steps, "--batch", "2", "--frames", "4", "--val-every", "2", "--val-windows", "2"];
         args.extend_from_slice(extra);

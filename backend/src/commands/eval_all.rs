@@ -230,7 +230,13 @@ fn test_tokens(p: &Pipeline, data: &Path, clips: usize) -> Result<candle_core::T
 pub const SECTIONS: [&str; 6] = ["tokenizer", "world", "ablation", "compute", "dilution", "drift"];
 
 pub fn run(a: EvalAllArgs) -> Result<()> {
-    let plan = Plan::new(a.quick);
+    let mut plan = Plan::new(a.quick);
+    for (flag, value, slot) in [("--world-clips", a.world_clips, &mut plan.world_clips), ("--drift-clips", a.drift_clips, &mut plan.drift_clips)] {
+        if let Some(n) = value {
+            ensure!(n >= 1, "{flag} must be at least 1");
+            *slot = n;
+        }
+    }
     let sections: Vec<String> = match &a.sections {
         None => SECTIONS.iter().map(|s| s.to_string()).collect(),
         Some(list) => list.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
@@ -343,6 +349,8 @@ fn reproduce(a: &EvalAllArgs) -> String {
     flag("gpt2", path(&a.gpt2));
     flag("motion", Some(a.motion.display().to_string()));
     flag("distribution", (!a.distribution).then(|| "false".into()));
+    flag("world-clips", a.world_clips.map(|n| n.to_string()));
+    flag("drift-clips", a.drift_clips.map(|n| n.to_string()));
     flag("seed", Some(a.seed.to_string()));
     if a.quick {
         c.push_str(" --quick");
@@ -509,15 +517,19 @@ fn world_md(s: &mut String, r: &AllReport) {
     };
     let _ = writeln!(
         s,
-        "{} test contexts of {} frames, {} future frames per path, seed {}. The world renders the TRUE future along the same path; path error is the ego-motion estimator's reading of the generated video against the requested path (in brackets: the same estimator on the true frames, its own floor).\n",
+        "{} test contexts of {} frames, {} future frames per path, seed {}. The world renders the TRUE future along the same path; path error is the ego-motion estimator's reading of the generated video against the requested path. In brackets: the same estimator on the true frames (its own floor) and on the true frames passed through the tokenizer (the floor of a perfect world model on this tokenizer); the tokenizer column is the PSNR of that reconstruction, the ceiling of the model's PSNR.\n",
         w.clips, w.context_frames, w.frames, w.seed
     );
-    let _ = writeln!(s, "| path | PSNR (dB) | SSIM | path error 1 s / 2 s / 3 s (m) |\n|---|---|---|---|");
+    let _ = writeln!(s, "| path | PSNR (dB) | tokenizer PSNR (dB) | SSIM | path error 1 s / 2 s / 3 s (m) [true frames / tokenized] |\n|---|---|---|---|---|");
     for (k, p) in &w.paths {
-        let errs: Vec<String> = p.path_error_m.iter().map(|(h, e)| format!("{h} {e:.2} [{}]", opt(p.estimator_error_m.get(h).copied(), 2))).collect();
-        let _ = writeln!(s, "| {k} | {:.2} | {:.3} | {} |", p.psnr, p.ssim, if errs.is_empty() { "-".into() } else { errs.join(", ") });
+        let errs: Vec<String> = p
+            .path_error_m
+            .iter()
+            .map(|(h, e)| format!("{h} {e:.2} [{} / {}]", opt(p.estimator_error_m.get(h).copied(), 2), opt(p.tokenizer_error_m.get(h).copied(), 2)))
+            .collect();
+        let _ = writeln!(s, "| {k} | {:.2} | {:.2} | {:.3} | {} |", p.psnr, p.tokenizer_psnr, p.ssim, if errs.is_empty() { "-".into() } else { errs.join(", ") });
     }
-    let _ = writeln!(s, "| all | {:.2} | {:.3} | |\n", w.psnr, w.ssim);
+    let _ = writeln!(s, "| all | {:.2} | | {:.3} | |\n", w.psnr, w.ssim);
     let _ = writeln!(s, "FID {} and FVD {} of the generated against the true futures.\n\n![PSNR per future frame](controllability_psnr.png)\n", opt(w.fid, 1), opt(w.fvd, 1));
 
     let _ = writeln!(s, "## 3. Planning (paper Table 2)\n");

@@ -6,7 +6,8 @@
 //!   SSIM per horizon.
 //! - Path following: the ego-motion estimator reads the path each generated video drives;
 //!   its distance from the requested path at 1, 2, 3 s, next to the same estimate on the
-//!   true frames (the estimator's own error under identical conditions).
+//!   true frames (the estimator's own error under identical conditions) and on the true
+//!   frames passed through the tokenizer (the floor of any world model on this tokenizer).
 //! - Planning (paper Table 2): the model drives itself; L2 of its predicted poses to the
 //!   logged drive at 1, 2, 3 s and the share of rollouts whose path hits a vehicle.
 //!
@@ -73,6 +74,12 @@ pub struct PathReport {
     pub path_error_m: BTreeMap<String, f64>,
     /// Requested vs estimated-from-TRUE-frames path: the estimator's own floor.
     pub estimator_error_m: BTreeMap<String, f64>,
+    /// PSNR (dB) of the true future through the tokenizer (encoded, decoded as a rollout
+    /// decodes) against the true future: the ceiling of `psnr` on this tokenizer.
+    pub tokenizer_psnr: f64,
+    /// Requested vs estimated-from-the-tokenized-true-frames path: the floor of
+    /// `path_error_m` for a perfect world model on this tokenizer.
+    pub tokenizer_error_m: BTreeMap<String, f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -203,6 +210,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     }
     let bar = Progress::new(clips as u64, "contexts");
     let (mut psnr, mut ssim, mut follow, mut floor) = (BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new());
+    let (mut recon_psnr, mut recon_floor) = (BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new());
     let mut counts = BTreeMap::<String, usize>::new();
     // Every generated and true rollout, for FID (frames) and FVD (clips).
     let (mut gen_clips, mut true_clips): (Vec<Vec<RgbImage>>, Vec<Vec<RgbImage>>) = (Vec::new(), Vec::new());
@@ -242,7 +250,18 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 let v = dw_tokenizer::ssim(&images_tensor(&[g], &Device::Cpu)?, &images_tensor(&[t], &Device::Cpu)?, 11, 1.5)?.to_scalar::<f32>()? as f64;
                 ssim.entry(name.clone()).or_default().add(k, v);
             }
-            followed_error(&motion, last_frame, last, &gen, poses, follow.entry(name.clone()).or_default())?;
+            // The same future through the tokenizer, with the context ahead of it as in a rollout.
+            let clip: Vec<RgbImage> = ctx.frames.iter().cloned().chain(tru.iter().map(|f| (*f).clone())).collect();
+            let mut recon = model.pipeline().reconstruct(&clip)?;
+            let recon_future = recon.split_off(ctx.frames.len());
+            // Decoded video is read from the decoded last context frame, so the first step
+            // does not cross from rendered to decoded frames.
+            let decoded_last = recon.last().context("empty context")?;
+            for (k, (r, t)) in recon_future.iter().zip(&tru).enumerate() {
+                recon_psnr.entry(name.clone()).or_default().add(k, psnr_u8(r, t));
+            }
+            followed_error(&motion, decoded_last, last, &recon_future.iter().collect::<Vec<_>>(), poses, recon_floor.entry(name.clone()).or_default())?;
+            followed_error(&motion, decoded_last, last, &gen, poses, follow.entry(name.clone()).or_default())?;
             if a.distribution {
                 gen_clips.push(gen.iter().map(|f| (*f).clone()).collect());
                 true_clips.push(tru.iter().map(|f| (*f).clone()).collect());
@@ -298,6 +317,8 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 ssim_per_frame: s.means(),
                 path_error_m: horizon_map(&follow[k]),
                 estimator_error_m: horizon_map(&floor[k]),
+                tokenizer_psnr: recon_psnr[k].mean(),
+                tokenizer_error_m: horizon_map(&recon_floor[k]),
             },
         );
     }
@@ -338,10 +359,11 @@ fn print_report(r: &WorldReport) {
         r.frames,
         r.seed
     );
-    println!("  path       PSNR dB  SSIM   path error vs requested (m) [estimator on true frames]");
+    println!("  path       PSNR dB [tokenizer]  SSIM   path error vs requested (m) [estimator on true frames | on tokenized true frames]");
     for (k, p) in &r.paths {
-        let errs: Vec<String> = p.path_error_m.iter().map(|(h, e)| format!("{h} {e:.2} [{:.2}]", p.estimator_error_m.get(h).copied().unwrap_or(f64::NAN))).collect();
-        println!("  {k:<10} {:>7.2}  {:.3}  {}", p.psnr, p.ssim, errs.join(", "));
+        let at = |m: &BTreeMap<String, f64>, h: &str| m.get(h).copied().unwrap_or(f64::NAN);
+        let errs: Vec<String> = p.path_error_m.iter().map(|(h, e)| format!("{h} {e:.2} [{:.2} | {:.2}]", at(&p.estimator_error_m, h), at(&p.tokenizer_error_m, h))).collect();
+        println!("  {k:<10} {:>7.2} [{:>5.2}]  {:.3}  {}", p.psnr, p.tokenizer_psnr, p.ssim, errs.join(", "));
     }
     println!("  all paths  {:>7.2}  {:.3}", r.psnr, r.ssim);
     if let Some(fid) = r.fid {

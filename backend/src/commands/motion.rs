@@ -5,27 +5,107 @@ use super::batches;
 use super::train::{open_split, resumes, save_atomically_with};
 use crate::cli::{EvalMotionArgs, TrainMotionArgs};
 use crate::progress::Progress;
-use anyhow::{Context, Result};
-use candle_core::{DType, Device};
-use dw_data::{RelPose, SplitReader};
+use super::tokenize::file_sha256;
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use dw_data::SplitReader;
 use dw_motion::{pairs_tensor, targets_tensor, AccuracyMeter, MotionAccuracy, MotionConfig, MotionNet, MotionTrainer};
+use dw_tokenizer::VideoTokenizer;
+use dw_worldmodel::{TokenCache, TokenSplit};
+use image::RgbImage;
 use std::io::Write;
+use std::path::Path;
 use std::time::Instant;
 
-/// Frame pairs and the true step between them, for batch `step`.
-fn batch(split: &SplitReader, seed: u64, step: u64, size: usize, cfg: &MotionConfig, device: &Device) -> Result<(candle_core::Tensor, candle_core::Tensor)> {
-    let clips = batches::read_batch(split, seed, step, size, 2)?;
-    let pairs: Vec<_> = clips.iter().map(|c| (&c.frames[0], &c.frames[1])).collect();
-    let steps: Vec<RelPose> = clips.iter().map(|c| c.poses[0].step_to(&c.poses[1])).collect();
+/// The tokenizer's reconstructions of a dataset, decoded from its token cache: each frame
+/// from the codes of the tokenizer's window ending at it, as a world-model rollout decodes.
+pub struct Reconstructions {
+    tokenizer: VideoTokenizer,
+    cache: TokenCache,
+}
+
+impl Reconstructions {
+    /// Opens `tokens` and the `tokenizer` that made it (checked by SHA-256).
+    pub fn open(tokens: &Path, tokenizer: &Path) -> Result<Self> {
+        let cache = TokenCache::open(tokens)?;
+        let sha = file_sha256(tokenizer)?;
+        ensure!(
+            sha == cache.manifest().tokenizer_sha256,
+            "{} was made by tokenizer {}, but --tokenizer {} is {sha}",
+            tokens.display(),
+            cache.manifest().tokenizer_sha256,
+            tokenizer.display()
+        );
+        let tokenizer = dw_tokenizer::load_with_stored_config(tokenizer, &Device::Cpu)?;
+        Ok(Self { tokenizer, cache })
+    }
+
+    /// Split `name` of the cache, checked clip by clip against the dataset's split.
+    pub fn split(&self, name: &str, data: &SplitReader) -> Result<TokenSplit> {
+        let split = self.cache.split(name)?;
+        ensure!(split.len() == data.len(), "token cache split `{name}` has {} clips, the dataset's has {}", split.len(), data.len());
+        for c in 0..split.len() {
+            ensure!(split.clip_len(c) == data.clip_len(c)?, "clip {c} of `{name}`: {} frames in the token cache, {} in the dataset", split.clip_len(c), data.clip_len(c)?);
+        }
+        Ok(split)
+    }
+
+    fn window(&self) -> usize {
+        let c = self.tokenizer.config();
+        if c.temporal {
+            c.temporal_window.max(1)
+        } else {
+            1
+        }
+    }
+
+    /// Frames `ts` of `clip`, each decoded from the window of codes ending at it.
+    pub fn frames(&self, split: &TokenSplit, clip: usize, ts: impl IntoIterator<Item = usize>) -> Result<Vec<RgbImage>> {
+        let (lh, lw) = self.tokenizer.config().latent_hw();
+        let mut out = Vec::new();
+        for t in ts {
+            let from = (t + 1).saturating_sub(self.window());
+            let rows = split.window(clip, from, t + 1 - from)?;
+            // A row is [phi, v, codes...]; the decoder reads the codes.
+            let codes: Vec<u32> = rows.chunks(lh * lw + 2).flat_map(|r| r[2..].iter().copied()).collect();
+            let codes = Tensor::from_vec(codes, (1, t + 1 - from, lh, lw), &Device::Cpu)?;
+            out.extend(dw_pipeline::tensor_to_frames(&self.tokenizer.decode_last(&codes)?)?);
+        }
+        Ok(out)
+    }
+}
+
+/// Frame pairs and the true step between them, for batch `step`; with reconstructions,
+/// the first `share` of the pairs are decoded from the token cache.
+fn batch(split: &SplitReader, recon: Option<(&Reconstructions, &TokenSplit, f64)>, seed: u64, step: u64, size: usize, cfg: &MotionConfig, device: &Device) -> Result<(Tensor, Tensor)> {
+    let windows = batches::windows(split, seed, step, size, 2)?;
+    let n_recon = recon.map_or(0, |(_, _, share)| (share * size as f64).round() as usize);
+    let (mut firsts, mut seconds, mut steps) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, &(c, s)) in windows.iter().enumerate() {
+        let clip = split.read_window(c, s, 2)?;
+        steps.push(clip.poses[0].step_to(&clip.poses[1]));
+        let mut frames = match recon {
+            Some((r, tokens, _)) if i < n_recon => r.frames(tokens, c, [s, s + 1])?,
+            _ => clip.frames,
+        };
+        seconds.push(frames.pop().context("a pair needs 2 frames")?);
+        firsts.push(frames.pop().context("a pair needs 2 frames")?);
+    }
+    let pairs: Vec<_> = firsts.iter().zip(&seconds).collect();
     Ok((pairs_tensor(&pairs, cfg, device)?, targets_tensor(&steps, cfg, device)?))
 }
 
-/// Step and path errors of `net` on the first `clips` clips of a split.
-pub fn accuracy(net: &MotionNet, split: &SplitReader, clips: usize, horizons: &[usize]) -> Result<MotionAccuracy> {
+/// Step and path errors of `net` on the first `clips` clips of a split: on the rendered
+/// frames, or on the tokenizer's reconstructions of them.
+pub fn accuracy(net: &MotionNet, split: &SplitReader, recon: Option<(&Reconstructions, &TokenSplit)>, clips: usize, horizons: &[usize]) -> Result<MotionAccuracy> {
     let mut meter = AccuracyMeter::new(horizons);
     for c in 0..clips.min(split.len()) {
         let clip = split.read_clip(c)?;
-        meter.add(&clip.poses, &net.estimate(&clip.frames)?);
+        let frames = match recon {
+            Some((r, tokens)) => r.frames(tokens, c, 0..clip.len())?,
+            None => clip.frames,
+        };
+        meter.add(&clip.poses, &net.estimate(&frames)?);
     }
     Ok(meter.finish())
 }
@@ -38,20 +118,35 @@ pub fn train(a: TrainMotionArgs) -> Result<()> {
         let tr = MotionTrainer::resume(&ckpt, &device)?;
         eprintln!("resumed {} at step {}", ckpt.display(), tr.steps_done());
         tr
+    } else if let Some(w) = &a.init_from {
+        eprintln!("fine-tuning {}", w.display());
+        MotionTrainer::init_from(w, a.lr, a.steps, &device)?
     } else {
         let train = open_split(&a.data, "train")?;
         let fs = train.frame_size().context("empty train split")?;
-        let cfg = MotionConfig { image_height: fs.height as usize, image_width: fs.width as usize, ..MotionConfig::default() };
+        let base = match a.preset.as_str() {
+            "small" => MotionConfig::default(),
+            "tiny" => MotionConfig::tiny(),
+            other => bail!("unknown motion preset `{other}` (known: small, tiny)"),
+        };
+        let cfg = MotionConfig { image_height: fs.height as usize, image_width: fs.width as usize, ..base };
         MotionTrainer::new(&cfg, a.seed, a.lr, a.steps, &device)?
     };
     let cfg = tr.net().config().clone();
     let (train, val) = (open_split(&a.data, "train")?, open_split(&a.data, "val")?);
+    ensure!((0.0..=1.0).contains(&a.recon_share), "--recon-share must be in 0..=1, got {}", a.recon_share);
+    let recon = a.tokens.as_deref().map(|t| Reconstructions::open(t, &a.tokenizer)).transpose()?;
+    let recon_splits = match &recon {
+        Some(r) => Some((r.split("train", &train)?, r.split("val", &val)?)),
+        None => None,
+    };
     let bar = Progress::new(tr.total_steps as u64, "steps");
     bar.set_position(tr.steps_done() as u64);
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(a.out.join("log.jsonl"))?;
     let mut last_ckpt = Instant::now();
     while tr.steps_done() < tr.total_steps {
-        let (x, y) = batch(&train, a.seed, tr.steps_done() as u64, a.batch, &cfg, &device)?;
+        let mixed = recon.as_ref().zip(recon_splits.as_ref()).map(|(r, (t, _))| (r, t, a.recon_share));
+        let (x, y) = batch(&train, mixed, a.seed, tr.steps_done() as u64, a.batch, &cfg, &device)?;
         let st = tr.step(&x, &y)?;
         bar.set_message(format!("loss {:.4} lr {:.1e} {:.0} pairs/s", st.loss, st.lr, a.batch as f64 / (st.ms / 1e3)));
         bar.inc(1);
@@ -60,12 +155,20 @@ pub fn train(a: TrainMotionArgs) -> Result<()> {
         }
         let done = st.step >= tr.total_steps;
         if st.step % a.val_every == 0 || done {
-            let acc = accuracy(tr.net(), &val, a.val_clips, &[10, 20, 30])?;
+            let acc = accuracy(tr.net(), &val, None, a.val_clips, &[10, 20, 30])?;
             eprintln!(
                 "step {}: val step error dx {:.3} m, dy {:.4} m, yaw {:.3} deg; path error {:?}",
                 st.step, acc.dx_mae_m, acc.dy_mae_m, acc.yaw_mae_deg, acc.path_error_m
             );
-            writeln!(log, "{}", serde_json::json!({"step": st.step, "val": acc}))?;
+            let on_recon = match recon.as_ref().zip(recon_splits.as_ref()) {
+                Some((r, (_, v))) => {
+                    let acc = accuracy(tr.net(), &val, Some((r, v)), a.val_clips, &[10, 20, 30])?;
+                    eprintln!("  on the tokenizer's reconstructions: dx {:.3} m, dy {:.4} m, yaw {:.3} deg; path error {:?}", acc.dx_mae_m, acc.dy_mae_m, acc.yaw_mae_deg, acc.path_error_m);
+                    Some(acc)
+                }
+                None => None,
+            };
+            writeln!(log, "{}", serde_json::json!({"step": st.step, "val": acc, "val_reconstructed": on_recon}))?;
         }
         if last_ckpt.elapsed().as_secs_f64() > a.ckpt_minutes * 60.0 || done {
             save_atomically_with(&ckpt, |dir| tr.save(dir))?;
@@ -82,21 +185,24 @@ pub fn train(a: TrainMotionArgs) -> Result<()> {
 pub fn eval(a: EvalMotionArgs) -> Result<()> {
     let net = MotionNet::load(&a.weights, &Device::Cpu)?;
     let split = open_split(&a.data, &a.split)?;
-    let acc = accuracy(&net, &split, a.clips, &[10, 20, 30])?;
+    let recon = a.tokens.as_deref().map(|t| Reconstructions::open(t, &a.tokenizer)).transpose()?;
+    let tokens = recon.as_ref().map(|r| r.split(&a.split, &split)).transpose()?;
+    let acc = accuracy(&net, &split, recon.as_ref().zip(tokens.as_ref()), a.clips, &[10, 20, 30])?;
     if a.json {
         super::print_json(&acc)?;
     } else {
         println!(
-            "{} steps of {} clips ({} split): mean abs error dx {:.3} m, dy {:.4} m, yaw {:.3} deg per step",
+            "{} steps of {} clips ({} split{}): mean abs error dx {:.3} m, dy {:.4} m, yaw {:.3} deg per step",
             acc.steps,
             a.clips.min(split.len()),
             a.split,
+            if recon.is_some() { ", frames decoded from the token cache" } else { "" },
             acc.dx_mae_m,
             acc.dy_mae_m,
             acc.yaw_mae_deg
         );
         for (h, e) in &acc.path_error_m {
-            println!("  path integrated from the true frames, {:.1} s: {:.2} m from the logged pose", *h as f64 / 10.0, e);
+            println!("  path integrated from the estimates, {:.1} s: {:.2} m from the logged pose", *h as f64 / 10.0, e);
         }
     }
     Ok(())

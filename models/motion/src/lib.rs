@@ -298,6 +298,14 @@ impl MotionTrainer {
         Ok(Self { net, varmap, opt, step: 0, lr, warmup: 100.min(total_steps / 10 + 1), total_steps })
     }
 
+    /// A trainer that fine-tunes the weights in `path` (its stored config; fresh moments).
+    pub fn init_from(path: &Path, lr: f64, total_steps: usize, device: &Device) -> Result<Self> {
+        let cfg = MotionNet::load(path, device)?.config().clone();
+        let tr = Self::new(&cfg, 0, lr, total_steps, device)?;
+        load_into(&tr.varmap, path, device)?;
+        Ok(tr)
+    }
+
     pub fn net(&self) -> &MotionNet {
         &self.net
     }
@@ -359,18 +367,7 @@ impl MotionTrainer {
         let j: TrainerJson = serde_json::from_str(&std::fs::read_to_string(dir.join("trainer.json")).with_context(|| format!("reading {}/trainer.json", dir.display()))?)?;
         let varmap = VarMap::new();
         let net = MotionNet::new(&j.config, dw_tokenizer::seeded_var_builder(&varmap, 0, DType::F32, device))?;
-        let loaded = MotionNet::load(&dir.join("model.safetensors"), device)?;
-        let _ = loaded; // validates the file against its config
-        let bytes = std::fs::read(dir.join("model.safetensors"))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
-        {
-            let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("poisoned varmap"))?;
-            for (name, var) in data.iter() {
-                let view = st.tensor(name).map_err(|e| anyhow::anyhow!("{}: {name}: {e}", dir.display()))?;
-                let t = Tensor::from_raw_buffer(view.data(), convert_dtype(view.dtype())?, view.shape(), device)?.to_dtype(DType::F32)?;
-                var.set(&t)?;
-            }
-        }
+        load_into(&varmap, &dir.join("model.safetensors"), device)?;
         let mut opt = AdamW::new(&varmap, AdamWConfig { weight_decay: 1e-4, ..AdamWConfig::default() })?;
         let obytes = std::fs::read(dir.join("optimizer.safetensors"))?;
         let ost = safetensors::SafeTensors::deserialize(&obytes).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -381,6 +378,22 @@ impl MotionTrainer {
         opt.load_state(&moments, j.adam_steps)?;
         Ok(Self { net, varmap, opt, step: j.step, lr: j.lr, warmup: j.warmup, total_steps: j.total_steps })
     }
+}
+
+/// Sets every variable of `varmap` from the weight file `path` (any float dtype), after
+/// checking the file against its own stored config.
+fn load_into(varmap: &VarMap, path: &Path, device: &Device) -> Result<()> {
+    MotionNet::load(path, device)?;
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("poisoned varmap"))?;
+    for (name, var) in data.iter() {
+        let view = st.tensor(name).map_err(|e| anyhow::anyhow!("{}: {name}: {e}", path.display()))?;
+        let t = Tensor::from_raw_buffer(view.data(), convert_dtype(view.dtype())?, view.shape(), device)?.to_dtype(DType::F32)?;
+        ensure!(t.dims() == var.dims(), "{}: {name} has shape {:?}, the net expects {:?}", path.display(), t.dims(), var.dims());
+        var.set(&t)?;
+    }
+    Ok(())
 }
 
 /// Errors of estimated against true steps, and of the integrated paths at horizons.
@@ -495,6 +508,13 @@ mod tests {
         let est = net.estimate(&frames)?;
         assert_eq!(est.len(), 2);
         assert_eq!(est, tr.net().estimate(&frames)?);
+
+        // Fine-tuning starts from exactly the exported weights, and then moves them.
+        let mut ft = MotionTrainer::init_from(&path, 1e-3, 10, &device)?;
+        assert_eq!(ft.net().estimate(&frames)?, est);
+        let (x, y) = batch(&mut rng)?;
+        ft.step(&x, &y)?;
+        assert_ne!(ft.net().estimate(&frames)?, est);
         Ok(())
     }
 

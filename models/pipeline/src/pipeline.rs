@@ -15,7 +15,7 @@ use image::RgbImage;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
-use crate::images::frames_to_tensor;
+use crate::images::{frames_to_tensor, tensor_to_frames};
 
 /// Tokenizer weights inside a checkpoint folder (dw-tokenizer format, config in the metadata).
 pub const TOKENIZER_FILE: &str = "tokenizer.safetensors";
@@ -292,6 +292,22 @@ impl Pipeline {
             let codes = self.tokenizer.encode(&x)?.codes.flatten_all()?.to_vec1::<u32>()?; // (1, T, h, w)
             out.extend(codes.chunks(n).skip(start - from).map(|c| c.to_vec()));
             start = end;
+        }
+        Ok(out)
+    }
+
+    /// Frames through the tokenizer and back, each decoded from the sliding window of codes
+    /// ending at it, exactly as a rollout decodes its frames. On a true future this is the
+    /// best any world model on this tokenizer can show.
+    pub fn reconstruct(&self, frames: &[RgbImage]) -> Result<Vec<RgbImage>> {
+        let codes = self.encode_frames(frames)?;
+        let (lh, lw) = self.tokenizer.config().latent_hw();
+        let window = self.temporal_window();
+        let mut out = Vec::with_capacity(codes.len());
+        for i in 0..codes.len() {
+            let from = (i + 1).saturating_sub(window);
+            let t = Tensor::from_vec(codes[from..=i].concat(), (1, i + 1 - from, lh, lw), &self.device)?;
+            out.extend(tensor_to_frames(&self.tokenizer.decode_last(&t)?)?);
         }
         Ok(out)
     }

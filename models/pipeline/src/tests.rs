@@ -279,3 +279,24 @@ fn a_bad_rollout_request_is_an_error() {
     let e = p.rollout(&ctx, poses[2], vec![BranchPlan::DriveItself], 1, bad).err().unwrap().to_string();
     assert!(e.contains("layer 5 out of range"), "{e}");
 }
+
+#[test]
+fn reconstruct_decodes_each_frame_from_the_window_of_codes_ending_at_it() {
+    let p = pipeline();
+    let (frames, _) = context(&p, 7);
+    let window = p.temporal_window();
+    assert!(window > 1 && window < frames.len(), "the test needs frames past the window");
+    let recon = p.reconstruct(&frames).unwrap();
+    assert_eq!(recon.len(), frames.len());
+    let codes = p.encode_frames(&frames).unwrap();
+    let (lh, lw) = p.tokenizer_config().latent_hw();
+    for i in [0, window - 1, frames.len() - 1] {
+        let from = (i + 1).saturating_sub(window);
+        let t = candle_core::Tensor::from_vec(codes[from..=i].concat(), (1, i + 1 - from, lh, lw), &Device::Cpu).unwrap();
+        // The full decode of that window: its last frame is what a rollout shows at frame i.
+        let full = crate::images::tensor_to_frames(&p.tokenizer().decode_codes(&t).unwrap().squeeze(0).unwrap()).unwrap();
+        let want = full.last().unwrap();
+        let diff = recon[i].pixels().zip(want.pixels()).map(|(a, b)| a.0.iter().zip(b.0).map(|(x, y)| x.abs_diff(y)).max().unwrap()).max().unwrap();
+        assert!(diff <= 1, "frame {i}: reconstruct differs from the window's full decode by {diff} levels");
+    }
+}
