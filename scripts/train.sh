@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Trains every shipped model on the bundled world, or resumes each stage where it stopped:
-# dataset -> tokenizer -> token cache -> world model, and the motion estimator. Run it
+# dataset -> tokenizer -> token cache -> motion estimator -> world model. Run it
 # again after an interruption; finished stages are skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
 # Then copy the f16 exports into models/weights/ and record them in its manifest.json.
@@ -14,6 +14,7 @@ RUNS=${RUNS:-runs}
 TOKENIZER_STEPS=${TOKENIZER_STEPS:-3200}
 WORLD_STEPS=${WORLD_STEPS:-3000}
 MOTION_STEPS=${MOTION_STEPS:-3000}
+MOTION_FINETUNE_STEPS=${MOTION_FINETUNE_STEPS:-800}
 export CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
 [ -x "$BIN" ] || cargo build --release
 mkdir -p "$RUNS"
@@ -38,14 +39,19 @@ elif [ ! -f "$TOK" ]; then
     "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-small" --steps "$TOKENIZER_STEPS" --resume "${warm[@]}"
 fi
 
-[ -f models/weights/motion.safetensors ] || [ -f "$RUNS/motion/motion-f16.safetensors" ] \
-    || "$BIN" train motion --data "$DATA" --out "$RUNS/motion" --steps "$MOTION_STEPS" --resume
-
 # Re-encode when the cache is missing or was made by another tokenizer.
 TOKENS="$DATA-tokens"
 want=$(sha256sum "$TOK" | cut -d' ' -f1)
 have=$(json_field "$TOKENS/tokens.json" "['tokenizer_sha256']")
 [ "$want" = "$have" ] || "$BIN" data tokenize --data "$DATA" --tokenizer "$TOK" --out "$TOKENS"
+
+# The motion estimator: on rendered frames, then fine-tuned on a half-and-half mix with the
+# tokenizer's reconstructions (what world-model video is decoded into).
+if [ ! -f models/weights/motion.safetensors ] && [ ! -f "$RUNS/motion-recon/motion-f16.safetensors" ]; then
+    [ -f "$RUNS/motion/motion-f16.safetensors" ] || "$BIN" train motion --data "$DATA" --out "$RUNS/motion" --steps "$MOTION_STEPS" --resume
+    "$BIN" train motion --data "$DATA" --out "$RUNS/motion-recon" --steps "$MOTION_FINETUNE_STEPS" --val-every 400 --lr 1e-3 \
+        --init-from "$RUNS/motion/motion-f16.safetensors" --tokens "$TOKENS" --tokenizer "$TOK" --resume
+fi
 
 # The world model likewise continues from the shipped weights, if they were trained on
 # this tokenizer's tokens.

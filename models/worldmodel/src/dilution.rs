@@ -40,15 +40,22 @@ fn mass(w: &Tensor, queries: std::ops::Range<usize>, keys: std::ops::Range<usize
 pub fn drivingworld_pose_share(model: &DrivingWorld, tokens: &Tensor) -> Result<Vec<PoseShare>> {
     let cfg = model.config();
     let s = cfg.frame_tokens();
+    // Every layer's weights from one forward pass.
+    let layers: Vec<(AttentionKind, usize)> = (0..cfg.n_next_frame_layers)
+        .map(|l| (AttentionKind::Fusion, l))
+        .chain((0..cfg.n_internal_layers).map(|l| (AttentionKind::Internal, l)))
+        .collect();
+    let mut weights = model.attention_heads_of(tokens, &layers)?.into_iter();
+    let mut next = || weights.next().ok_or_else(|| anyhow::anyhow!("a layer's attention is missing"));
     let mut out = Vec::new();
     for layer in 0..cfg.n_next_frame_layers {
-        let w = model.attention_heads(tokens, AttentionKind::Fusion, layer)?; // (B, T', H, S, S)
+        let w = next()?; // (B, T', H, S, S)
         out.push(PoseShare { kind: AttentionKind::Fusion, layer, share: mass(&w, 2..s, 0..2)?, uniform: 2.0 / s as f64 });
     }
     // Causal: query j sees keys 0..=j, of which 1 and 2 are pose keys (for j >= 2).
     let uniform = (2..s).map(|j| 2.0 / (j + 1) as f64).sum::<f64>() / (s - 2) as f64;
     for layer in 0..cfg.n_internal_layers {
-        let w = model.attention_heads(tokens, AttentionKind::Internal, layer)?;
+        let w = next()?;
         out.push(PoseShare { kind: AttentionKind::Internal, layer, share: mass(&w, 2..s, 1..3)?, uniform });
     }
     Ok(out)
@@ -66,9 +73,10 @@ pub fn gpt2_pose_share(model: &Gpt2Baseline, tokens: &Tensor) -> Result<Vec<Pose
     let queries: Vec<u32> = (0..l as u32).filter(|&p| predicts_image(p as usize)).collect();
     let uniform = queries.iter().map(|&p| (0..=p as usize).filter(|&k| is_pose(k)).count() as f64 / (p + 1) as f64).sum::<f64>() / queries.len() as f64;
     let queries = Tensor::new(queries.as_slice(), tokens.device())?;
+    let layers: Vec<usize> = (0..cfg.depth()).collect();
     let mut out = Vec::new();
-    for layer in 0..cfg.depth() {
-        let w = model.attention_heads(tokens, layer)?; // (B, H, L, L)
+    for (layer, w) in layers.iter().copied().zip(model.attention_heads_of(tokens, &layers)?) {
+        // w: (B, H, L, L)
         let on_pose = w.broadcast_matmul(&key_mask.to_dtype(w.dtype())?)?.squeeze(D::Minus1)?; // (B, H, L)
         let share = on_pose.index_select(&queries, 2)?.to_dtype(DType::F64)?.mean_all()?.to_scalar::<f64>()?;
         out.push(PoseShare { kind: AttentionKind::Gpt2, layer, share, uniform });

@@ -182,15 +182,21 @@ impl Gpt2Baseline {
     }
 
     /// Final hidden states (B, T*S, C) of an uncached causal forward.
-    fn hidden(&self, tokens: &Tensor, pass: Pass, capture: Option<usize>) -> Result<(Tensor, Option<Tensor>)> {
+    /// The forward to the final norm; also the all-head weights of each layer in `capture`,
+    /// in that order.
+    fn hidden(&self, tokens: &Tensor, pass: Pass, capture: &[usize]) -> Result<(Tensor, Vec<Tensor>)> {
         let mut x = self.embed_flat(tokens, 0)?;
         let mask = AttnBias::fixed(causal_mask(x.dim(1)?, self.dtype, &self.device)?);
-        let mut weights = None;
+        let mut captured = Vec::new();
         for (i, block) in self.blocks.iter().enumerate() {
-            let (y, w) = block.forward(&x, &mask, pass, capture == Some(i), None)?;
-            weights = weights.or(w);
+            let (y, w) = block.forward(&x, &mask, pass, capture.contains(&i), None)?;
+            captured.extend(w.map(|w| (i, w)));
             x = y;
         }
+        let weights = capture
+            .iter()
+            .map(|l| captured.iter().find(|(i, _)| i == l).map(|(_, w)| w.clone()).ok_or_else(|| anyhow::anyhow!("attention of layer {l} was not captured")))
+            .collect::<Result<Vec<_>>>()?;
         Ok((self.ln_f.forward(&x, pass)?, weights))
     }
 
@@ -211,7 +217,7 @@ impl Gpt2Baseline {
         check_tokens(&self.cfg, targets, 2)?;
         self.check_frames(dims.t)?;
         let pass = if train { Pass::Train } else { Pass::Infer };
-        let (h, _) = self.hidden(inputs, pass, None)?;
+        let (h, _) = self.hidden(inputs, pass, &[])?;
         let logits = self.frame_logits(&h, dims.t)?;
         frame_loss(&self.cfg, &logits, &targets.narrow(1, 1, dims.t - 1)?)
     }
@@ -239,7 +245,7 @@ impl Gpt2Baseline {
     pub fn logits(&self, tokens: &Tensor) -> Result<Logits> {
         let dims = check_tokens(&self.cfg, tokens, 2)?;
         self.check_frames(dims.t)?;
-        let (h, _) = self.hidden(tokens, Pass::Infer, None)?;
+        let (h, _) = self.hidden(tokens, Pass::Infer, &[])?;
         self.frame_logits(&h, dims.t)
     }
 
@@ -256,10 +262,16 @@ impl Gpt2Baseline {
 
     /// All heads of one layer's full causal attention: (B, H, T*S, T*S).
     pub fn attention_heads(&self, tokens: &Tensor, layer: usize) -> Result<Tensor> {
+        Ok(self.attention_heads_of(tokens, &[layer])?.remove(0))
+    }
+
+    /// [`Gpt2Baseline::attention_heads`] of several layers from one forward pass.
+    pub fn attention_heads_of(&self, tokens: &Tensor, layers: &[usize]) -> Result<Vec<Tensor>> {
         check_tokens(&self.cfg, tokens, 1)?;
-        AttentionRequest { kind: AttentionKind::Gpt2, layer, head: Head::Index(0) }.check(&self.cfg, self.cfg.depth())?;
-        let (_h, w) = self.hidden(tokens, Pass::Infer, Some(layer))?;
-        w.ok_or_else(|| anyhow::anyhow!("attention was not captured"))
+        for &layer in layers {
+            AttentionRequest { kind: AttentionKind::Gpt2, layer, head: Head::Index(0) }.check(&self.cfg, self.cfg.depth())?;
+        }
+        Ok(self.hidden(tokens, Pass::Infer, layers)?.1)
     }
 
     /// Causal bias of a chunk of `l` new tokens after `past` cached ones: (1, l, past+l).

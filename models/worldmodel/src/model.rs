@@ -191,19 +191,23 @@ impl DrivingWorld {
     /// Teacher-forced forward: (B, T, S) inputs -> final hidden states (B, T-1, S, C) of
     /// the internal-frame module (after ln_f), predicting frames 1..T-1, and the weights of
     /// the requested attention, if any.
-    fn hidden(&self, inputs: &Tensor, window: usize, pass: Pass, capture: Option<AttentionRequest>) -> Result<(Tensor, Option<Tensor>)> {
+    /// The teacher-forced forward to the final norm; also returns the all-head attention
+    /// weights of each `(kind, layer)` in `capture`, in that order.
+    fn hidden(&self, inputs: &Tensor, window: usize, pass: Pass, capture: &[(AttentionKind, usize)]) -> Result<(Tensor, Vec<Tensor>)> {
         let (b, t, s) = inputs.dims3()?;
         let c = self.cfg.n_embd;
         let emb = self.embed.tokens(inputs)?; // (B, T, S, C)
         let x = emb.narrow(1, 0, t - 1)?.broadcast_add(&self.embed.positions()?)?; // context frames
-        let mut captured = None;
+        let mut captured: Vec<((AttentionKind, usize), Tensor)> = Vec::new();
+        let wants = |kind: AttentionKind, i: usize| capture.contains(&(kind, i));
 
         // Next-frame AR module: f_t for every context frame t.
         let mut f = x;
         for (i, block) in self.next_frame.iter().enumerate() {
-            let want = want_for(capture, i);
+            let want = Want { temporal: wants(AttentionKind::Temporal, i), fusion: wants(AttentionKind::Fusion, i) };
             let out = block.forward(&f, window, &self.fusion_bias, pass, want)?;
-            captured = captured.or(out.temporal).or(out.fusion);
+            captured.extend(out.temporal.map(|w| ((AttentionKind::Temporal, i), w)));
+            captured.extend(out.fusion.map(|w| ((AttentionKind::Fusion, i), w)));
             f = out.x;
         }
 
@@ -213,13 +217,16 @@ impl DrivingWorld {
         let shifted = Tensor::cat(&[&sos, &next], 2)?; // (B, T', S, C)
         let mut h = (f + shifted)?.reshape((b * (t - 1), s, c))?; // (B*T', S, C)
         for (i, block) in self.internal.iter().enumerate() {
-            let want = matches!(capture, Some(r) if r.kind == AttentionKind::Internal && r.layer == i);
-            let out = block.forward(&h, &self.internal_bias, pass, want)?;
-            captured = captured.or(out.weights);
+            let out = block.forward(&h, &self.internal_bias, pass, wants(AttentionKind::Internal, i))?;
+            captured.extend(out.weights.map(|w| ((AttentionKind::Internal, i), w)));
             h = out.x;
         }
         let h = self.ln_f.forward(&h, pass)?.reshape((b, t - 1, s, c))?;
-        Ok((h, captured))
+        let weights = capture
+            .iter()
+            .map(|want| captured.iter().find(|(got, _)| got == want).map(|(_, w)| w.clone()).ok_or_else(|| anyhow::anyhow!("attention {want:?} was not captured")))
+            .collect::<Result<Vec<_>>>()?;
+        Ok((h, weights))
     }
 
     /// Splits hidden states (B, T', S, C) into the three heads.
@@ -242,7 +249,7 @@ impl DrivingWorld {
     pub fn logits_windowed(&self, tokens: &Tensor, window: usize) -> Result<Logits> {
         check_tokens(&self.cfg, tokens, 2)?;
         self.check_window(window)?;
-        let (h, _) = self.hidden(tokens, window, Pass::Infer, None)?;
+        let (h, _) = self.hidden(tokens, window, Pass::Infer, &[])?;
         self.heads(&h)
     }
 
@@ -265,7 +272,7 @@ impl DrivingWorld {
         }
         check_tokens(&self.cfg, targets, 2)?;
         let pass = if train { Pass::Train } else { Pass::Infer };
-        let (h, _) = self.hidden(inputs, self.cfg.context_frames, pass, None)?;
+        let (h, _) = self.hidden(inputs, self.cfg.context_frames, pass, &[])?;
         let logits = self.heads(&h)?;
         frame_loss(&self.cfg, &logits, &targets.narrow(1, 1, dims.t - 1)?)
     }
@@ -287,21 +294,32 @@ impl DrivingWorld {
     /// All heads of one layer's attention in a teacher-forced forward: temporal
     /// (B, S, H, T-1, T-1), fusion and internal (B, T-1, H, S, S).
     pub fn attention_heads(&self, tokens: &Tensor, kind: AttentionKind, layer: usize) -> Result<Tensor> {
+        Ok(self.attention_heads_of(tokens, &[(kind, layer)])?.remove(0))
+    }
+
+    /// [`DrivingWorld::attention_heads`] of several layers from one forward pass.
+    pub fn attention_heads_of(&self, tokens: &Tensor, layers: &[(AttentionKind, usize)]) -> Result<Vec<Tensor>> {
         let dims = check_tokens(&self.cfg, tokens, 2)?;
-        let layers = match kind {
-            AttentionKind::Temporal | AttentionKind::Fusion => self.cfg.n_next_frame_layers,
-            AttentionKind::Internal => self.cfg.n_internal_layers,
-            AttentionKind::Gpt2 => bail!("the Gpt2 attention kind belongs to the GPT-2 baseline"),
-        };
-        let request = AttentionRequest { kind, layer, head: Head::Index(0) };
-        request.check(&self.cfg, layers)?;
-        let (_h, captured) = self.hidden(tokens, self.cfg.context_frames, Pass::Infer, Some(request))?;
-        let w = captured.ok_or_else(|| anyhow::anyhow!("attention {request:?} was not captured"))?; // (N, H, Lq, Lk)
+        for &(kind, layer) in layers {
+            let depth = match kind {
+                AttentionKind::Temporal | AttentionKind::Fusion => self.cfg.n_next_frame_layers,
+                AttentionKind::Internal => self.cfg.n_internal_layers,
+                AttentionKind::Gpt2 => bail!("the Gpt2 attention kind belongs to the GPT-2 baseline"),
+            };
+            AttentionRequest { kind, layer, head: Head::Index(0) }.check(&self.cfg, depth)?;
+        }
+        let (_h, captured) = self.hidden(tokens, self.cfg.context_frames, Pass::Infer, layers)?; // each (N, H, Lq, Lk)
         let (s, t, h) = (self.cfg.frame_tokens(), dims.t - 1, self.cfg.n_head);
-        Ok(match kind {
-            AttentionKind::Temporal => w.reshape((dims.b, s, h, t, t))?,
-            _ => w.reshape((dims.b, t, h, s, s))?,
-        })
+        layers
+            .iter()
+            .zip(captured)
+            .map(|(&(kind, _), w)| {
+                Ok(match kind {
+                    AttentionKind::Temporal => w.reshape((dims.b, s, h, t, t))?,
+                    _ => w.reshape((dims.b, t, h, s, s))?,
+                })
+            })
+            .collect()
     }
 
     // ---- cached inference (used by the rollout) ----

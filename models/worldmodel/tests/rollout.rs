@@ -204,3 +204,29 @@ fn head_mean_and_max_reduce_the_per_head_captures() {
     }
     assert!("median".parse::<Head>().is_err() && "-1".parse::<Head>().is_err());
 }
+
+#[test]
+fn several_layers_from_one_pass_equal_one_layer_at_a_time() {
+    let (cfg, model) = common::tiny();
+    let tokens = common::tokens(&cfg, 2, 3, 5);
+    let mut layers: Vec<(AttentionKind, usize)> = Vec::new();
+    for kind in [AttentionKind::Temporal, AttentionKind::Fusion] {
+        layers.extend((0..cfg.n_next_frame_layers).map(|l| (kind, l)));
+    }
+    layers.extend((0..cfg.n_internal_layers).map(|l| (AttentionKind::Internal, l)));
+    layers.reverse(); // the answer follows the request's order, not the model's
+    let all = model.attention_heads_of(&tokens, &layers).unwrap();
+    assert_eq!(all.len(), layers.len());
+    for (&(kind, layer), w) in layers.iter().zip(&all) {
+        let one = model.attention_heads(&tokens, kind, layer).unwrap();
+        assert_eq!(w.dims(), one.dims(), "{kind:?} {layer}");
+        assert!(common::max_diff(w, &one) < 1e-6, "{kind:?} {layer}");
+    }
+    assert!(model.attention_heads_of(&tokens, &[(AttentionKind::Internal, cfg.n_internal_layers)]).is_err());
+    let (gcfg, gpt2) = common::tiny_gpt2();
+    let gt = common::tokens(&gcfg, 1, 2, 6);
+    let layers: Vec<usize> = (0..gcfg.depth()).rev().collect();
+    for (&l, w) in layers.iter().zip(gpt2.attention_heads_of(&gt, &layers).unwrap()) {
+        assert!(common::max_diff(&w, &gpt2.attention_heads(&gt, l).unwrap()) < 1e-6, "GPT-2 layer {l}");
+    }
+}
