@@ -530,6 +530,16 @@ fn world_md(s: &mut String, r: &AllReport) {
         let _ = writeln!(s, "| {k} | {:.2} | {:.2} | {:.3} | {} |", p.psnr, p.tokenizer_psnr, p.ssim, if errs.is_empty() { "-".into() } else { errs.join(", ") });
     }
     let _ = writeln!(s, "| all | {:.2} | | {:.3} | |\n", w.psnr, w.ssim);
+    let _ = writeln!(
+        s,
+        "Does the model read its poses? The teacher-forced NLL of each path's true future frames after the context (nats per image token, the first frames the model's window holds), under the path's own pose tokens and under the other paths'; a model that ignores its poses prefers its own in 50%.\n"
+    );
+    let _ = writeln!(s, "| path | frames | NLL own poses | NLL other poses | own likelier |\n|---|---|---|---|---|");
+    for (k, p) in &w.paths {
+        let l = &p.pose_likelihood;
+        let _ = writeln!(s, "| {k} | {} | {:.4} | {} | {} |", l.frames, l.nll_own_poses, opt(l.nll_other_poses, 4), l.own_preferred.map_or("-".into(), |v| format!("{:.0}%", 100.0 * v)));
+    }
+    let _ = writeln!(s);
     let _ = writeln!(s, "FID {} and FVD {} of the generated against the true futures.\n\n![PSNR per future frame](controllability_psnr.png)\n", opt(w.fid, 1), opt(w.fvd, 1));
 
     let _ = writeln!(s, "## 3. Planning (paper Table 2)\n");

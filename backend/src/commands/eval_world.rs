@@ -22,7 +22,8 @@ use crate::server::protocol::{ego_to_world, mse};
 use crate::server::scenes::{SceneCatalog, SceneId};
 use crate::server::{load_model_generator, paths, GroundTruth};
 use anyhow::{bail, ensure, Context as _, Result};
-use candle_core::Device;
+use candle_core::{DType, Device, D};
+use dw_pipeline::{FrameTokens, Pipeline, PoseTokens};
 use dw_data::Pose;
 use dw_motion::MotionNet;
 use image::RgbImage;
@@ -80,6 +81,22 @@ pub struct PathReport {
     /// Requested vs estimated-from-the-tokenized-true-frames path: the floor of
     /// `path_error_m` for a perfect world model on this tokenizer.
     pub tokenizer_error_m: BTreeMap<String, f64>,
+    /// Pose reading in likelihood terms (no sampling, no estimator): see [`PoseLikelihood`].
+    pub pose_likelihood: PoseLikelihood,
+}
+
+/// Teacher-forced NLL of this path's true future frames after the context, in nats per
+/// image token, with this path's pose tokens and with each other path's.
+#[derive(Debug, Serialize)]
+pub struct PoseLikelihood {
+    /// Future frames scored per context (what the model's window leaves after it).
+    pub frames: usize,
+    pub nll_own_poses: f64,
+    /// None when only one path is evaluated.
+    pub nll_other_poses: Option<f64>,
+    /// Share of (context, other path) pairs where the own poses made the frames likelier;
+    /// 0.5 is a model that ignores its poses.
+    pub own_preferred: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -135,6 +152,47 @@ pub(crate) fn fid_fvd(a: &[Vec<RgbImage>], b: &[Vec<RgbImage>]) -> Result<(f64, 
     let long = a.iter().chain(b).all(|c| c.len() >= 9);
     let fvd = long.then(|| dw_metrics::fvd(a, b, &opts, &mut |_| {})).transpose()?;
     Ok((fid, fvd))
+}
+
+/// Image-token NLLs of one path kind's true futures, under its own and the other paths' poses.
+#[derive(Debug, Default)]
+struct NllSamples {
+    own: Vec<f64>,
+    others: Vec<f64>,
+    /// One per (context, other path): the own poses made the frames likelier.
+    preferred: Vec<bool>,
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+/// Teacher-forced NLL (nats per image token) of each path's TRUE future frames (their codes,
+/// `futures[own]`) after the context, under each path's pose tokens: `out[own][given]`. The
+/// frames are the same in a row and only the pose tokens change, so a model that reads its
+/// poses finds them likeliest under their own path's poses (the diagonal). Scores as many
+/// future frames as the model's window leaves after the context.
+fn pose_likelihoods(p: &Pipeline, ctx: &Context, futures: &[Vec<Vec<u32>>], poses: &[Vec<PoseTokens>]) -> Result<Vec<Vec<f64>>> {
+    let cfg = p.world_config();
+    let context = p.tokenize_context(&ctx.frames, &ctx.poses)?;
+    let k = context.len();
+    let n_future = (cfg.context_frames + 1).saturating_sub(k).min(futures.iter().map(|f| f.len()).min().unwrap_or(0));
+    ensure!(n_future >= 1, "no future frame fits the model's {} frames after a {k}-frame context", cfg.context_frames + 1);
+    let mut out = Vec::with_capacity(futures.len());
+    for future in futures {
+        let seqs: Vec<Vec<FrameTokens>> = poses
+            .iter()
+            .map(|given| context.iter().cloned().chain((0..n_future).map(|t| FrameTokens { pose: given[t], image: future[t].clone() })).collect())
+            .collect();
+        let tokens = dw_worldmodel::tokens::tokens_from_frames(cfg, &seqs, &Device::Cpu)?; // (P, k + n_future, S)
+        // Logit row j predicts frame j + 1: the future frames are rows k - 1 ..
+        let logits = p.world().logits(&tokens)?.image.narrow(1, k - 1, n_future)?; // (P, F, n, V)
+        let targets = tokens.narrow(1, k, n_future)?.narrow(2, 2, cfg.image_tokens())?.contiguous()?; // (P, F, n)
+        let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?.gather(&targets.unsqueeze(D::Minus1)?, D::Minus1)?;
+        let row = logp.squeeze(D::Minus1)?.mean((1, 2))?.neg()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        out.push(row);
+    }
+    Ok(out)
 }
 
 /// Runs one rollout to the end, collecting every branch's frames.
@@ -205,6 +263,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     let catalog = SceneCatalog::new(Some(&a.data), camera)?;
     let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p };
     let clips = a.clips.min(super::train::open_split(&a.data, &a.split)?.len());
+    let pose_frames = (model.pipeline().world_config().context_frames + 1).saturating_sub(a.context).min(a.frames);
     if clips == 0 {
         bail!("{}: split `{}` has no clips", a.data.display(), a.split);
     }
@@ -212,6 +271,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     let (mut psnr, mut ssim, mut follow, mut floor) = (BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new());
     let (mut recon_psnr, mut recon_floor) = (BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new());
     let mut counts = BTreeMap::<String, usize>::new();
+    let mut nll = BTreeMap::<String, NllSamples>::new();
     // Every generated and true rollout, for FID (frames) and FVD (clips).
     let (mut gen_clips, mut true_clips): (Vec<Vec<RgbImage>>, Vec<Vec<RgbImage>>) = (Vec::new(), Vec::new());
     let (mut l2, mut plans, mut hits, mut logged_drives, mut logged_hits) = (Curve::default(), 0usize, 0usize, 0usize, 0usize);
@@ -239,6 +299,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         let generated = collect(&model, &req(branches.clone(), seed))?;
         let true_frames = collect(&truth, &req(branches.clone(), seed))?;
         let last_frame = ctx.frames.last().context("empty context")?;
+        let (mut future_codes, mut path_poses) = (Vec::new(), Vec::new());
         for (b, spec) in branches.iter().enumerate() {
             let BranchSpec::Path { name, poses } = spec else { continue };
             *counts.entry(name.clone()).or_default() += 1;
@@ -252,7 +313,8 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             }
             // The same future through the tokenizer, with the context ahead of it as in a rollout.
             let clip: Vec<RgbImage> = ctx.frames.iter().cloned().chain(tru.iter().map(|f| (*f).clone())).collect();
-            let mut recon = model.pipeline().reconstruct(&clip)?;
+            let codes = model.pipeline().encode_frames(&clip)?;
+            let mut recon = model.pipeline().decode_frames(&codes)?;
             let recon_future = recon.split_off(ctx.frames.len());
             // Decoded video is read from the decoded last context frame, so the first step
             // does not cross from rendered to decoded frames.
@@ -267,6 +329,16 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 true_clips.push(tru.iter().map(|f| (*f).clone()).collect());
             }
             followed_error(&motion, last_frame, last, &tru, poses, floor.entry(name.clone()).or_default())?;
+            future_codes.push(codes[ctx.frames.len()..].to_vec());
+            path_poses.push(model.pipeline().path_tokens(last, poses)?.tokens);
+        }
+        for (own, row) in pose_likelihoods(model.pipeline(), &ctx, &future_codes, &path_poses)?.into_iter().enumerate() {
+            let entry = nll.entry(kinds[own].clone()).or_default();
+            entry.own.push(row[own]);
+            for (_, &v) in row.iter().enumerate().filter(|&(given, _)| given != own) {
+                entry.others.push(v);
+                entry.preferred.push(row[own] < v);
+            }
         }
         if a.planning && info.supports_drive_itself {
             let out = collect(&model, &req(vec![BranchSpec::DriveItself { name: "drive".into() }], seed))?;
@@ -319,6 +391,12 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 estimator_error_m: horizon_map(&floor[k]),
                 tokenizer_psnr: recon_psnr[k].mean(),
                 tokenizer_error_m: horizon_map(&recon_floor[k]),
+                pose_likelihood: PoseLikelihood {
+                    frames: pose_frames,
+                    nll_own_poses: mean(&nll[k].own),
+                    nll_other_poses: (!nll[k].others.is_empty()).then(|| mean(&nll[k].others)),
+                    own_preferred: (!nll[k].preferred.is_empty()).then(|| nll[k].preferred.iter().filter(|&&b| b).count() as f64 / nll[k].preferred.len() as f64),
+                },
             },
         );
     }
@@ -364,6 +442,13 @@ fn print_report(r: &WorldReport) {
         let at = |m: &BTreeMap<String, f64>, h: &str| m.get(h).copied().unwrap_or(f64::NAN);
         let errs: Vec<String> = p.path_error_m.iter().map(|(h, e)| format!("{h} {e:.2} [{:.2} | {:.2}]", at(&p.estimator_error_m, h), at(&p.tokenizer_error_m, h))).collect();
         println!("  {k:<10} {:>7.2} [{:>5.2}]  {:.3}  {}", p.psnr, p.tokenizer_psnr, p.ssim, errs.join(", "));
+    }
+    println!("  pose likelihood (teacher-forced NLL of the true future, nats/token, first frames after the context):");
+    for (k, p) in &r.paths {
+        let l = &p.pose_likelihood;
+        let other = l.nll_other_poses.map_or("-".into(), |v| format!("{v:.4}"));
+        let pref = l.own_preferred.map_or("-".into(), |v| format!("{:.0}%", 100.0 * v));
+        println!("  {k:<10} {} frames: own poses {:.4}, other paths' poses {other}; own likelier in {pref}", l.frames, l.nll_own_poses);
     }
     println!("  all paths  {:>7.2}  {:.3}", r.psnr, r.ssim);
     if let Some(fid) = r.fid {

@@ -300,8 +300,16 @@ impl Pipeline {
     /// ending at it, exactly as a rollout decodes its frames. On a true future this is the
     /// best any world model on this tokenizer can show.
     pub fn reconstruct(&self, frames: &[RgbImage]) -> Result<Vec<RgbImage>> {
-        let codes = self.encode_frames(frames)?;
+        self.decode_frames(&self.encode_frames(frames)?)
+    }
+
+    /// Frames of consecutive code rows (raster order per frame), each decoded from the
+    /// sliding window of codes ending at it, as a rollout decodes.
+    pub fn decode_frames(&self, codes: &[Vec<u32>]) -> Result<Vec<RgbImage>> {
         let (lh, lw) = self.tokenizer.config().latent_hw();
+        if let Some((k, row)) = codes.iter().enumerate().find(|(_, r)| r.len() != lh * lw) {
+            bail!("frame {k} has {} codes, the tokenizer's grid has {}", row.len(), lh * lw);
+        }
         let window = self.temporal_window();
         let mut out = Vec::with_capacity(codes.len());
         for i in 0..codes.len() {
