@@ -433,6 +433,16 @@ fn eval_world_reports_controllability_path_following_and_planning() {
         let p = &r["paths"][k];
         assert_eq!(p["psnr_per_frame"].as_array().unwrap().len(), 5, "{p}");
         assert!(p["psnr"].as_f64().unwrap() > 0.0 && p["ssim"].as_f64().unwrap() <= 1.0, "{p}");
+        // The tokenizer's floor: its reconstruction of the true future is closer to it
+        // than the model's guess, and the estimator reads it at every horizon reached.
+        assert!(p["tokenizer_psnr"].as_f64().unwrap() > p["psnr"].as_f64().unwrap(), "{p}");
+        assert_eq!(p["tokenizer_error_m"].as_object().unwrap().len(), p["path_error_m"].as_object().unwrap().len(), "{p}");
+        // Pose likelihood: the frames after a 4-frame context that fit the model's window
+        // (all 5 here), scored under both paths' poses.
+        let l = &p["pose_likelihood"];
+        assert_eq!(l["frames"], 5, "{l}");
+        assert!(l["nll_own_poses"].as_f64().unwrap() > 0.0 && l["nll_other_poses"].as_f64().unwrap() > 0.0, "{l}");
+        assert!([0.0, 1.0].contains(&l["own_preferred"].as_f64().unwrap()), "one context, one other path: {l}");
     }
     assert_eq!(r["planning"]["rollouts"], 1);
     let bad = [
