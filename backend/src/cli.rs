@@ -160,8 +160,9 @@ pub struct EvalWorldArgs {
     /// Future frames per rollout.
     #[arg(long, default_value_t = 30)]
     pub frames: usize,
-    /// Path presets (comma-separated).
-    #[arg(long, default_value = "straight,left,right,lane,stop")]
+    /// Paths, comma-separated: presets (straight, left, right, lane, stop) and `recorded`
+    /// (the clip's own logged drive after the context, as far as the clip goes).
+    #[arg(long, default_value = "recorded,straight,left,right,lane,stop")]
     pub paths: String,
     /// Also let the model drive itself and score its plan (L2, collisions).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]

@@ -205,10 +205,54 @@ async fn run(chromium: &Path) -> Result<()> {
 
     server.stop().await?;
     model_attention(&browser, &shots).await?;
+    shipped_model(&browser, &shots).await?;
 
     let errors = browser.page_errors();
     ensure!(errors.is_empty(), "the pages logged errors: {errors:#?}");
     println!("screenshots in {}", shots.display());
+    Ok(())
+}
+
+/// What a new user of `serve` sees: the shipped world model (skipped without its weights)
+/// beside the ground truth. Straight vs curve is one click; each branch streams, gets its
+/// true future with a PSNR, and the two futures end in different frames.
+async fn shipped_model(browser: &Browser, shots: &Path) -> Result<()> {
+    let model = drivingworld::load_model_generator(None, 640)?;
+    if drivingworld::Generator::info(&model).id != drivingworld::ModelGenerator::ID {
+        println!("no shipped world model: its browser check is skipped");
+        return Ok(());
+    }
+    let mut cfg = support::gt_config(Limits::default());
+    cfg.generators.insert(0, std::sync::Arc::new(model));
+    let server = spawn(cfg, "127.0.0.1:0").await?;
+    let page = browser.new_page().await?;
+    page.viewport(1280, 800, false).await?;
+    page.goto(&format!("{}/scene/w3-c0", server.url())).await?;
+    page.wait_for("window.__dw && window.__dw.ready", Duration::from_secs(60), "the scene with the shipped model").await?;
+    let generator = page.eval("document.querySelector('#generator').value").await?;
+    ensure!(generator == "drivingworld", "the default generator is the shipped model: {generator}");
+    page.click("#straight-vs-curve").await?;
+    page.wait_for(
+        "window.__dw.stats.done && window.__dw.stats.started && window.__dw.stats.started.branches[1].name === 'Curve left' && window.__dw.stats.done.id === window.__dw.stats.started.id && window.__dw.stats.done.status === 'complete'",
+        Duration::from_secs(180),
+        "straight vs curve on the shipped model",
+    )
+    .await?;
+    let tiles = page.eval("document.querySelectorAll('#views .tile canvas').length").await?;
+    ensure!(tiles.as_u64() == Some(4), "two generated and two ground-truth views: {tiles}");
+    frames_drawn(&page, "#views .tile:nth-child(1) canvas", "the straight branch").await?;
+    frames_drawn(&page, "#views .tile:nth-child(2) canvas", "the curve branch").await?;
+    let psnr = page.eval("document.querySelector('#views .tile:nth-child(3) .metric').textContent").await?;
+    let psnr = psnr.as_str().unwrap_or("");
+    ensure!(psnr.contains("dB") && !psnr.contains("∞"), "the model against the true future shows a finite PSNR: {psnr}");
+    let differ = page
+        .eval(&format!("(() => {{ window.__dw.player.pause(); window.__dw.player.seek(window.__dw.player.K + 39); return {} !== {}; }})()", canvas_hash("#views .tile:nth-child(1) canvas"), canvas_hash("#views .tile:nth-child(2) canvas")))
+        .await?;
+    ensure!(differ == Value::Bool(true), "straight and curve end in different frames");
+    page.eval("window.__dw.player.seek(window.__dw.player.K + 30); window.scrollTo(0, 0); document.querySelector('.side').scrollTop = 0; true").await?;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    page.screenshot(&shots.join("scene-shipped-model-1280x800.png")).await?;
+    server.stop().await?;
     Ok(())
 }
 

@@ -130,7 +130,7 @@ fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, plannin
         clips: plan.world_clips,
         context: 10,
         frames: plan.world_frames,
-        paths: "straight,left,right,lane,stop".into(),
+        paths: "recorded,straight,left,right,lane,stop".into(),
         planning,
         distribution: a.distribution,
         motion: a.motion.clone(),

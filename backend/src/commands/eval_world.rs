@@ -31,6 +31,10 @@ use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+/// The path kind that replays the drive the clip recorded (the data policy's own path, so
+/// in distribution, as the paper's evaluation on logged poses), beside the presets.
+pub const RECORDED: &str = "recorded";
+
 /// Horizons of the path errors, frames at 10 Hz (1 s, 2 s, 3 s).
 const HORIZONS: [usize; 3] = [10, 20, 30];
 
@@ -257,8 +261,8 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     ensure!(a.frames >= 1 && a.frames <= info.max_frames, "--frames must be in 1..={}", info.max_frames);
     ensure!(a.context >= info.context.min && a.context <= info.context.max, "--context must be in {}..={}", info.context.min, info.context.max);
     let kinds: Vec<String> = a.paths.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
-    for k in &kinds {
-        paths::preset(k, 1.0, 1)?;
+    for k in kinds.iter().filter(|k| *k != RECORDED) {
+        paths::preset(k, 1.0, 1).map_err(|e| anyhow::anyhow!("{e}, or `{RECORDED}`"))?;
     }
     let catalog = SceneCatalog::new(Some(&a.data), camera)?;
     let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p };
@@ -281,14 +285,28 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         let Some(world) = ctx.world.clone() else { bail!("clip {c} of split {} is not from the bundled world (no world seed)", a.split) };
         let last = ctx.last_pose();
         let speed = paths::default_speed(&ctx.poses, ctx.fps);
-        let mut branches = Vec::new();
+        // The presets run `frames` frames in one batched call; the recorded drive runs as far
+        // as the clip goes (its own call when that is shorter).
+        let mut groups: Vec<(usize, Vec<BranchSpec>)> = vec![(a.frames, Vec::new())];
         for k in &kinds {
-            branches.push(BranchSpec::Path { name: k.clone(), poses: ego_to_world(&last, &paths::preset(k, speed, a.frames)?) });
+            match k.as_str() {
+                RECORDED => {
+                    let logged = ctx.recorded_future.as_deref().unwrap_or_default();
+                    let n = logged.len().min(a.frames);
+                    ensure!(n >= 1, "clip {c} of split {} has no recorded future after {} context frames", a.split, a.context);
+                    let spec = BranchSpec::Path { name: k.clone(), poses: logged[..n].to_vec() };
+                    match n == a.frames {
+                        true => groups[0].1.push(spec),
+                        false => groups.push((n, vec![spec])),
+                    }
+                }
+                _ => groups[0].1.push(BranchSpec::Path { name: k.clone(), poses: ego_to_world(&last, &paths::preset(k, speed, a.frames)?) }),
+            }
         }
-        let req = |branches: Vec<BranchSpec>, seed: u64| RolloutRequest {
+        let req = |branches: Vec<BranchSpec>, frames: usize, seed: u64| RolloutRequest {
             context: ctx.clone(),
             branches,
-            frames: a.frames,
+            frames,
             sampling,
             seed,
             attention: false,
@@ -296,14 +314,19 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             cancel: CancelToken::new(),
         };
         let seed = a.seed.wrapping_add(c as u64);
-        let generated = collect(&model, &req(branches.clone(), seed))?;
-        let true_frames = collect(&truth, &req(branches.clone(), seed))?;
         let last_frame = ctx.frames.last().context("empty context")?;
-        let (mut future_codes, mut path_poses) = (Vec::new(), Vec::new());
-        for (b, spec) in branches.iter().enumerate() {
+        let (mut future_codes, mut path_poses, mut names) = (Vec::new(), Vec::new(), Vec::new());
+        let mut runs = Vec::new();
+        for (frames, branches) in groups.into_iter().filter(|(_, b)| !b.is_empty()) {
+            let generated = collect(&model, &req(branches.clone(), frames, seed))?;
+            let true_frames = collect(&truth, &req(branches.clone(), frames, seed))?;
+            runs.extend(branches.into_iter().zip(generated.into_iter().zip(true_frames)));
+        }
+        for (spec, (generated, true_frames)) in &runs {
             let BranchSpec::Path { name, poses } = spec else { continue };
+            names.push(name.clone());
             *counts.entry(name.clone()).or_default() += 1;
-            let (gen, tru): (Vec<&RgbImage>, Vec<&RgbImage>) = (generated[b].iter().map(|f| &f.image).collect(), true_frames[b].iter().map(|f| &f.image).collect());
+            let (gen, tru): (Vec<&RgbImage>, Vec<&RgbImage>) = (generated.iter().map(|f| &f.image).collect(), true_frames.iter().map(|f| &f.image).collect());
             for (k, (g, t)) in gen.iter().zip(&tru).enumerate() {
                 psnr.entry(name.clone()).or_default().add(k, psnr_u8(g, t));
             }
@@ -324,7 +347,8 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             }
             followed_error(&motion, decoded_last, last, &recon_future.iter().collect::<Vec<_>>(), poses, recon_floor.entry(name.clone()).or_default())?;
             followed_error(&motion, decoded_last, last, &gen, poses, follow.entry(name.clone()).or_default())?;
-            if a.distribution {
+            // FID / FVD compare rollouts of one length (the recorded drive may be shorter).
+            if a.distribution && gen.len() == a.frames {
                 gen_clips.push(gen.iter().map(|f| (*f).clone()).collect());
                 true_clips.push(tru.iter().map(|f| (*f).clone()).collect());
             }
@@ -333,7 +357,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             path_poses.push(model.pipeline().path_tokens(last, poses)?.tokens);
         }
         for (own, row) in pose_likelihoods(model.pipeline(), &ctx, &future_codes, &path_poses)?.into_iter().enumerate() {
-            let entry = nll.entry(kinds[own].clone()).or_default();
+            let entry = nll.entry(names[own].clone()).or_default();
             entry.own.push(row[own]);
             for (_, &v) in row.iter().enumerate().filter(|&(given, _)| given != own) {
                 entry.others.push(v);
@@ -341,7 +365,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             }
         }
         if a.planning && info.supports_drive_itself {
-            let out = collect(&model, &req(vec![BranchSpec::DriveItself { name: "drive".into() }], seed))?;
+            let out = collect(&model, &req(vec![BranchSpec::DriveItself { name: "drive".into() }], a.frames, seed))?;
             let predicted: Vec<Pose> = out[0].iter().map(|f| f.pose).collect();
             if let Some(logged) = &ctx.recorded_future {
                 for &h in &HORIZONS {
