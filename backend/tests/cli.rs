@@ -445,6 +445,18 @@ fn eval_world_reports_controllability_path_following_and_planning() {
         assert!([0.0, 1.0].contains(&l["own_preferred"].as_f64().unwrap()), "one context, one other path: {l}");
     }
     assert_eq!(r["planning"]["rollouts"], 1);
+    // The recorded drive is a path too; past the clip's end (4 + 12 of 16 frames) it runs in
+    // its own, shorter rollout while the presets go on.
+    let mut long = args("recorded,straight", "4", "test", motion);
+    let at = long.iter().position(|s| s == "--frames").unwrap();
+    long[at + 1] = "14".into();
+    long.extend(["--json".to_string(), "--planning".into(), "false".into()]);
+    let o = dw(&long.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let frames = |k: &str| r["paths"][k]["psnr_per_frame"].as_array().map(|a| a.len());
+    assert_eq!((frames("recorded"), frames("straight")), (Some(12), Some(14)), "{r}");
+    assert!(r["planning"].is_null());
     let bad = [
         (args("zigzag", "4", "test", motion), "unknown path preset `zigzag`"),
         (args("straight", "99", "test", motion), "--context must be in"),
