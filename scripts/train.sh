@@ -47,7 +47,9 @@ have=$(json_field "$TOKENS/tokens.json" "['tokenizer_sha256']")
 
 # The motion estimator: on rendered frames, then fine-tuned on a half-and-half mix with the
 # tokenizer's reconstructions (what world-model video is decoded into).
-if [ ! -f models/weights/motion.safetensors ] && [ ! -f "$RUNS/motion-recon/motion-f16.safetensors" ]; then
+# The shipped one stands while it was fine-tuned on this tokenizer's reconstructions.
+mtok=$(json_field "$MANIFEST" "['motion.safetensors']['tokenizer_sha256']")
+if ! { [ -f models/weights/motion.safetensors ] && [ "$mtok" = "$want" ]; } && [ ! -f "$RUNS/motion-recon/motion-f16.safetensors" ]; then
     [ -f "$RUNS/motion/motion-f16.safetensors" ] || "$BIN" train motion --data "$DATA" --out "$RUNS/motion" --steps "$MOTION_STEPS" --resume
     "$BIN" train motion --data "$DATA" --out "$RUNS/motion-recon" --steps "$MOTION_FINETUNE_STEPS" --val-every 400 --lr 1e-3 \
         --init-from "$RUNS/motion/motion-f16.safetensors" --tokens "$TOKENS" --tokenizer "$TOK" --resume

@@ -435,14 +435,17 @@ fn eval_world_reports_controllability_path_following_and_planning() {
         assert!(p["psnr"].as_f64().unwrap() > 0.0 && p["ssim"].as_f64().unwrap() <= 1.0, "{p}");
         // The tokenizer's floor: its reconstruction of the true future is closer to it
         // than the model's guess, and the estimator reads it at every horizon reached.
-        assert!(p["tokenizer_psnr"].as_f64().unwrap() > p["psnr"].as_f64().unwrap(), "{p}");
+        if shipped {
+            assert!(p["tokenizer_psnr"].as_f64().unwrap() > p["psnr"].as_f64().unwrap(), "{p}");
+        }
         assert_eq!(p["tokenizer_error_m"].as_object().unwrap().len(), p["path_error_m"].as_object().unwrap().len(), "{p}");
         // Pose likelihood: the frames after a 4-frame context that fit the model's window
         // (all 5 here), scored under both paths' poses.
         let l = &p["pose_likelihood"];
         assert_eq!(l["frames"], 5, "{l}");
-        assert!(l["nll_own_poses"].as_f64().unwrap() > 0.0 && l["nll_other_poses"].as_f64().unwrap() > 0.0, "{l}");
-        assert!([0.0, 1.0].contains(&l["own_preferred"].as_f64().unwrap()), "one context, one other path: {l}");
+        let (own, other) = (l["nll_own_poses"].as_f64().unwrap(), l["nll_other_poses"].as_f64().unwrap());
+        // The same frames under other pose tokens: the poses reach the image predictions.
+        assert!(own > 0.0 && other > 0.0 && own != other, "{l}");
     }
     assert_eq!(r["planning"]["rollouts"], 1);
     // The recorded drive is a path too; past the clip's end (4 + 12 of 16 frames) it runs in

@@ -80,7 +80,7 @@ pub struct PathReport {
     /// Requested vs estimated-from-TRUE-frames path: the estimator's own floor.
     pub estimator_error_m: BTreeMap<String, f64>,
     /// PSNR (dB) of the true future through the tokenizer (encoded, decoded as a rollout
-    /// decodes) against the true future: the ceiling of `psnr` on this tokenizer.
+    /// decodes) against the true future: the reference for `psnr` on this tokenizer.
     pub tokenizer_psnr: f64,
     /// Requested vs estimated-from-the-tokenized-true-frames path: the floor of
     /// `path_error_m` for a perfect world model on this tokenizer.
@@ -93,13 +93,14 @@ pub struct PathReport {
 /// image token, with this path's pose tokens and with each other path's.
 #[derive(Debug, Serialize)]
 pub struct PoseLikelihood {
-    /// Future frames scored per context (what the model's window leaves after it).
+    /// Future frames scored per context (what the model's window leaves after it, and at
+    /// most the shortest path's future): the fewest in any context.
     pub frames: usize,
     pub nll_own_poses: f64,
     /// None when only one path is evaluated.
     pub nll_other_poses: Option<f64>,
-    /// Share of (context, other path) pairs where the own poses made the frames likelier;
-    /// 0.5 is a model that ignores its poses.
+    /// Share of (context, other path) pairs where the own poses made the frames likelier
+    /// (a tie counts half); 0.5 is a model that ignores its poses.
     pub own_preferred: Option<f64>,
 }
 
@@ -163,8 +164,11 @@ pub(crate) fn fid_fvd(a: &[Vec<RgbImage>], b: &[Vec<RgbImage>]) -> Result<(f64, 
 struct NllSamples {
     own: Vec<f64>,
     others: Vec<f64>,
-    /// One per (context, other path): the own poses made the frames likelier.
-    preferred: Vec<bool>,
+    /// One per (context, other path): 1 when the own poses made the frames likelier, 0.5
+    /// for a tie, else 0.
+    preferred: Vec<f64>,
+    /// Fewest future frames scored in a context.
+    frames: Option<usize>,
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -175,8 +179,9 @@ fn mean(v: &[f64]) -> f64 {
 /// `futures[own]`) after the context, under each path's pose tokens: `out[own][given]`. The
 /// frames are the same in a row and only the pose tokens change, so a model that reads its
 /// poses finds them likeliest under their own path's poses (the diagonal). Scores as many
-/// future frames as the model's window leaves after the context.
-fn pose_likelihoods(p: &Pipeline, ctx: &Context, futures: &[Vec<Vec<u32>>], poses: &[Vec<PoseTokens>]) -> Result<Vec<Vec<f64>>> {
+/// future frames as the model's window leaves after the context (and the shortest future
+/// has); returns that number with the matrix.
+fn pose_likelihoods(p: &Pipeline, ctx: &Context, futures: &[Vec<Vec<u32>>], poses: &[Vec<PoseTokens>]) -> Result<(usize, Vec<Vec<f64>>)> {
     let cfg = p.world_config();
     let context = p.tokenize_context(&ctx.frames, &ctx.poses)?;
     let k = context.len();
@@ -196,7 +201,7 @@ fn pose_likelihoods(p: &Pipeline, ctx: &Context, futures: &[Vec<Vec<u32>>], pose
         let row = logp.squeeze(D::Minus1)?.mean((1, 2))?.neg()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
         out.push(row);
     }
-    Ok(out)
+    Ok((n_future, out))
 }
 
 /// Runs one rollout to the end, collecting every branch's frames.
@@ -260,14 +265,19 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     );
     ensure!(a.frames >= 1 && a.frames <= info.max_frames, "--frames must be in 1..={}", info.max_frames);
     ensure!(a.context >= info.context.min && a.context <= info.context.max, "--context must be in {}..={}", info.context.min, info.context.max);
-    let kinds: Vec<String> = a.paths.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
+    let mut kinds: Vec<String> = Vec::new();
+    for k in a.paths.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()) {
+        if !kinds.contains(&k) {
+            kinds.push(k);
+        }
+    }
+    ensure!(!kinds.is_empty(), "--paths names no path");
     for k in kinds.iter().filter(|k| *k != RECORDED) {
         paths::preset(k, 1.0, 1).map_err(|e| anyhow::anyhow!("{e}, or `{RECORDED}`"))?;
     }
     let catalog = SceneCatalog::new(Some(&a.data), camera)?;
     let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p };
     let clips = a.clips.min(super::train::open_split(&a.data, &a.split)?.len());
-    let pose_frames = (model.pipeline().world_config().context_frames + 1).saturating_sub(a.context).min(a.frames);
     if clips == 0 {
         bail!("{}: split `{}` has no clips", a.data.display(), a.split);
     }
@@ -356,12 +366,14 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             future_codes.push(codes[ctx.frames.len()..].to_vec());
             path_poses.push(model.pipeline().path_tokens(last, poses)?.tokens);
         }
-        for (own, row) in pose_likelihoods(model.pipeline(), &ctx, &future_codes, &path_poses)?.into_iter().enumerate() {
+        let (scored, matrix) = pose_likelihoods(model.pipeline(), &ctx, &future_codes, &path_poses)?;
+        for (own, row) in matrix.into_iter().enumerate() {
             let entry = nll.entry(names[own].clone()).or_default();
             entry.own.push(row[own]);
+            entry.frames = Some(entry.frames.map_or(scored, |f| f.min(scored)));
             for (_, &v) in row.iter().enumerate().filter(|&(given, _)| given != own) {
                 entry.others.push(v);
-                entry.preferred.push(row[own] < v);
+                entry.preferred.push(if row[own] < v { 1.0 } else if row[own] == v { 0.5 } else { 0.0 });
             }
         }
         if a.planning && info.supports_drive_itself {
@@ -416,10 +428,10 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 tokenizer_psnr: recon_psnr[k].mean(),
                 tokenizer_error_m: horizon_map(&recon_floor[k]),
                 pose_likelihood: PoseLikelihood {
-                    frames: pose_frames,
+                    frames: nll[k].frames.unwrap_or(0),
                     nll_own_poses: mean(&nll[k].own),
                     nll_other_poses: (!nll[k].others.is_empty()).then(|| mean(&nll[k].others)),
-                    own_preferred: (!nll[k].preferred.is_empty()).then(|| nll[k].preferred.iter().filter(|&&b| b).count() as f64 / nll[k].preferred.len() as f64),
+                    own_preferred: (!nll[k].preferred.is_empty()).then(|| mean(&nll[k].preferred)),
                 },
             },
         );
@@ -474,7 +486,7 @@ fn print_report(r: &WorldReport) {
         let pref = l.own_preferred.map_or("-".into(), |v| format!("{:.0}%", 100.0 * v));
         println!("  {k:<10} {} frames: own poses {:.4}, other paths' poses {other}; own likelier in {pref}", l.frames, l.nll_own_poses);
     }
-    println!("  all paths  {:>7.2}  {:.3}", r.psnr, r.ssim);
+    println!("  all paths  {:>7.2}          {:.3}", r.psnr, r.ssim);
     if let Some(fid) = r.fid {
         println!("  FID {fid:.1} (generated vs true frames), FVD {} (generated vs true clips)", r.fvd.map_or("-".into(), |v| format!("{v:.1}")));
         let at: Vec<String> = r.fvd_at.iter().map(|(h, v)| format!("{h} frames {v:.1}")).collect();

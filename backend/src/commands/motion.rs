@@ -2,10 +2,10 @@
 //! path a video drives (used to score path following), and its own accuracy.
 
 use super::batches;
+use super::tokenize::file_sha256;
 use super::train::{open_split, resumes, save_atomically_with};
 use crate::cli::{EvalMotionArgs, TrainMotionArgs};
 use crate::progress::Progress;
-use super::tokenize::file_sha256;
 use anyhow::{bail, ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use dw_data::SplitReader;
@@ -112,6 +112,7 @@ pub fn accuracy(net: &MotionNet, split: &SplitReader, recon: Option<(&Reconstruc
 
 pub fn train(a: TrainMotionArgs) -> Result<()> {
     let device = Device::Cpu;
+    ensure!((0.0..=1.0).contains(&a.recon_share), "--recon-share must be in 0..=1, got {}", a.recon_share);
     let ckpt = a.out.join("checkpoint");
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let mut tr = if resumes(&ckpt, &a.out, a.resume)? {
@@ -134,7 +135,16 @@ pub fn train(a: TrainMotionArgs) -> Result<()> {
     };
     let cfg = tr.net().config().clone();
     let (train, val) = (open_split(&a.data, "train")?, open_split(&a.data, "val")?);
-    ensure!((0.0..=1.0).contains(&a.recon_share), "--recon-share must be in 0..=1, got {}", a.recon_share);
+    let fs = train.frame_size().context("empty train split")?;
+    ensure!(
+        (cfg.image_height, cfg.image_width) == (fs.height as usize, fs.width as usize),
+        "the estimator takes {}x{} frames but {} has {}x{}",
+        cfg.image_height,
+        cfg.image_width,
+        a.data.display(),
+        fs.height,
+        fs.width
+    );
     let recon = a.tokens.as_deref().map(|t| Reconstructions::open(t, &a.tokenizer)).transpose()?;
     let recon_splits = match &recon {
         Some(r) => Some((r.split("train", &train)?, r.split("val", &val)?)),

@@ -284,14 +284,13 @@ fn a_bad_rollout_request_is_an_error() {
 fn reconstruct_decodes_each_frame_from_the_window_of_codes_ending_at_it() {
     let p = pipeline();
     let (frames, _) = context(&p, 7);
-    let window = p.temporal_window();
-    assert!(window > 1 && window < frames.len(), "the test needs frames past the window");
+    assert_eq!(p.temporal_window(), 4, "the tiny tokenizer's window, as `small`'s");
     let recon = p.reconstruct(&frames).unwrap();
     assert_eq!(recon.len(), frames.len());
     let codes = p.encode_frames(&frames).unwrap();
     let (lh, lw) = p.tokenizer_config().latent_hw();
-    for i in [0, window - 1, frames.len() - 1] {
-        let from = (i + 1).saturating_sub(window);
+    // (frame, first code frame of its window): the window grows to 4 frames, then slides.
+    for (i, from) in [(0, 0), (3, 0), (4, 1), (6, 3)] {
         let t = candle_core::Tensor::from_vec(codes[from..=i].concat(), (1, i + 1 - from, lh, lw), &Device::Cpu).unwrap();
         // The full decode of that window: its last frame is what a rollout shows at frame i.
         let full = crate::images::tensor_to_frames(&p.tokenizer().decode_codes(&t).unwrap().squeeze(0).unwrap()).unwrap();

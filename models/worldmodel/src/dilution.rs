@@ -75,7 +75,12 @@ pub fn gpt2_pose_share(model: &Gpt2Baseline, tokens: &Tensor) -> Result<Vec<Pose
     let queries = Tensor::new(queries.as_slice(), tokens.device())?;
     let layers: Vec<usize> = (0..cfg.depth()).collect();
     let mut out = Vec::new();
-    for (layer, w) in layers.iter().copied().zip(model.attention_heads_of(tokens, &layers)?) {
+    // Two layers a pass: each full (B, H, L, L) matrix is large (L = T * S), so not all at once.
+    let mut weights = Vec::new();
+    for pair in layers.chunks(2) {
+        weights.extend(pair.iter().copied().zip(model.attention_heads_of(tokens, pair)?));
+    }
+    for (layer, w) in weights {
         // w: (B, H, L, L)
         let on_pose = w.broadcast_matmul(&key_mask.to_dtype(w.dtype())?)?.squeeze(D::Minus1)?; // (B, H, L)
         let share = on_pose.index_select(&queries, 2)?.to_dtype(DType::F64)?.mean_all()?.to_scalar::<f64>()?;

@@ -181,9 +181,8 @@ impl Gpt2Baseline {
         Ok(x.reshape((b, t * s, c))?)
     }
 
-    /// Final hidden states (B, T*S, C) of an uncached causal forward.
-    /// The forward to the final norm; also the all-head weights of each layer in `capture`,
-    /// in that order.
+    /// Final hidden states (B, T*S, C) of an uncached causal forward, and the all-head
+    /// weights of each layer in `capture`, in that order.
     fn hidden(&self, tokens: &Tensor, pass: Pass, capture: &[usize]) -> Result<(Tensor, Vec<Tensor>)> {
         let mut x = self.embed_flat(tokens, 0)?;
         let mask = AttnBias::fixed(causal_mask(x.dim(1)?, self.dtype, &self.device)?);

@@ -189,10 +189,8 @@ impl DrivingWorld {
     }
 
     /// Teacher-forced forward: (B, T, S) inputs -> final hidden states (B, T-1, S, C) of
-    /// the internal-frame module (after ln_f), predicting frames 1..T-1, and the weights of
-    /// the requested attention, if any.
-    /// The teacher-forced forward to the final norm; also returns the all-head attention
-    /// weights of each `(kind, layer)` in `capture`, in that order.
+    /// the internal-frame module (after ln_f), predicting frames 1..T-1, and the all-head
+    /// attention weights of each `(kind, layer)` in `capture`, in that order.
     fn hidden(&self, inputs: &Tensor, window: usize, pass: Pass, capture: &[(AttentionKind, usize)]) -> Result<(Tensor, Vec<Tensor>)> {
         let (b, t, s) = inputs.dims3()?;
         let c = self.cfg.n_embd;
