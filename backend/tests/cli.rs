@@ -375,7 +375,9 @@ fn eval_all_quick_writes_every_table() {
     }
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
     assert!(r["tokenizer"]["temporal"]["psnr"].as_f64().unwrap() > 0.0);
-    assert_eq!(r["world"]["paths"].as_object().unwrap().len(), 5);
+    // The five presets and the clip's recorded drive.
+    let paths: Vec<&String> = r["world"]["paths"].as_object().unwrap().keys().collect();
+    assert_eq!(paths, ["lane", "left", "recorded", "right", "stop", "straight"], "{paths:?}");
     let compute = r["compute"].as_array().unwrap();
     assert!(compute.len() >= 2);
     for c in compute {
