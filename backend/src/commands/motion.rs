@@ -50,21 +50,12 @@ impl Reconstructions {
         Ok(split)
     }
 
-    fn window(&self) -> usize {
-        let c = self.tokenizer.config();
-        if c.temporal {
-            c.temporal_window.max(1)
-        } else {
-            1
-        }
-    }
-
     /// Frames `ts` of `clip`, each decoded from the window of codes ending at it.
     pub fn frames(&self, split: &TokenSplit, clip: usize, ts: impl IntoIterator<Item = usize>) -> Result<Vec<RgbImage>> {
         let (lh, lw) = self.tokenizer.config().latent_hw();
         let mut out = Vec::new();
         for t in ts {
-            let from = (t + 1).saturating_sub(self.window());
+            let from = (t + 1).saturating_sub(self.tokenizer.config().context_window());
             let rows = split.window(clip, from, t + 1 - from)?;
             // A row is [phi, v, codes...]; the decoder reads the codes.
             let codes: Vec<u32> = rows.chunks(lh * lw + 2).flat_map(|r| r[2..].iter().copied()).collect();

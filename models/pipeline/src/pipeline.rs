@@ -267,12 +267,7 @@ impl Pipeline {
     /// Frames the tokenizer's temporal layers look back over (1 without them): a frame's
     /// codes and its decoding depend on this many frames, itself included.
     pub fn temporal_window(&self) -> usize {
-        let c = self.tokenizer.config();
-        if c.temporal {
-            c.temporal_window.max(1)
-        } else {
-            1
-        }
+        self.tokenizer.config().context_window()
     }
 
     /// Image codes of consecutive frames of one clip, raster order per frame. Causal with

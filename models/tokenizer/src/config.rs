@@ -132,6 +132,16 @@ impl TokenizerConfig {
         (self.image_height / self.downsample(), self.image_width / self.downsample())
     }
 
+    /// Frames the temporal layers look back over (1 without them): a frame's codes and its
+    /// decoding depend on this many frames, itself included.
+    pub fn context_window(&self) -> usize {
+        if self.temporal {
+            self.temporal_window.max(1)
+        } else {
+            1
+        }
+    }
+
     /// Tokens per frame, h * w.
     pub fn num_tokens_per_frame(&self) -> usize {
         let (h, w) = self.latent_hw();
