@@ -14,6 +14,7 @@ use dw_tokenizer::VideoTokenizer;
 use dw_worldmodel::{TokenCache, TokenSplit};
 use image::RgbImage;
 use std::io::Write;
+use std::ops::Range;
 use std::path::Path;
 use std::time::Instant;
 
@@ -51,18 +52,15 @@ impl Reconstructions {
     }
 
     /// Frames `ts` of `clip`, each decoded from the window of codes ending at it.
-    pub fn frames(&self, split: &TokenSplit, clip: usize, ts: impl IntoIterator<Item = usize>) -> Result<Vec<RgbImage>> {
+    pub fn frames(&self, split: &TokenSplit, clip: usize, ts: Range<usize>) -> Result<Vec<RgbImage>> {
+        ensure!(!ts.is_empty(), "clip {clip}: no frames to decode in {ts:?}");
         let (lh, lw) = self.tokenizer.config().latent_hw();
-        let mut out = Vec::new();
-        for t in ts {
-            let from = (t + 1).saturating_sub(self.tokenizer.config().context_window());
-            let rows = split.window(clip, from, t + 1 - from)?;
-            // A row is [phi, v, codes...]; the decoder reads the codes.
-            let codes: Vec<u32> = rows.chunks(lh * lw + 2).flat_map(|r| r[2..].iter().copied()).collect();
-            let codes = Tensor::from_vec(codes, (1, t + 1 - from, lh, lw), &Device::Cpu)?;
-            out.extend(dw_pipeline::tensor_to_frames(&self.tokenizer.decode_last(&codes)?)?);
-        }
-        Ok(out)
+        let from = (ts.start + 1).saturating_sub(self.tokenizer.config().context_window());
+        let rows = split.window(clip, from, ts.end - from)?;
+        // A row is [phi, v, codes...]; the decoder reads the codes.
+        let codes: Vec<u32> = rows.chunks(lh * lw + 2).flat_map(|r| r[2..].iter().copied()).collect();
+        let codes = Tensor::from_vec(codes, (1, ts.end - from, lh, lw), &Device::Cpu)?;
+        dw_pipeline::tensor_to_frames(&self.tokenizer.decode_streaming(&codes, ts.start - from)?.squeeze(0)?)
     }
 }
 
@@ -76,7 +74,7 @@ fn batch(split: &SplitReader, recon: Option<(&Reconstructions, &TokenSplit, f64)
         let clip = split.read_window(c, s, 2)?;
         steps.push(clip.poses[0].step_to(&clip.poses[1]));
         let mut frames = match recon {
-            Some((r, tokens, _)) if i < n_recon => r.frames(tokens, c, [s, s + 1])?,
+            Some((r, tokens, _)) if i < n_recon => r.frames(tokens, c, s..s + 2)?,
             _ => clip.frames,
         };
         seconds.push(frames.pop().context("a pair needs 2 frames")?);

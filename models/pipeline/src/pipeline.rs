@@ -305,14 +305,11 @@ impl Pipeline {
         if let Some((k, row)) = codes.iter().enumerate().find(|(_, r)| r.len() != lh * lw) {
             bail!("frame {k} has {} codes, the tokenizer's grid has {}", row.len(), lh * lw);
         }
-        let window = self.temporal_window();
-        let mut out = Vec::with_capacity(codes.len());
-        for i in 0..codes.len() {
-            let from = (i + 1).saturating_sub(window);
-            let t = Tensor::from_vec(codes[from..=i].concat(), (1, i + 1 - from, lh, lw), &self.device)?;
-            out.extend(tensor_to_frames(&self.tokenizer.decode_last(&t)?)?);
+        if codes.is_empty() {
+            return Ok(Vec::new());
         }
-        Ok(out)
+        let t = Tensor::from_vec(codes.concat(), (1, codes.len(), lh, lw), &self.device)?;
+        tensor_to_frames(&self.tokenizer.decode_streaming(&t, 0)?.squeeze(0)?)
     }
 
     /// The token rows of a context clip: image codes from the tokenizer over the whole

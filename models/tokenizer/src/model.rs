@@ -636,6 +636,24 @@ impl VideoTokenizer {
         self.decoder.forward(&last)
     }
 
+    /// Codes (B, T, h, w) -> frames `from..T` (B, T - from, 3, H, W), each decoded from the
+    /// window of `context_window` codes ending at it: what a rollout shows, frame by frame.
+    pub fn decode_streaming(&self, codes: &Tensor, from: usize) -> Result<Tensor> {
+        let codes = self.check_codes(codes)?;
+        let t = codes.dim(1)?;
+        if from >= t {
+            bail!("decode from frame {from} of a clip of {t} frames");
+        }
+        let window = self.cfg.context_window();
+        let frames = (from..t)
+            .map(|i| {
+                let start = (i + 1).saturating_sub(window);
+                self.decode_last(&codes.narrow(1, start, i + 1 - start)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Tensor::stack(&frames, 1)?)
+    }
+
     /// One differentiable pass: encode, quantize with straight-through gradients, decode.
     pub fn forward_train(&self, frames: &Tensor) -> Result<TrainOutput> {
         let (b, t) = self.check_frames(frames)?;
@@ -851,6 +869,11 @@ mod tests {
             let last = m.decode_last(&codes.i((.., t - 2..=t))?)?;
             assert!(max_diff(&last, &full.i((.., t))?)? < 1e-10, "window ending at {t}");
         }
+        // decode_streaming is that sliding decode over a clip, from any frame on.
+        let streamed = m.decode_streaming(&codes, 2)?;
+        assert_eq!(streamed.dims(), &[1, 5, 3, 16, 32]);
+        assert!(max_diff(&streamed, &full.i((.., 2..))?)? < 1e-10);
+        assert!(m.decode_streaming(&codes, 7).is_err());
         Ok(())
     }
 
