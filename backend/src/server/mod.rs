@@ -217,7 +217,14 @@ pub fn default_web_root() -> PathBuf {
 pub fn default_weights_dir() -> PathBuf {
     let tree = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/weights");
     if dw_pipeline::files_exist(&tree) {
-        tree
+        // Relative to the working directory where it lies below it: reports and sidecars
+        // then name `models/weights`, not this build's absolute path.
+        let tree = tree.canonicalize().unwrap_or(tree);
+        let cwd = std::env::current_dir().and_then(|d| d.canonicalize()).ok();
+        match cwd.as_deref().and_then(|d| tree.strip_prefix(d).ok()) {
+            Some(rel) if !rel.as_os_str().is_empty() => rel.to_path_buf(),
+            _ => tree,
+        }
     } else {
         PathBuf::from("models/weights")
     }
