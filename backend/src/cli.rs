@@ -171,6 +171,10 @@ pub struct EvalWorldArgs {
     /// networks, fetched on first use).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub distribution: bool,
+    /// With --distribution: also FID / FVD of the tokenizer's reconstructions of the true
+    /// futures, the floor a perfect world model on this tokenizer would reach.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub floor: bool,
     /// Motion-estimator weights (from `train motion`).
     #[arg(long, default_value = "models/weights/motion.safetensors")]
     pub motion: PathBuf,

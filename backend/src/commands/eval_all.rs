@@ -42,6 +42,9 @@ struct Plan {
     drift_frames: usize,
 }
 
+/// The ablation table's row of the tokenizer floor.
+const FLOOR_ROW: &str = "tokenizer floor";
+
 /// Frames per window of the drift curve.
 const DRIFT_WINDOW: usize = 40;
 
@@ -122,6 +125,8 @@ fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, Str
     Ok((p, dir, name))
 }
 
+/// `planning` and the tokenizer floor are run for the model under test, not again for each
+/// ablation variant (their tokenizer is the same).
 fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, planning: bool) -> EvalWorldArgs {
     EvalWorldArgs {
         checkpoint,
@@ -133,6 +138,7 @@ fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, plannin
         paths: "recorded,straight,left,right,lane,stop".into(),
         planning,
         distribution: a.distribution,
+        floor: planning,
         motion: a.motion.clone(),
         temperature: 1.0,
         top_k: 0,
@@ -249,7 +255,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     let mut variants = Vec::new();
     for v in &a.variant {
         let (name, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected NAME=DIR"))?;
-        ensure!(!name.is_empty() && name != "model", "--variant `{v}`: the name must be non-empty and not `model`");
+        ensure!(!name.is_empty() && name != "model" && name != FLOOR_ROW, "--variant `{v}`: the name must be non-empty and neither `model` nor `{FLOOR_ROW}`");
         let p = Pipeline::load(dir, &Device::Cpu).with_context(|| format!("--variant {v}"))?;
         variants.push((name.to_string(), PathBuf::from(dir), p));
     }
@@ -279,6 +285,9 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
             let mut rows = BTreeMap::new();
             if let Some(w) = &world {
                 rows.insert("model".to_string(), w.fvd_at.clone());
+                if !w.tokenizer_fvd_at.is_empty() {
+                    rows.insert(FLOOR_ROW.to_string(), w.tokenizer_fvd_at.clone());
+                }
             }
             for (name, dir, _) in &variants {
                 let r = evaluate(&world_args(&a, Some(dir.clone()), &plan, false)).with_context(|| format!("--variant {name}"))?;
@@ -540,7 +549,14 @@ fn world_md(s: &mut String, r: &AllReport) {
         let _ = writeln!(s, "| {k} | {} | {:.4} | {} | {} |", l.frames, l.nll_own_poses, opt(l.nll_other_poses, 4), l.own_preferred.map_or("-".into(), |v| format!("{:.0}%", 100.0 * v)));
     }
     let _ = writeln!(s);
-    let _ = writeln!(s, "FID {} and FVD {} of the generated against the true futures.\n\n![PSNR per future frame](controllability_psnr.png)\n", opt(w.fid, 1), opt(w.fvd, 1));
+    let _ = writeln!(
+        s,
+        "FID {} and FVD {} of the generated against the true futures; the tokenizer's reconstructions of the same futures score FID {} and FVD {} (the floor: with this few clips neither is near 0).\n\n![PSNR per future frame](controllability_psnr.png)\n",
+        opt(w.fid, 1),
+        opt(w.fvd, 1),
+        opt(w.tokenizer_fid, 1),
+        opt(w.tokenizer_fvd, 1)
+    );
 
     let _ = writeln!(s, "## 3. Planning (paper Table 2)\n");
     match &w.planning {
@@ -569,8 +585,8 @@ fn ablation_md(s: &mut String, r: &AllReport) {
         let cells: Vec<String> = FVD_HORIZONS.iter().map(|h| opt(at.get(&h.to_string()).copied(), 1)).collect();
         let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
     }
-    let _ = writeln!(s, "\n`model` is the model under test; the other rows are `--variant` checkpoints (`scripts/ablations.sh` trains full / no-ba / no-rms / neither at one equal budget, so compare those rows with each other).");
-    if !ablation.keys().any(|k| k != "model") {
+    let _ = writeln!(s, "\n`model` is the model under test; `{FLOOR_ROW}` is the tokenizer's reconstructions of the same true futures (what a perfect world model would score); the other rows are `--variant` checkpoints (`scripts/ablations.sh` trains full / no-ba / no-rms / neither at one equal budget, so compare those rows with each other).");
+    if !ablation.keys().any(|k| k != "model" && k != FLOOR_ROW) {
         let _ = writeln!(s, "No ablation checkpoints were given (`--variant NAME=DIR`).");
     }
     if !ablation.contains_key("model") {

@@ -135,6 +135,12 @@ pub struct WorldReport {
     pub fvd: Option<f64>,
     /// FVD of the first 10 / 25 / 40 frames (the horizons the rollouts reach).
     pub fvd_at: BTreeMap<String, f64>,
+    /// The same three for the tokenizer's reconstructions of the true futures: the floor,
+    /// where a perfect world model on this tokenizer would land (the sets are small, so
+    /// neither is near 0).
+    pub tokenizer_fid: Option<f64>,
+    pub tokenizer_fvd: Option<f64>,
+    pub tokenizer_fvd_at: BTreeMap<String, f64>,
     pub planning: Option<PlanningReport>,
 }
 
@@ -151,12 +157,80 @@ pub fn psnr_u8(a: &RgbImage, b: &RgbImage) -> f64 {
 /// FID of all frames and FVD of the clips (None when clips are shorter than the 9 frames
 /// the I3D needs) of `a` against `b`, each at least 2 clips.
 pub(crate) fn fid_fvd(a: &[Vec<RgbImage>], b: &[Vec<RgbImage>]) -> Result<(f64, Option<f64>)> {
+    let s = distribution_scores(b, &[a], &[])?.pop().context("one set scored")?;
+    Ok((s.fid, s.fvd))
+}
+
+/// FID and FVD of a set of rollouts against the true futures.
+#[derive(Debug, Clone)]
+pub(crate) struct DistributionScores {
+    pub fid: f64,
+    /// FVD of the whole clips (None below the I3D's 9 frames).
+    pub fvd: Option<f64>,
+    /// FVD of the first h frames, for each of `horizons` the clips reach.
+    pub fvd_at: BTreeMap<String, f64>,
+}
+
+/// Scores of each of `sets` against `truth` (at least 2 clips each; clips of one set may
+/// differ in length only when no horizon is asked for). The networks load once and the
+/// truth's features are taken once, however many sets are compared to it.
+pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImage>]], horizons: &[usize]) -> Result<Vec<DistributionScores>> {
     let opts = dw_metrics::EvalOptions::default();
+    let nets = opts.paths()?;
     let frames = |clips: &[Vec<RgbImage>]| clips.iter().flatten().cloned().collect::<Vec<_>>();
-    let fid = dw_metrics::fid(&frames(a), &frames(b), &opts, &mut |_| {})?;
-    let long = a.iter().chain(b).all(|c| c.len() >= 9);
-    let fvd = long.then(|| dw_metrics::fvd(a, b, &opts, &mut |_| {})).transpose()?;
-    Ok((fid, fvd))
+    let n_frames: usize = std::iter::once(truth).chain(sets.iter().copied()).map(|c| c.iter().map(Vec::len).sum::<usize>()).sum();
+    let bar = Progress::new(n_frames as u64, "frames (FID)");
+    let inception = dw_metrics::inception::InceptionV3::load(&nets.inception, &opts.device)?;
+    let fid_truth = inception.features(&frames(truth), opts.batch, &mut ticker(&bar))?;
+    let fids = sets.iter().map(|set| dw_metrics::frechet_distance_of(&inception.features(&frames(set), opts.batch, &mut ticker(&bar))?, &fid_truth)).collect::<Result<Vec<_>>>()?;
+    bar.finish();
+    drop(inception);
+
+    // FVD of the whole clips, then of each shorter horizon's heads.
+    let shortest = std::iter::once(truth).chain(sets.iter().copied()).flatten().map(Vec::len).min().unwrap_or(0);
+    let longest = truth.iter().map(Vec::len).max().unwrap_or(0);
+    let mut lengths: Vec<Option<usize>> = Vec::new();
+    if shortest >= 9 {
+        lengths.push(None);
+    }
+    lengths.extend(horizons.iter().filter(|&&h| h >= 9 && h <= shortest && h < longest).map(|&h| Some(h)));
+    let heads = |clips: &[Vec<RgbImage>], h: Option<usize>| clips.iter().map(|c| c[..h.unwrap_or(c.len())].to_vec()).collect::<Vec<_>>();
+    let n_clips = lengths.len() * (truth.len() + sets.iter().map(|s| s.len()).sum::<usize>());
+    let bar = Progress::new(n_clips as u64, "clips (FVD)");
+    let i3d = dw_metrics::i3d::I3d::load(&nets.i3d, &opts.device)?;
+    let mut fvds: Vec<BTreeMap<Option<usize>, f64>> = vec![BTreeMap::new(); sets.len()];
+    for &h in &lengths {
+        let reference = i3d.features(&heads(truth, h), opts.batch, &mut ticker(&bar))?;
+        for (set, out) in sets.iter().zip(&mut fvds) {
+            out.insert(h, dw_metrics::frechet_distance_of(&i3d.features(&heads(set, h), opts.batch, &mut ticker(&bar))?, &reference)?);
+        }
+    }
+    bar.finish();
+    Ok(fids
+        .into_iter()
+        .zip(fvds)
+        .map(|(fid, fvd)| {
+            let full = fvd.get(&None).copied();
+            // A horizon at the full length is the whole-clip FVD.
+            let fvd_at = horizons
+                .iter()
+                .filter_map(|&h| match h == longest && h == shortest {
+                    true => full.map(|v| (h.to_string(), v)),
+                    false => fvd.get(&Some(h)).map(|&v| (h.to_string(), v)),
+                })
+                .collect();
+            DistributionScores { fid, fvd: full, fvd_at }
+        })
+        .collect())
+}
+
+/// A metric's `progress(done, total)` callback that moves `bar` on by what is new.
+fn ticker(bar: &Progress) -> impl FnMut(usize, usize) + '_ {
+    let mut seen = 0;
+    move |done, _| {
+        bar.inc(done.saturating_sub(seen) as u64);
+        seen = seen.max(done);
+    }
 }
 
 /// Image-token NLLs of one path kind's true futures, under its own and the other paths' poses.
@@ -287,7 +361,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     let mut counts = BTreeMap::<String, usize>::new();
     let mut nll = BTreeMap::<String, NllSamples>::new();
     // Every generated and true rollout, for FID (frames) and FVD (clips).
-    let (mut gen_clips, mut true_clips): (Vec<Vec<RgbImage>>, Vec<Vec<RgbImage>>) = (Vec::new(), Vec::new());
+    let (mut gen_clips, mut true_clips, mut recon_clips): (Vec<Vec<RgbImage>>, Vec<Vec<RgbImage>>, Vec<Vec<RgbImage>>) = (Vec::new(), Vec::new(), Vec::new());
     let (mut l2, mut plans, mut hits, mut logged_drives, mut logged_hits) = (Curve::default(), 0usize, 0usize, 0usize, 0usize);
     for c in 0..clips {
         let id = SceneId::Data { split: a.split.clone(), index: c };
@@ -361,6 +435,9 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             if a.distribution && gen.len() == a.frames {
                 gen_clips.push(gen.iter().map(|f| (*f).clone()).collect());
                 true_clips.push(tru.iter().map(|f| (*f).clone()).collect());
+                if a.floor {
+                    recon_clips.push(recon_future.clone());
+                }
             }
             followed_error(&motion, last_frame, last, &tru, poses, floor.entry(name.clone()).or_default())?;
             future_codes.push(codes[ctx.frames.len()..].to_vec());
@@ -395,22 +472,14 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         bar.inc(1);
     }
     bar.finish();
-    let (fid, fvd, fvd_at) = match a.distribution && gen_clips.len() >= 2 {
+    // The tokenizer's reconstructions are the floor: what a perfect world model would score.
+    let (model_scores, floor_scores) = match a.distribution && gen_clips.len() >= 2 {
         true => {
-            let (fid, fvd) = fid_fvd(&gen_clips, &true_clips)?;
-            // FVD of the first h frames of every rollout, for each horizon the rollouts reach.
-            let mut fvd_at = BTreeMap::new();
-            for h in FVD_HORIZONS.into_iter().filter(|&h| h <= a.frames) {
-                let head = |clips: &[Vec<RgbImage>]| clips.iter().map(|c| c[..h].to_vec()).collect::<Vec<_>>();
-                let v = match h == a.frames {
-                    true => fvd.context("FVD of the full rollouts")?,
-                    false => dw_metrics::fvd(&head(&gen_clips), &head(&true_clips), &dw_metrics::EvalOptions::default(), &mut |_| {})?,
-                };
-                fvd_at.insert(h.to_string(), v);
-            }
-            (Some(fid), fvd, fvd_at)
+            let sets: Vec<&[Vec<RgbImage>]> = if a.floor { vec![&gen_clips, &recon_clips] } else { vec![&gen_clips] };
+            let mut s = distribution_scores(&true_clips, &sets, &FVD_HORIZONS)?.into_iter();
+            (s.next(), s.next())
         }
-        false => (None, None, BTreeMap::new()),
+        false => (None, None),
     };
     let mut paths_out = BTreeMap::new();
     for k in &kinds {
@@ -449,9 +518,12 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         psnr: paths_out.values().map(|p| p.psnr).sum::<f64>() / n,
         ssim: paths_out.values().map(|p| p.ssim).sum::<f64>() / n,
         paths: paths_out,
-        fid,
-        fvd,
-        fvd_at,
+        fid: model_scores.as_ref().map(|s| s.fid),
+        fvd: model_scores.as_ref().and_then(|s| s.fvd),
+        fvd_at: model_scores.map(|s| s.fvd_at).unwrap_or_default(),
+        tokenizer_fid: floor_scores.as_ref().map(|s| s.fid),
+        tokenizer_fvd: floor_scores.as_ref().and_then(|s| s.fvd),
+        tokenizer_fvd_at: floor_scores.map(|s| s.fvd_at).unwrap_or_default(),
         planning: (plans > 0).then(|| PlanningReport {
             rollouts: plans,
             l2_m: horizon_map(&l2),
@@ -493,6 +565,10 @@ fn print_report(r: &WorldReport) {
         if !at.is_empty() {
             println!("  FVD by horizon: {}", at.join(", "));
         }
+    }
+    if let Some(fid) = r.tokenizer_fid {
+        let at: Vec<String> = r.tokenizer_fvd_at.iter().map(|(h, v)| format!("{h} frames {v:.1}")).collect();
+        println!("  floor (the tokenizer's reconstructions of the true futures): FID {fid:.1}, FVD {}; by horizon {}", r.tokenizer_fvd.map_or("-".into(), |v| format!("{v:.1}")), at.join(", "));
     }
     if let Some(pl) = &r.planning {
         let l2: Vec<String> = pl.l2_m.iter().map(|(h, e)| format!("{h} {e:.2} m")).collect();
