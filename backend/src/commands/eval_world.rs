@@ -186,14 +186,9 @@ pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImag
     bar.finish();
     drop(inception);
 
-    // FVD of the whole clips, then of each shorter horizon's heads.
     let shortest = std::iter::once(truth).chain(sets.iter().copied()).flatten().map(Vec::len).min().unwrap_or(0);
     let longest = truth.iter().map(Vec::len).max().unwrap_or(0);
-    let mut lengths: Vec<Option<usize>> = Vec::new();
-    if shortest >= 9 {
-        lengths.push(None);
-    }
-    lengths.extend(horizons.iter().filter(|&&h| h >= 9 && h <= shortest && h < longest).map(|&h| Some(h)));
+    let lengths = fvd_lengths(shortest, longest, horizons);
     let heads = |clips: &[Vec<RgbImage>], h: Option<usize>| clips.iter().map(|c| c[..h.unwrap_or(c.len())].to_vec()).collect::<Vec<_>>();
     let n_clips = lengths.len() * (truth.len() + sets.iter().map(|s| s.len()).sum::<usize>());
     let bar = Progress::new(n_clips as u64, "clips (FVD)");
@@ -222,6 +217,14 @@ pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImag
             DistributionScores { fid, fvd: full, fvd_at }
         })
         .collect())
+}
+
+/// The clip lengths FVD is taken at: None for whole clips (when all reach the I3D's 9
+/// frames), then each horizon shorter than the clips (a horizon at their length is the
+/// whole-clip FVD).
+fn fvd_lengths(shortest: usize, longest: usize, horizons: &[usize]) -> Vec<Option<usize>> {
+    let whole = (shortest >= 9).then_some(None);
+    whole.into_iter().chain(horizons.iter().filter(|&&h| h >= 9 && h <= shortest && h < longest).map(|&h| Some(h))).collect()
 }
 
 /// A metric's `progress(done, total)` callback that moves `bar` on by what is new.
@@ -579,5 +582,21 @@ fn print_report(r: &WorldReport) {
             100.0 * pl.collision_rate,
             100.0 * pl.logged_collision_rate
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fvd_is_taken_at_each_horizon_the_clips_reach() {
+        // 30-frame rollouts: whole clips, then the first 10 and 25 frames; 40 is out of reach.
+        assert_eq!(fvd_lengths(30, 30, &FVD_HORIZONS), vec![None, Some(10), Some(25)]);
+        // 40 frames: the 40-frame horizon is the whole clip, not a second pass.
+        assert_eq!(fvd_lengths(40, 40, &FVD_HORIZONS), vec![None, Some(10), Some(25)]);
+        // Below the I3D's 9 frames there is no FVD at all.
+        assert_eq!(fvd_lengths(8, 8, &FVD_HORIZONS), Vec::<Option<usize>>::new());
+        assert_eq!(fvd_lengths(16, 16, &[]), vec![None]);
     }
 }
