@@ -25,7 +25,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
 use dw_data::{Pose, RelPose};
 use dw_tokenizer::ops::{conv2d, group_norm, ConvSpec};
-use dw_worldmodel::{AdamW, AdamWConfig};
+use dw_optim::{AdamW, AdamWConfig};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 

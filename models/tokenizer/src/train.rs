@@ -1,9 +1,8 @@
 //! One training step of the tokenizer: AdamW with warm-up + cosine decay, global-norm
 //! gradient clipping, code-usage tracking with dead-code restarts, and exact resume.
 //!
-//! AdamW is implemented here rather than taken from candle_nn: candle's keeps its moments
-//! private, and an exact `--resume` needs them saved; restarting a code also has to clear
-//! that code's moments.
+//! The AdamW is dw-optim's rather than candle_nn's: candle's keeps its moments private, an
+//! exact `--resume` needs them saved, and restarting a code has to clear that code's moments.
 
 use crate::checkpoint;
 use crate::config::TokenizerConfig;
@@ -12,8 +11,9 @@ use crate::model::VideoTokenizer;
 use crate::params::seeded_var_builder;
 use crate::usage::CodeUsage;
 use anyhow::{bail, Context, Result};
-use candle_core::{backprop::GradStore, DType, Device, Tensor, Var, D};
+use candle_core::{DType, Device, Tensor, Var, D};
 use candle_nn::VarMap;
+use dw_optim::{AdamW, AdamWConfig, Rewarm};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -116,102 +116,6 @@ pub struct StepStats {
     pub optimizer_ms: f64,
 }
 
-struct AdamParam {
-    name: String,
-    var: Var,
-    m: Tensor,
-    v: Tensor,
-    decay: bool,
-}
-
-/// AdamW (Loshchilov & Hutter) with bias correction and decoupled weight decay.
-struct AdamW {
-    params: Vec<AdamParam>,
-    t: usize,
-}
-
-impl AdamW {
-    fn new(varmap: &VarMap) -> Result<Self> {
-        let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
-        let mut params = Vec::with_capacity(data.len());
-        for (name, var) in data.iter() {
-            let decay = var.rank() >= 2 && name != CODEBOOK;
-            let m = var.zeros_like()?;
-            params.push(AdamParam { name: name.clone(), var: var.clone(), v: m.clone(), m, decay });
-        }
-        params.sort_by(|a, b| a.name.cmp(&b.name));
-        Ok(Self { params, t: 0 })
-    }
-
-    /// Global l2 norm of the gradients.
-    fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
-        let mut sq = 0f64;
-        for p in &self.params {
-            if let Some(g) = grads.get(p.var.as_tensor()) {
-                sq += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-            }
-        }
-        Ok(sq.sqrt())
-    }
-
-    fn step(&mut self, grads: &GradStore, lr: f64, grad_scale: f64, tc: &TrainConfig) -> Result<()> {
-        self.t += 1;
-        let (b1, b2) = (tc.beta1, tc.beta2);
-        let (c1, c2) = (1.0 - b1.powi(self.t as i32), 1.0 - b2.powi(self.t as i32));
-        for p in &mut self.params {
-            let Some(g) = grads.get(p.var.as_tensor()) else { continue };
-            let g = (g * grad_scale)?;
-            p.m = ((&p.m * b1)? + (&g * (1.0 - b1))?)?;
-            p.v = ((&p.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let update = ((&p.m / c1)? / ((&p.v / c2)?.sqrt()? + tc.adam_eps)?)?;
-            let mut w = p.var.as_tensor().clone();
-            if p.decay && tc.weight_decay > 0.0 {
-                w = (w * (1.0 - lr * tc.weight_decay))?;
-            }
-            p.var.set(&(w - (update * lr)?)?)?;
-        }
-        Ok(())
-    }
-
-    /// Clears the moments of the given rows of a (rows, ...) parameter.
-    fn reset_rows(&mut self, name: &str, rows: &[usize]) -> Result<()> {
-        let Some(p) = self.params.iter_mut().find(|p| p.name == name) else {
-            bail!("optimizer has no parameter {name}");
-        };
-        let n = p.m.dim(0)?;
-        let mut keep = vec![1f32; n];
-        rows.iter().for_each(|&r| keep[r] = 0.0);
-        let mut shape = vec![1; p.m.rank()];
-        shape[0] = n;
-        let keep = Tensor::from_vec(keep, shape, p.m.device())?.to_dtype(p.m.dtype())?;
-        p.m = p.m.broadcast_mul(&keep)?;
-        p.v = p.v.broadcast_mul(&keep)?;
-        Ok(())
-    }
-
-    fn moments(&self) -> HashMap<String, Tensor> {
-        let mut out = HashMap::new();
-        for p in &self.params {
-            out.insert(format!("m/{}", p.name), p.m.clone());
-            out.insert(format!("v/{}", p.name), p.v.clone());
-        }
-        out
-    }
-
-    fn load_moments(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
-        for p in &mut self.params {
-            for (key, slot) in [(format!("m/{}", p.name), &mut p.m), (format!("v/{}", p.name), &mut p.v)] {
-                let t = tensors.get(&key).with_context(|| format!("optimizer state lacks {key}"))?;
-                if t.shape() != slot.shape() {
-                    bail!("optimizer state {key} has shape {:?}, expected {:?}", t.dims(), slot.dims());
-                }
-                *slot = t.to_dtype(slot.dtype())?.to_device(slot.device())?;
-            }
-        }
-        Ok(())
-    }
-}
-
 /// Reconstruction quality and code usage of a tokenizer on held-out clips.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EvalStats {
@@ -253,18 +157,11 @@ struct TrainerState {
     rewarm: Option<Rewarm>,
 }
 
-/// A learning-rate ramp after a warm start: fresh Adam moments take full-size steps at
-/// first, so the schedule's rate is scaled up linearly over `steps` steps from `from`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-struct Rewarm {
-    from: usize,
-    steps: usize,
-}
-
-impl Rewarm {
-    fn factor(&self, step: usize) -> f64 {
-        ((step.saturating_sub(self.from) + 1) as f64 / self.steps.max(1) as f64).min(1.0)
-    }
+/// AdamW with the schedule's settings: conv / linear weights decay, not norms, biases or
+/// the codebook.
+fn new_optimizer(varmap: &VarMap, train: &TrainConfig) -> Result<AdamW> {
+    let cfg = AdamWConfig { beta1: train.beta1, beta2: train.beta2, eps: train.adam_eps, weight_decay: train.weight_decay };
+    AdamW::with_decay(varmap, cfg, |name, var| var.rank() >= 2 && name != CODEBOOK)
 }
 
 /// Owns the variables, the model built on them and the optimiser state.
@@ -285,7 +182,7 @@ impl Trainer {
     pub fn new(cfg: &TokenizerConfig, train: &TrainConfig, device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
         let model = VideoTokenizer::new(cfg, seeded_var_builder(&varmap, train.seed, DType::F32, device))?;
-        let opt = AdamW::new(&varmap)?;
+        let opt = new_optimizer(&varmap, train)?;
         Ok(Self {
             model,
             varmap,
@@ -387,7 +284,7 @@ impl Trainer {
             false => 1.0,
         };
         let lr = self.train.lr_at(self.step) * self.rewarm.map_or(1.0, |r| r.factor(self.step));
-        self.opt.step(&grads, lr, scale, &self.train)?;
+        self.opt.step(&grads, lr, scale)?;
         let t_opt = start.elapsed().as_secs_f64() * 1e3;
         self.step += 1;
 
@@ -478,12 +375,12 @@ impl Trainer {
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         checkpoint::save_varmap(&dir.join("model.safetensors"), &self.varmap, &self.cfg, DType::F32)?;
-        candle_core::safetensors::save(&self.opt.moments(), dir.join("optimizer.safetensors"))?;
+        candle_core::safetensors::save(&self.opt.state(), dir.join("optimizer.safetensors"))?;
         let state = TrainerState {
             config: self.cfg.clone(),
             train: self.train.clone(),
             step: self.step,
-            adam_t: self.opt.t,
+            adam_t: self.opt.steps(),
             usage_ema: self.usage_ema.clone(),
             rewarm: self.rewarm,
         };
@@ -502,8 +399,9 @@ impl Trainer {
         tr.load_weights(&checkpoint::load_tensors(&dir.join("model.safetensors"), &state.config, device)?)?;
         let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
             .with_context(|| format!("reading {}", dir.join("optimizer.safetensors").display()))?;
-        tr.opt.load_moments(&moments)?;
-        tr.opt.t = state.adam_t;
+        // Checkpoints before dw-optim named the moments `m/NAME`; now `m.NAME`.
+        let moments = moments.into_iter().map(|(k, t)| (k.replacen('/', ".", 1), t)).collect();
+        tr.opt.load_state(&moments, state.adam_t)?;
         tr.step = state.step;
         tr.usage_ema = state.usage_ema;
         tr.rewarm = state.rewarm;
@@ -627,6 +525,17 @@ mod tests {
             let d = (x.as_tensor() - y.as_tensor())?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
             assert_eq!(d, 0.0, "{name} differs after resume");
         }
+        // A checkpoint of the older format (moments named `m/NAME`) resumes the same way.
+        let mut new_format = Trainer::resume(&dir, &Device::Cpu)?;
+        let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), &Device::Cpu)?;
+        let old: HashMap<String, Tensor> = moments.into_iter().map(|(k, t)| (k.replacen('.', "/", 1), t)).collect();
+        assert!(old.keys().all(|k| k.starts_with("m/") || k.starts_with("v/")));
+        candle_core::safetensors::save(&old, dir.join("optimizer.safetensors"))?;
+        let mut old_format = Trainer::resume(&dir, &Device::Cpu)?;
+        assert_eq!(new_format.step(&batches[3])?.loss, old_format.step(&batches[3])?.loss);
+        let (m_new, m_old) = (new_format.opt.moments(CODEBOOK).expect("codebook").0, old_format.opt.moments(CODEBOOK).expect("codebook").0);
+        assert_eq!((m_new - m_old)?.abs()?.sum_all()?.to_scalar::<f32>()?, 0.0);
+        let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }
 
@@ -665,8 +574,7 @@ mod tests {
                 false => assert_eq!(before[i], after[i], "live code {i} changed"),
             }
         }
-        let p = tr.opt.params.iter().find(|p| p.name == CODEBOOK).expect("codebook param");
-        let m = p.m.to_vec2::<f32>()?;
+        let m = tr.opt.moments(CODEBOOK).expect("codebook param").0.to_vec2::<f32>()?;
         assert!(dead[..n].iter().all(|&i| m[i].iter().all(|v| *v == 0.0)), "moments not cleared");
         assert!(dead[..n].iter().all(|&i| tr.usage_ema[i] == 1.0));
         let now = CodeUsage::from_codes(&tr.model().forward_train(&x)?.codes, cfg.codebook_size)?;

@@ -18,8 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::WorldModelConfig;
 use crate::init::seeded_var_builder;
-use crate::optim::AdamW;
-use crate::train::{Rewarm, TrainConfig, Trainer, WorldModel};
+use crate::train::{new_optimizer, TrainConfig, Trainer, WorldModel};
+use dw_optim::Rewarm;
 
 /// Version of the checkpoint layout.
 pub const FORMAT_VERSION: u32 = 1;
@@ -209,7 +209,7 @@ impl<M: WorldModel> Trainer<M> {
             bail!("{} and {} describe different checkpoints", weights.display(), state_path.display());
         }
         let (model, varmap) = model_from::<M>(&state.meta, &tensors, device, &weights.display().to_string())?;
-        let mut opt = AdamW::new(&varmap, state.train.adamw)?;
+        let mut opt = new_optimizer(&varmap, state.train.adamw)?;
         let (_, moments) = read_tensors(&dir.join("optimizer.safetensors"), device)?;
         opt.load_state(&moments, state.adam_steps)?;
         let seed = parse_seed(&state.rng_seed)?;
@@ -235,7 +235,7 @@ impl<M: WorldModel> Trainer<M> {
         }
         cfg.validate()?;
         let (model, varmap) = model_from::<M>(&meta, &tensors, device, &what)?;
-        let opt = AdamW::new(&varmap, cfg.adamw)?;
+        let opt = new_optimizer(&varmap, cfg.adamw)?;
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (meta.step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         rng.set_stream(1);
         Ok(Self { model, varmap, opt, cfg, step: meta.step, rng, rewarm: Some(Rewarm { from: meta.step, steps: rewarm_steps }) })

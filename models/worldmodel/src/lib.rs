@@ -18,7 +18,7 @@
 //! | streaming rollouts, branches, sliding window, attention capture | [`rollout`] |
 //! | GPT-2 baseline | [`gpt2`] |
 //! | pre-tokenized dataset (codes + pose tokens) | [`token_cache`] |
-//! | trainer, AdamW with resumable moments, checkpoints | [`train`], [`optim`], [`checkpoint`] |
+//! | trainer (AdamW from `dw-optim`), checkpoints | [`train`], [`checkpoint`] |
 //! | speed measurements for the CLI | [`bench`] |
 //! | computed FLOPs and cache bytes per frame (Fig. 6) | [`cost`] |
 //! | attention dilution: pose-token share per layer (Fig. 3) | [`dilution`] |
@@ -70,7 +70,6 @@ pub mod masking;
 pub mod model;
 mod next_frame;
 mod ops;
-pub mod optim;
 pub mod rollout;
 pub mod sampler;
 pub mod token_cache;
@@ -85,7 +84,7 @@ pub use gpt2::{Gpt2Baseline, Gpt2Cache, Gpt2Stream};
 pub use init::seeded_var_builder;
 pub use masking::{random_mask, MaskStats, Masked};
 pub use model::{DrivingWorld, LossParts, Logits};
-pub use optim::{AdamW, AdamWConfig};
+pub use dw_optim::{AdamW, AdamWConfig, Rewarm};
 pub use rollout::{CapturedAttention, FrameOut, Rollout, RolloutConfig, WindowMode};
 pub use sampler::{BranchNoise, Sampler, SamplerConfig};
 pub use token_cache::{CacheManifest, CacheWriter, TokenCache, TokenSplit};

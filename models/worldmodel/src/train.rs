@@ -16,7 +16,7 @@ use crate::gpt2::Gpt2Baseline;
 use crate::init::seeded_var_builder;
 use crate::masking::random_mask;
 use crate::model::{DrivingWorld, LossParts};
-use crate::optim::{AdamW, AdamWConfig};
+use dw_optim::{AdamW, AdamWConfig, Rewarm};
 use crate::tokens::check_tokens;
 
 /// A model the trainer can optimise.
@@ -161,18 +161,10 @@ pub struct Trainer<M: WorldModel = DrivingWorld> {
     pub(crate) rewarm: Option<Rewarm>,
 }
 
-/// A learning-rate ramp after a warm start (fresh Adam moments take full-size steps at
-/// first): the schedule's rate is scaled linearly up over `steps` steps from `from`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Rewarm {
-    pub from: usize,
-    pub steps: usize,
-}
-
-impl Rewarm {
-    pub fn factor(&self, step: usize) -> f64 {
-        ((step.saturating_sub(self.from) + 1) as f64 / self.steps.max(1) as f64).min(1.0)
-    }
+/// AdamW over a world model's variables: matrices decay; norms, biases and the
+/// relative-time bias table do not.
+pub(crate) fn new_optimizer(varmap: &VarMap, cfg: AdamWConfig) -> Result<AdamW> {
+    AdamW::with_decay(varmap, cfg, |name, var| var.rank() >= 2 && !name.ends_with("time_bias"))
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
@@ -187,7 +179,7 @@ impl<M: WorldModel> Trainer<M> {
         let varmap = VarMap::new();
         let vb = seeded_var_builder(&varmap, cfg.seed, DType::F32, device);
         let model = M::build(model_cfg, vb)?;
-        let opt = AdamW::new(&varmap, cfg.adamw)?;
+        let opt = new_optimizer(&varmap, cfg.adamw)?;
         // The RMS stream is separate from the init stream.
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         rng.set_stream(1);

@@ -1,12 +1,12 @@
-//! Training: the loss falls on a tiny overfit set, the schedule, RMS, AdamW agreement with
-//! candle_nn, exact resume from a checkpoint, f16 export, and the parameter counts.
+//! Training: the loss falls on a tiny overfit set, the schedule, RMS, exact resume from a
+//! checkpoint, f16 export, and the parameter counts (AdamW itself is tested in dw-optim).
 
 mod common;
 
-use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{Optimizer, VarMap};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
 use dw_worldmodel::{
-    load_model, load_weights, random_mask, AdamW, AdamWConfig, DrivingWorld, Gpt2Baseline, RmsConfig, TrainConfig, Trainer,
+    load_model, load_weights, random_mask, DrivingWorld, Gpt2Baseline, RmsConfig, TrainConfig, Trainer,
     WorldModelConfig,
 };
 use rand::SeedableRng;
@@ -73,32 +73,6 @@ fn random_masking_corrupts_inputs_within_each_vocab() {
     // Re-drawn ids stay in their own vocabulary (the model accepts them).
     let ids = m.inputs.flatten_all().unwrap().to_vec1::<u32>().unwrap();
     assert!(ids.iter().enumerate().all(|(i, &id)| (id as usize) < cfg.slot_vocab(i % cfg.frame_tokens())));
-}
-
-#[test]
-fn our_adamw_matches_candle_nn_adamw() {
-    let init = Tensor::new(&[[0.5f32, -1.0, 2.0], [0.1, 0.0, -0.3]], &Device::Cpu).unwrap();
-    let varmap = VarMap::new();
-    let ours_var = varmap.get((2, 3), "w", candle_nn::Init::Const(0.0), DType::F32, &Device::Cpu).unwrap();
-    let ours_var = {
-        let data = varmap.data().lock().unwrap();
-        data["w"].set(&init).unwrap();
-        let _ = ours_var;
-        data["w"].clone()
-    };
-    let theirs_var = Var::from_tensor(&init).unwrap();
-    let p = AdamWConfig { beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
-    let mut ours = AdamW::new(&varmap, p).unwrap();
-    let params = candle_nn::ParamsAdamW { lr: 0.01, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
-    let mut theirs = candle_nn::AdamW::new(vec![theirs_var.clone()], params).unwrap();
-    for step in 0..5 {
-        let target = Tensor::new(&[[1f32, 2.0, 3.0], [step as f32, 0.0, 1.0]], &Device::Cpu).unwrap();
-        let lo = (ours_var.as_tensor() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
-        ours.step(&lo.backward().unwrap(), 0.01, 1.0).unwrap();
-        let lt = (theirs_var.as_tensor() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
-        theirs.backward_step(&lt).unwrap();
-        assert!(common::max_diff(ours_var.as_tensor(), theirs_var.as_tensor()) < 1e-7, "step {step}");
-    }
 }
 
 #[test]

@@ -1,9 +1,8 @@
 //! AdamW with inspectable moments, so a checkpoint can resume training exactly.
 //!
-//! The update is candle_nn::AdamW's (a test checks they agree step for step); the
-//! differences are decoupled weight decay only on matrices (rank >= 2: linear weights and
-//! embedding tables, not norms, biases or the relative-time bias, as in nanoGPT), a
-//! per-step learning rate, and access to the moment tensors.
+//! The update is candle_nn::AdamW's; the differences are decoupled weight decay only where
+//! the trainer says (matrices by default, as in nanoGPT), a per-step learning rate and
+//! gradient scale, and access to the moment tensors.
 
 use std::collections::HashMap;
 
@@ -46,8 +45,13 @@ pub struct AdamW {
 }
 
 impl AdamW {
-    /// Optimises every variable in `varmap`.
+    /// Optimises every variable in `varmap`; matrices (rank >= 2) decay.
     pub fn new(varmap: &VarMap, cfg: AdamWConfig) -> Result<Self> {
+        Self::with_decay(varmap, cfg, |_, var| var.rank() >= 2)
+    }
+
+    /// Optimises every variable in `varmap`; `decays(name, var)` picks those that decay.
+    pub fn with_decay(varmap: &VarMap, cfg: AdamWConfig, decays: impl Fn(&str, &Var) -> bool) -> Result<Self> {
         let mut vars: Vec<(String, Var)> = varmap
             .data()
             .lock()
@@ -60,8 +64,7 @@ impl AdamW {
             .into_iter()
             .map(|(name, var)| {
                 let zeros = var.as_tensor().zeros_like()?;
-                // Matrices decay; norms, biases and the relative-time bias table do not.
-                let decay = var.rank() >= 2 && !name.ends_with("time_bias");
+                let decay = decays(&name, &var);
                 Ok(Param { name, m: zeros.clone(), v: zeros, var, decay })
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
@@ -106,6 +109,36 @@ impl AdamW {
             p.v = v.detach();
         }
         Ok(())
+    }
+
+    /// Clears the moments of rows `rows` of the (rows, ...) parameter `name`: a row whose
+    /// value was replaced (a restarted code) starts again like a fresh parameter.
+    pub fn reset_rows(&mut self, name: &str, rows: &[usize]) -> Result<()> {
+        let Some(p) = self.params.iter_mut().find(|p| p.name == name) else {
+            bail!("the optimizer has no parameter {name}");
+        };
+        let n = p.m.dim(0)?;
+        if let Some(&r) = rows.iter().find(|&&r| r >= n) {
+            bail!("row {r} of {name}, which has {n}");
+        }
+        let mut keep = vec![1f32; n];
+        rows.iter().for_each(|&r| keep[r] = 0.0);
+        let mut shape = vec![1; p.m.rank()];
+        shape[0] = n;
+        let keep = Tensor::from_vec(keep, shape, p.m.device())?.to_dtype(p.m.dtype())?;
+        p.m = p.m.broadcast_mul(&keep)?;
+        p.v = p.v.broadcast_mul(&keep)?;
+        Ok(())
+    }
+
+    /// The first and second moments of parameter `name`.
+    pub fn moments(&self, name: &str) -> Option<(&Tensor, &Tensor)> {
+        self.params.iter().find(|p| p.name == name).map(|p| (&p.m, &p.v))
+    }
+
+    /// Whether parameter `name` decays (None: no such parameter).
+    pub fn decays(&self, name: &str) -> Option<bool> {
+        self.params.iter().find(|p| p.name == name).map(|p| p.decay)
     }
 
     /// The moments as named tensors ("m.NAME", "v.NAME").
@@ -162,6 +195,62 @@ mod tests {
                 assert!(!t.track_op(), "a moment tracks its graph");
             }
         }
+        Ok(())
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    #[test]
+    fn the_update_is_candle_nn_adamw() -> Result<()> {
+        let init = Tensor::new(&[[0.5f32, -1.0, 2.0], [0.1, 0.0, -0.3]], &Device::Cpu)?;
+        let varmap = VarMap::new();
+        varmap.get((2, 3), "w", candle_nn::Init::Const(0.0), DType::F32, &Device::Cpu)?;
+        let ours_var = varmap.data().lock().unwrap()["w"].clone();
+        ours_var.set(&init)?;
+        let theirs_var = Var::from_tensor(&init)?;
+        let mut ours = AdamW::new(&varmap, AdamWConfig { beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 })?;
+        let params = candle_nn::ParamsAdamW { lr: 0.01, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
+        let mut theirs = candle_nn::AdamW::new(vec![theirs_var.clone()], params)?;
+        use candle_nn::Optimizer;
+        for step in 0..5 {
+            let target = Tensor::new(&[[1f32, 2.0, 3.0], [step as f32, 0.0, 1.0]], &Device::Cpu)?;
+            ours.step(&(ours_var.as_tensor() - &target)?.sqr()?.sum_all()?.backward()?, 0.01, 1.0)?;
+            theirs.backward_step(&(theirs_var.as_tensor() - &target)?.sqr()?.sum_all()?)?;
+            assert!(max_diff(ours_var.as_tensor(), theirs_var.as_tensor()) < 1e-7, "step {step}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn decay_follows_the_predicate_and_rows_reset() -> Result<()> {
+        // The same step with and without weight decay: only the bias may differ, by lr * wd.
+        let build = |wd: f64| -> Result<(Var, Var, AdamW)> {
+            let varmap = VarMap::new();
+            varmap.get((4, 2), "table", candle_nn::Init::Const(1.0), DType::F32, &Device::Cpu)?;
+            varmap.get(2, "bias", candle_nn::Init::Const(1.0), DType::F32, &Device::Cpu)?;
+            let opt = AdamW::with_decay(&varmap, AdamWConfig { weight_decay: wd, ..AdamWConfig::default() }, |name, _| name != "table")?;
+            let data = varmap.data().lock().unwrap();
+            Ok((data["table"].clone(), data["bias"].clone(), opt))
+        };
+        let loss = |t: &Var, b: &Var| -> Result<GradStore> { Ok((t.sqr()?.sum_all()? + b.sqr()?.sum_all()?)?.backward()?) };
+        let (t0, b0, mut plain) = build(0.0)?;
+        let (t1, b1, mut decayed) = build(0.5)?;
+        assert_eq!((decayed.decays("table"), decayed.decays("bias"), decayed.decays("none")), (Some(false), Some(true), None));
+        plain.step(&loss(&t0, &b0)?, 0.1, 1.0)?;
+        decayed.step(&loss(&t1, &b1)?, 0.1, 1.0)?;
+        assert_eq!(max_diff(&t0, &t1), 0.0);
+        let shrink = max_diff(&b0, &b1);
+        assert!((shrink - 0.1 * 0.5).abs() < 1e-6, "{shrink}");
+        // Rows 1 and 3 of the table lose their moments, rows 0 and 2 keep them.
+        decayed.reset_rows("table", &[1, 3])?;
+        let (m, v) = decayed.moments("table").unwrap();
+        for (r, (mr, vr)) in m.to_vec2::<f32>()?.iter().zip(v.to_vec2::<f32>()?).enumerate() {
+            assert_eq!(mr.iter().chain(&vr).all(|&x| x == 0.0), r % 2 == 1, "row {r}");
+        }
+        assert!(decayed.reset_rows("table", &[4]).is_err());
+        assert!(decayed.reset_rows("missing", &[0]).is_err());
         Ok(())
     }
 }
