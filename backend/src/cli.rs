@@ -175,6 +175,9 @@ pub struct EvalWorldArgs {
     /// futures, the floor a perfect world model on this tokenizer would reach.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub floor: bool,
+    /// With --distribution: FID as well as FVD (false: FVD only, a third of the time).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub fid: bool,
     /// Motion-estimator weights (from `train motion`).
     #[arg(long, default_value = "models/weights/motion.safetensors")]
     pub motion: PathBuf,

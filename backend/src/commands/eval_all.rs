@@ -125,8 +125,8 @@ fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, Str
     Ok((p, dir, name))
 }
 
-/// `planning` and the tokenizer floor are run for the model under test, not again for each
-/// ablation variant (their tokenizer is the same).
+/// Planning, FID and the tokenizer floor are run for the model under test, not again for
+/// each ablation variant (Table 3 is FVD, and their tokenizer is the same).
 fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, planning: bool) -> EvalWorldArgs {
     EvalWorldArgs {
         checkpoint,
@@ -139,6 +139,7 @@ fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, plannin
         planning,
         distribution: a.distribution,
         floor: planning,
+        fid: planning,
         motion: a.motion.clone(),
         temperature: 1.0,
         top_k: 0,

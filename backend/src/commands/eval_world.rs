@@ -157,14 +157,15 @@ pub fn psnr_u8(a: &RgbImage, b: &RgbImage) -> f64 {
 /// FID of all frames and FVD of the clips (None when clips are shorter than the 9 frames
 /// the I3D needs) of `a` against `b`, each at least 2 clips.
 pub(crate) fn fid_fvd(a: &[Vec<RgbImage>], b: &[Vec<RgbImage>]) -> Result<(f64, Option<f64>)> {
-    let s = distribution_scores(b, &[a], &[])?.pop().context("one set scored")?;
-    Ok((s.fid, s.fvd))
+    let s = distribution_scores(b, &[a], &[], true)?.pop().context("one set scored")?;
+    Ok((s.fid.context("FID was asked for")?, s.fvd))
 }
 
 /// FID and FVD of a set of rollouts against the true futures.
 #[derive(Debug, Clone)]
 pub(crate) struct DistributionScores {
-    pub fid: f64,
+    /// None when only FVD was asked for.
+    pub fid: Option<f64>,
     /// FVD of the whole clips (None below the I3D's 9 frames).
     pub fvd: Option<f64>,
     /// FVD of the first h frames, for each of `horizons` the clips reach.
@@ -172,19 +173,23 @@ pub(crate) struct DistributionScores {
 }
 
 /// Scores of each of `sets` against `truth` (at least 2 clips each; clips of one set may
-/// differ in length only when no horizon is asked for). The networks load once and the
-/// truth's features are taken once, however many sets are compared to it.
-pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImage>]], horizons: &[usize]) -> Result<Vec<DistributionScores>> {
+/// differ in length only when no horizon is asked for), FID only `with_fid`. The networks
+/// load once and the truth's features are taken once, however many sets are compared.
+pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImage>]], horizons: &[usize], with_fid: bool) -> Result<Vec<DistributionScores>> {
     let opts = dw_metrics::EvalOptions::default();
     let nets = opts.paths()?;
     let frames = |clips: &[Vec<RgbImage>]| clips.iter().flatten().cloned().collect::<Vec<_>>();
     let n_frames: usize = std::iter::once(truth).chain(sets.iter().copied()).map(|c| c.iter().map(Vec::len).sum::<usize>()).sum();
-    let bar = Progress::new(n_frames as u64, "frames (FID)");
-    let inception = dw_metrics::inception::InceptionV3::load(&nets.inception, &opts.device)?;
-    let fid_truth = inception.features(&frames(truth), opts.batch, &mut ticker(&bar))?;
-    let fids = sets.iter().map(|set| dw_metrics::frechet_distance_of(&inception.features(&frames(set), opts.batch, &mut ticker(&bar))?, &fid_truth)).collect::<Result<Vec<_>>>()?;
-    bar.finish();
-    drop(inception);
+    let mut fids = vec![None; sets.len()];
+    if with_fid {
+        let bar = Progress::new(n_frames as u64, "frames (FID)");
+        let inception = dw_metrics::inception::InceptionV3::load(&nets.inception, &opts.device)?;
+        let reference = inception.features(&frames(truth), opts.batch, &mut ticker(&bar))?;
+        for (set, out) in sets.iter().zip(&mut fids) {
+            *out = Some(dw_metrics::frechet_distance_of(&inception.features(&frames(set), opts.batch, &mut ticker(&bar))?, &reference)?);
+        }
+        bar.finish();
+    }
 
     let shortest = std::iter::once(truth).chain(sets.iter().copied()).flatten().map(Vec::len).min().unwrap_or(0);
     let longest = truth.iter().map(Vec::len).max().unwrap_or(0);
@@ -479,7 +484,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     let (model_scores, floor_scores) = match a.distribution && gen_clips.len() >= 2 {
         true => {
             let sets: Vec<&[Vec<RgbImage>]> = if a.floor { vec![&gen_clips, &recon_clips] } else { vec![&gen_clips] };
-            let mut s = distribution_scores(&true_clips, &sets, &FVD_HORIZONS)?.into_iter();
+            let mut s = distribution_scores(&true_clips, &sets, &FVD_HORIZONS, a.fid)?.into_iter();
             (s.next(), s.next())
         }
         false => (None, None),
@@ -521,10 +526,10 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         psnr: paths_out.values().map(|p| p.psnr).sum::<f64>() / n,
         ssim: paths_out.values().map(|p| p.ssim).sum::<f64>() / n,
         paths: paths_out,
-        fid: model_scores.as_ref().map(|s| s.fid),
+        fid: model_scores.as_ref().and_then(|s| s.fid),
         fvd: model_scores.as_ref().and_then(|s| s.fvd),
         fvd_at: model_scores.map(|s| s.fvd_at).unwrap_or_default(),
-        tokenizer_fid: floor_scores.as_ref().map(|s| s.fid),
+        tokenizer_fid: floor_scores.as_ref().and_then(|s| s.fid),
         tokenizer_fvd: floor_scores.as_ref().and_then(|s| s.fvd),
         tokenizer_fvd_at: floor_scores.map(|s| s.fvd_at).unwrap_or_default(),
         planning: (plans > 0).then(|| PlanningReport {
@@ -562,16 +567,17 @@ fn print_report(r: &WorldReport) {
         println!("  {k:<10} {} frames: own poses {:.4}, other paths' poses {other}; own likelier in {pref}", l.frames, l.nll_own_poses);
     }
     println!("  all paths  {:>7.2}          {:.3}", r.psnr, r.ssim);
-    if let Some(fid) = r.fid {
-        println!("  FID {fid:.1} (generated vs true frames), FVD {} (generated vs true clips)", r.fvd.map_or("-".into(), |v| format!("{v:.1}")));
+    let num = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1}"));
+    if r.fid.is_some() || r.fvd.is_some() {
+        println!("  FID {} (generated vs true frames), FVD {} (generated vs true clips)", num(r.fid), num(r.fvd));
         let at: Vec<String> = r.fvd_at.iter().map(|(h, v)| format!("{h} frames {v:.1}")).collect();
         if !at.is_empty() {
             println!("  FVD by horizon: {}", at.join(", "));
         }
     }
-    if let Some(fid) = r.tokenizer_fid {
+    if r.tokenizer_fid.is_some() || r.tokenizer_fvd.is_some() {
         let at: Vec<String> = r.tokenizer_fvd_at.iter().map(|(h, v)| format!("{h} frames {v:.1}")).collect();
-        println!("  floor (the tokenizer's reconstructions of the true futures): FID {fid:.1}, FVD {}; by horizon {}", r.tokenizer_fvd.map_or("-".into(), |v| format!("{v:.1}")), at.join(", "));
+        println!("  floor (the tokenizer's reconstructions of the true futures): FID {}, FVD {}; by horizon {}", num(r.tokenizer_fid), num(r.tokenizer_fvd), at.join(", "));
     }
     if let Some(pl) = &r.planning {
         let l2: Vec<String> = pl.l2_m.iter().map(|(h, e)| format!("{h} {e:.2} m")).collect();
