@@ -28,4 +28,4 @@ run no-rms --no-rms
 run neither --no-balanced-attention --no-rms
 run gpt2 --arch gpt2
 echo "all ablations done; the report:"
-echo "  $BIN eval all --data data/world-v1 --out docs/results --per-frame-tokenizer runs/tok-small-perframe/tokenizer-f16.safetensors --variant full-1k=runs/ablation-full/ship --variant no-ba=runs/ablation-no-ba/ship --variant no-rms=runs/ablation-no-rms/ship --variant neither=runs/ablation-neither/ship --gpt2 runs/ablation-gpt2/world-f16.safetensors"
+echo "  $BIN eval all --data data/world-v1 --out docs/results --per-frame-tokenizer models/weights/ablation/tokenizer-per-frame.safetensors --variant full-1k=runs/ablation-full/ship --variant no-ba=runs/ablation-no-ba/ship --variant no-rms=runs/ablation-no-rms/ship --variant neither=runs/ablation-neither/ship --gpt2 runs/ablation-gpt2/world-f16.safetensors"
