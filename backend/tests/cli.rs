@@ -374,7 +374,11 @@ fn eval_all_quick_writes_every_table() {
         assert!(image::open(out.join(png)).is_ok(), "{png}");
     }
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
-    assert!(r["tokenizer"]["temporal"]["psnr"].as_f64().unwrap() > 0.0);
+    let tok = &r["tokenizer"]["temporal"];
+    assert!(tok["psnr"].as_f64().unwrap() > 0.0);
+    // Decoding the latents before the codebook skips the quantization error.
+    let (p, pu) = (tok["psnr"].as_f64().unwrap(), tok["psnr_unquantized"].as_f64().unwrap());
+    assert!(pu > 0.0 && (pu - p).abs() > 1e-6, "{tok}");
     // The five presets and the clip's recorded drive.
     let paths: Vec<&String> = r["world"]["paths"].as_object().unwrap().keys().collect();
     assert_eq!(paths, ["lane", "left", "recorded", "right", "stop", "straight"], "{paths:?}");

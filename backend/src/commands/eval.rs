@@ -37,6 +37,9 @@ pub struct TokenizerQuality {
     pub temporal: bool,
     /// Mean per-frame PSNR, dB.
     pub psnr: f64,
+    /// The same decoded from the encoder's latents before the codebook: the gap to `psnr`
+    /// is what quantization costs, the rest is the autoencoder's.
+    pub psnr_unquantized: f64,
     /// Mean SSIM (11x11 Gaussian window, sigma 1.5).
     pub ssim: f64,
     /// Mean |(r_t - r_{t-1}) - (x_t - x_{t-1})| in 8-bit levels: how much the
@@ -76,7 +79,7 @@ fn flicker(recon: &Tensor, orig: &Tensor) -> Result<f64> {
 /// With `distribution`, also FID / FVD of the reconstructions against the originals.
 pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::SplitReader, clips: usize, frames: usize, distribution: bool, device: &Device, bar: &Progress) -> Result<TokenizerQuality> {
     let mut usage = CodeUsage::new(model.config().codebook_size);
-    let (mut p, mut s, mut f) = (0.0, 0.0, 0.0);
+    let (mut p, mut pu, mut s, mut f) = (0.0, 0.0, 0.0, 0.0);
     let (mut originals, mut recons) = (Vec::new(), Vec::new());
     for c in 0..clips {
         let clip = split.read_window(c, 0, frames)?;
@@ -85,6 +88,7 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
         let recon = model.decode_codes(&enc.codes)?.clamp(-1.0, 1.0)?;
         usage.add(&enc.codes)?;
         p += psnr(&recon, &x)?;
+        pu += psnr(&model.decode_vectors(&enc.latents)?.clamp(-1.0, 1.0)?, &x)?;
         s += ssim(&recon, &x, 11, 1.5)?.to_scalar::<f32>()? as f64;
         f += flicker(&recon, &x)?;
         if distribution {
@@ -107,6 +111,7 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
         checkpoint,
         temporal: model.config().temporal,
         psnr: p / n,
+        psnr_unquantized: pu / n,
         ssim: s / n,
         flicker: f / n,
         code_usage: usage.usage_fraction(),
@@ -145,8 +150,8 @@ fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {
         println!("tokenizer quality on {} clips x {} frames of `{}`:", clips, frames, a.split);
         for (name, q) in &report.variants {
             println!(
-                "  {name:<10} PSNR {:.2} dB  SSIM {:.4}  flicker {:.2} levels  code usage {:.1}%  perplexity {:.0}  FID {}  FVD {}",
-                q.psnr, q.ssim, q.flicker, q.code_usage * 100.0, q.perplexity,
+                "  {name:<10} PSNR {:.2} dB (unquantized {:.2})  SSIM {:.4}  flicker {:.2} levels  code usage {:.1}%  perplexity {:.0}  FID {}  FVD {}",
+                q.psnr, q.psnr_unquantized, q.ssim, q.flicker, q.code_usage * 100.0, q.perplexity,
                 q.fid.map_or("-".into(), |v| format!("{v:.1}")), q.fvd.map_or("-".into(), |v| format!("{v:.1}"))
             );
         }
