@@ -509,9 +509,19 @@ fn tokenizer_md(s: &mut String, r: &AllReport) {
     };
     let files: Vec<String> = tokenizer.iter().map(|(n, q)| format!("{n}: `{}`", q.checkpoint.display())).collect();
     let _ = writeln!(s, "Held-out test clips, reconstruction against the original frames ({}).\n", files.join(", "));
-    let _ = writeln!(s, "| tokenizer | FVD | FID | PSNR (dB) | SSIM | flicker (8-bit levels) | code usage |\n|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "| tokenizer | FVD | FID | PSNR (dB) | PSNR before the codebook (dB) | SSIM | flicker (8-bit levels) | code usage |\n|---|---|---|---|---|---|---|---|");
     for (name, q) in tokenizer {
-        let _ = writeln!(s, "| {name} | {} | {} | {:.2} | {:.4} | {:.2} | {:.1}% |", opt(q.fvd, 1), opt(q.fid, 1), q.psnr, q.ssim, q.flicker, 100.0 * q.code_usage);
+        let _ = writeln!(
+            s,
+            "| {name} | {} | {} | {:.2} | {:.2} | {:.4} | {:.2} | {:.1}% |",
+            opt(q.fvd, 1),
+            opt(q.fid, 1),
+            q.psnr,
+            q.psnr_unquantized,
+            q.ssim,
+            q.flicker,
+            100.0 * q.code_usage
+        );
     }
     if !tokenizer.contains_key("per_frame") {
         let _ = writeln!(s, "\nThe per-frame baseline was not given (`--per-frame-tokenizer`), so its row is missing.");
