@@ -1,9 +1,9 @@
 //! Progress reporting: an indicatif bar on a terminal; on a log file (a `nohup` run)
 //! a plain line every few seconds instead, since indicatif draws nothing there.
 
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
-use std::sync::Mutex;
+use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 pub struct Progress {
@@ -24,7 +24,10 @@ const PLAIN_EVERY: Duration = Duration::from_secs(15);
 impl Progress {
     /// A progress display for `len` items called `unit`.
     pub fn new(len: u64, unit: &'static str) -> Progress {
-        let bar = ProgressBar::new(len);
+        // One MultiProgress for the process: a bar opened while another is live (FID under
+        // an evaluation's clip bar) draws on its own line instead of over it.
+        static BARS: OnceLock<MultiProgress> = OnceLock::new();
+        let bar = BARS.get_or_init(MultiProgress::new).add(ProgressBar::new(len));
         let style = format!("{{elapsed_precise}} [{{bar:40}}] {{pos}}/{{len}} {unit} {{per_sec}} eta {{eta}} {{msg}}");
         if let Ok(s) = ProgressStyle::with_template(&style) {
             bar.set_style(s.progress_chars("=> "));

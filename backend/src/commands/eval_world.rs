@@ -195,17 +195,19 @@ pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImag
     let longest = truth.iter().map(Vec::len).max().unwrap_or(0);
     let lengths = fvd_lengths(shortest, longest, horizons);
     let heads = |clips: &[Vec<RgbImage>], h: Option<usize>| clips.iter().map(|c| c[..h.unwrap_or(c.len())].to_vec()).collect::<Vec<_>>();
-    let n_clips = lengths.len() * (truth.len() + sets.iter().map(|s| s.len()).sum::<usize>());
-    let bar = Progress::new(n_clips as u64, "clips (FVD)");
-    let i3d = dw_metrics::i3d::I3d::load(&nets.i3d, &opts.device)?;
     let mut fvds: Vec<BTreeMap<Option<usize>, f64>> = vec![BTreeMap::new(); sets.len()];
-    for &h in &lengths {
-        let reference = i3d.features(&heads(truth, h), opts.batch, &mut ticker(&bar))?;
-        for (set, out) in sets.iter().zip(&mut fvds) {
-            out.insert(h, dw_metrics::frechet_distance_of(&i3d.features(&heads(set, h), opts.batch, &mut ticker(&bar))?, &reference)?);
+    if !lengths.is_empty() {
+        let n_clips = lengths.len() * (truth.len() + sets.iter().map(|s| s.len()).sum::<usize>());
+        let bar = Progress::new(n_clips as u64, "clips (FVD)");
+        let i3d = dw_metrics::i3d::I3d::load(&nets.i3d, &opts.device)?;
+        for &h in &lengths {
+            let reference = i3d.features(&heads(truth, h), opts.batch, &mut ticker(&bar))?;
+            for (set, out) in sets.iter().zip(&mut fvds) {
+                out.insert(h, dw_metrics::frechet_distance_of(&i3d.features(&heads(set, h), opts.batch, &mut ticker(&bar))?, &reference)?);
+            }
         }
+        bar.finish();
     }
-    bar.finish();
     Ok(fids
         .into_iter()
         .zip(fvds)

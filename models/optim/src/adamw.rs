@@ -19,7 +19,7 @@ pub struct AdamWConfig {
     pub beta1: f64,
     pub beta2: f64,
     pub eps: f64,
-    /// Decoupled weight decay of rank >= 2 parameters.
+    /// Decoupled weight decay of the parameters that decay (see [`AdamW::with_decay`]).
     pub weight_decay: f64,
 }
 

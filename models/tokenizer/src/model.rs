@@ -870,9 +870,11 @@ mod tests {
             assert!(max_diff(&last, &full.i((.., t))?)? < 1e-10, "window ending at {t}");
         }
         // decode_streaming is that sliding decode over a clip, from any frame on.
-        let streamed = m.decode_streaming(&codes, 2)?;
-        assert_eq!(streamed.dims(), &[1, 5, 3, 16, 32]);
-        assert!(max_diff(&streamed, &full.i((.., 2..))?)? < 1e-10);
+        for from in [0, 2] {
+            let streamed = m.decode_streaming(&codes, from)?;
+            assert_eq!(streamed.dims(), &[1, 7 - from, 3, 16, 32]);
+            assert!(max_diff(&streamed, &full.i((.., from..))?)? < 1e-10, "from {from}");
+        }
         assert!(m.decode_streaming(&codes, 7).is_err());
         Ok(())
     }

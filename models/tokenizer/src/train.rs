@@ -157,6 +157,11 @@ struct TrainerState {
     rewarm: Option<Rewarm>,
 }
 
+/// `m/NAME` -> `m.NAME` (likewise `v/`): the moment names of checkpoints before dw-optim.
+fn old_moment_key(key: &str) -> Option<String> {
+    ["m/", "v/"].iter().find_map(|p| key.strip_prefix(p).map(|name| format!("{}.{name}", &p[..1])))
+}
+
 /// AdamW with the schedule's settings: conv / linear weights decay, not norms, biases or
 /// the codebook.
 fn new_optimizer(varmap: &VarMap, train: &TrainConfig) -> Result<AdamW> {
@@ -400,7 +405,7 @@ impl Trainer {
         let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
             .with_context(|| format!("reading {}", dir.join("optimizer.safetensors").display()))?;
         // Checkpoints before dw-optim named the moments `m/NAME`; now `m.NAME`.
-        let moments = moments.into_iter().map(|(k, t)| (k.replacen('/', ".", 1), t)).collect();
+        let moments = moments.into_iter().map(|(k, t)| (old_moment_key(&k).unwrap_or(k), t)).collect();
         tr.opt.load_state(&moments, state.adam_t)?;
         tr.step = state.step;
         tr.usage_ema = state.usage_ema;
@@ -473,6 +478,22 @@ mod tests {
     }
 
     #[test]
+    fn conv_weights_decay_but_not_norms_biases_or_the_codebook() -> Result<()> {
+        let tr = Trainer::new(&TokenizerConfig::tiny(), &tiny_train(), &Device::Cpu)?;
+        let vars = crate::testutil::vars_of(&tr.varmap);
+        assert!(vars.iter().any(|(_, v)| v.rank() == 1) && vars.iter().any(|(k, _)| k == CODEBOOK));
+        for (name, var) in &vars {
+            let want = var.rank() >= 2 && name != CODEBOOK;
+            assert_eq!(tr.opt.decays(name), Some(want), "{name} (rank {})", var.rank());
+        }
+        // Moment names of older checkpoints map onto today's; others stay as they are.
+        assert_eq!(old_moment_key("m/encoder.conv_in.weight").as_deref(), Some("m.encoder.conv_in.weight"));
+        assert_eq!(old_moment_key("v/a/b").as_deref(), Some("v.a/b"));
+        assert_eq!(old_moment_key("m.encoder.conv_in.weight"), None);
+        Ok(())
+    }
+
+    #[test]
     fn warm_start_keeps_the_weights_and_ramps_the_rate() -> Result<()> {
         let cfg = TokenizerConfig::tiny();
         let tc = tiny_train();
@@ -532,9 +553,14 @@ mod tests {
         assert!(old.keys().all(|k| k.starts_with("m/") || k.starts_with("v/")));
         candle_core::safetensors::save(&old, dir.join("optimizer.safetensors"))?;
         let mut old_format = Trainer::resume(&dir, &Device::Cpu)?;
-        assert_eq!(new_format.step(&batches[3])?.loss, old_format.step(&batches[3])?.loss);
-        let (m_new, m_old) = (new_format.opt.moments(CODEBOOK).expect("codebook").0, old_format.opt.moments(CODEBOOK).expect("codebook").0);
-        assert_eq!((m_new - m_old)?.abs()?.sum_all()?.to_scalar::<f32>()?, 0.0);
+        new_format.step(&batches[3])?;
+        old_format.step(&batches[3])?;
+        let (after_new, after_old) = (new_format.opt.state(), old_format.opt.state());
+        assert_eq!(after_new.len(), after_old.len());
+        for (k, t) in &after_new {
+            let d = (t - &after_old[k])?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+            assert_eq!(d, 0.0, "moment {k} differs after resuming the old format");
+        }
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -253,3 +253,23 @@ impl<M: WorldModel> Trainer<M> {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matrices_decay_but_not_norms_biases_or_the_time_bias() -> Result<()> {
+        let varmap = VarMap::new();
+        DrivingWorld::build(&WorldModelConfig::tiny(), seeded_var_builder(&varmap, 0, DType::F32, &Device::Cpu))?;
+        let opt = new_optimizer(&varmap, AdamWConfig::default())?;
+        let vars: Vec<(String, usize)> = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.rank())).collect();
+        assert!(vars.iter().any(|(k, _)| k.ends_with("time_bias")), "the tiny model has a time-bias table");
+        assert!(vars.iter().any(|(_, r)| *r == 1) && vars.iter().any(|(_, r)| *r >= 2));
+        for (name, rank) in &vars {
+            let want = *rank >= 2 && !name.ends_with("time_bias");
+            assert_eq!(opt.decays(name), Some(want), "{name} (rank {rank})");
+        }
+        Ok(())
+    }
+}
