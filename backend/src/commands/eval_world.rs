@@ -184,7 +184,7 @@ pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImag
     if with_fid {
         let bar = Progress::new(n_frames as u64, "frames (FID)");
         let inception = dw_metrics::inception::InceptionV3::load(&nets.inception, &opts.device)?;
-        let reference = inception.features(&frames(truth), opts.batch, &mut ticker(&bar))?;
+        let reference = truth_features(truth, None, FeatureNet::Inception, &bar, || Ok(inception.features(&frames(truth), opts.batch, &mut ticker(&bar))?))?;
         for (set, out) in sets.iter().zip(&mut fids) {
             *out = Some(dw_metrics::frechet_distance_of(&inception.features(&frames(set), opts.batch, &mut ticker(&bar))?, &reference)?);
         }
@@ -201,7 +201,7 @@ pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImag
         let bar = Progress::new(n_clips as u64, "clips (FVD)");
         let i3d = dw_metrics::i3d::I3d::load(&nets.i3d, &opts.device)?;
         for &h in &lengths {
-            let reference = i3d.features(&heads(truth, h), opts.batch, &mut ticker(&bar))?;
+            let reference = truth_features(truth, h, FeatureNet::I3d, &bar, || Ok(i3d.features(&heads(truth, h), opts.batch, &mut ticker(&bar))?))?;
             for (set, out) in sets.iter().zip(&mut fvds) {
                 out.insert(h, dw_metrics::frechet_distance_of(&i3d.features(&heads(set, h), opts.batch, &mut ticker(&bar))?, &reference)?);
             }
@@ -232,6 +232,38 @@ pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImag
 fn fvd_lengths(shortest: usize, longest: usize, horizons: &[usize]) -> Vec<Option<usize>> {
     let whole = (shortest >= 9).then_some(None);
     whole.into_iter().chain(horizons.iter().filter(|&&h| h >= 9 && h <= shortest && h < longest).map(|&h| Some(h))).collect()
+}
+
+/// The network whose features a cached true set holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum FeatureNet {
+    Inception,
+    I3d,
+}
+
+/// Features of a true set, kept for the life of the process: `eval all` scores the model
+/// and then every ablation variant against the same true futures, so each variant's FVD
+/// pass extracts only its own rollouts' features. Keyed by the frames' bytes; a cached set
+/// moves `bar` on by what it would have counted (frames for FID, clips for FVD).
+fn truth_features(truth: &[Vec<RgbImage>], length: Option<usize>, net: FeatureNet, bar: &Progress, compute: impl FnOnce() -> Result<dw_metrics::Features>) -> Result<dw_metrics::Features> {
+    use std::hash::{Hash, Hasher};
+    static CACHE: std::sync::Mutex<BTreeMap<(u64, Option<usize>, FeatureNet), dw_metrics::Features>> = std::sync::Mutex::new(BTreeMap::new());
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    for f in truth.iter().flatten() {
+        (f.width(), f.height(), f.as_raw()).hash(&mut h);
+    }
+    truth.iter().map(Vec::len).collect::<Vec<_>>().hash(&mut h);
+    let key = (h.finish(), length, net);
+    if let Some(f) = CACHE.lock().map_err(|_| anyhow::anyhow!("feature cache poisoned"))?.get(&key) {
+        bar.inc(match net {
+            FeatureNet::Inception => truth.iter().map(Vec::len).sum::<usize>(),
+            FeatureNet::I3d => truth.len(),
+        } as u64);
+        return Ok(f.clone());
+    }
+    let f = compute()?;
+    CACHE.lock().map_err(|_| anyhow::anyhow!("feature cache poisoned"))?.insert(key, f.clone());
+    Ok(f)
 }
 
 /// A metric's `progress(done, total)` callback that moves `bar` on by what is new.
@@ -596,6 +628,24 @@ fn print_report(r: &WorldReport) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn true_features_are_computed_once_per_set() -> Result<()> {
+        let clips = |shade: u8| vec![vec![RgbImage::from_pixel(4, 2, image::Rgb([shade, 0, 0])); 3]; 2];
+        let features = |v: f32| dw_metrics::Features { n: 1, dim: 1, data: vec![v] };
+        let bar = Progress::new(0, "frames");
+        let calls = std::cell::Cell::new(0);
+        let (a, b) = (clips(7), clips(8));
+        let first = truth_features(&a, None, FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(1.0)) })?;
+        let again = truth_features(&a, None, FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(2.0)) })?;
+        assert_eq!((calls.get(), &first, &again), (1, &features(1.0), &features(1.0)), "a second pass over the same frames is cached");
+        // Other frames, another length or another network are other sets.
+        truth_features(&b, None, FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(3.0)) })?;
+        truth_features(&a, Some(2), FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(4.0)) })?;
+        truth_features(&a, None, FeatureNet::I3d, &bar, || { calls.set(calls.get() + 1); Ok(features(5.0)) })?;
+        assert_eq!(calls.get(), 4);
+        Ok(())
+    }
 
     #[test]
     fn fvd_is_taken_at_each_horizon_the_clips_reach() {
