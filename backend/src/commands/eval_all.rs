@@ -127,7 +127,7 @@ fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, Str
 
 /// Planning, FID and the tokenizer floor are run for the model under test, not again for
 /// each ablation variant (Table 3 is FVD, and their tokenizer is the same).
-fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, planning: bool) -> EvalWorldArgs {
+fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, under_test: bool) -> EvalWorldArgs {
     EvalWorldArgs {
         checkpoint,
         data: a.data.clone(),
@@ -136,10 +136,10 @@ fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, plannin
         context: 10,
         frames: plan.world_frames,
         paths: "recorded,straight,left,right,lane,stop".into(),
-        planning,
+        planning: under_test,
         distribution: a.distribution,
-        floor: planning,
-        fid: planning,
+        floor: under_test,
+        fid: under_test,
         motion: a.motion.clone(),
         temperature: 1.0,
         top_k: 0,

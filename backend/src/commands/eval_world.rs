@@ -180,11 +180,12 @@ pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImag
     let nets = opts.paths()?;
     let frames = |clips: &[Vec<RgbImage>]| clips.iter().flatten().cloned().collect::<Vec<_>>();
     let n_frames: usize = std::iter::once(truth).chain(sets.iter().copied()).map(|c| c.iter().map(Vec::len).sum::<usize>()).sum();
+    let truth_key = set_key(truth);
     let mut fids = vec![None; sets.len()];
     if with_fid {
         let bar = Progress::new(n_frames as u64, "frames (FID)");
         let inception = dw_metrics::inception::InceptionV3::load(&nets.inception, &opts.device)?;
-        let reference = truth_features(truth, None, FeatureNet::Inception, &bar, || Ok(inception.features(&frames(truth), opts.batch, &mut ticker(&bar))?))?;
+        let reference = truth_features(truth, truth_key, None, FeatureNet::Inception, &bar, || Ok(inception.features(&frames(truth), opts.batch, &mut ticker(&bar))?))?;
         for (set, out) in sets.iter().zip(&mut fids) {
             *out = Some(dw_metrics::frechet_distance_of(&inception.features(&frames(set), opts.batch, &mut ticker(&bar))?, &reference)?);
         }
@@ -201,7 +202,7 @@ pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImag
         let bar = Progress::new(n_clips as u64, "clips (FVD)");
         let i3d = dw_metrics::i3d::I3d::load(&nets.i3d, &opts.device)?;
         for &h in &lengths {
-            let reference = truth_features(truth, h, FeatureNet::I3d, &bar, || Ok(i3d.features(&heads(truth, h), opts.batch, &mut ticker(&bar))?))?;
+            let reference = truth_features(truth, truth_key, h, FeatureNet::I3d, &bar, || Ok(i3d.features(&heads(truth, h), opts.batch, &mut ticker(&bar))?))?;
             for (set, out) in sets.iter().zip(&mut fvds) {
                 out.insert(h, dw_metrics::frechet_distance_of(&i3d.features(&heads(set, h), opts.batch, &mut ticker(&bar))?, &reference)?);
             }
@@ -243,17 +244,11 @@ enum FeatureNet {
 
 /// Features of a true set, kept for the life of the process: `eval all` scores the model
 /// and then every ablation variant against the same true futures, so each variant's FVD
-/// pass extracts only its own rollouts' features. Keyed by the frames' bytes; a cached set
-/// moves `bar` on by what it would have counted (frames for FID, clips for FVD).
-fn truth_features(truth: &[Vec<RgbImage>], length: Option<usize>, net: FeatureNet, bar: &Progress, compute: impl FnOnce() -> Result<dw_metrics::Features>) -> Result<dw_metrics::Features> {
-    use std::hash::{Hash, Hasher};
+/// pass extracts only its own rollouts' features. `key` is the set's [`set_key`]; a cached
+/// set moves `bar` on by what it would have counted (frames for FID, clips for FVD).
+fn truth_features(truth: &[Vec<RgbImage>], key: u64, length: Option<usize>, net: FeatureNet, bar: &Progress, compute: impl FnOnce() -> Result<dw_metrics::Features>) -> Result<dw_metrics::Features> {
     static CACHE: std::sync::Mutex<BTreeMap<(u64, Option<usize>, FeatureNet), dw_metrics::Features>> = std::sync::Mutex::new(BTreeMap::new());
-    let mut h = std::collections::hash_map::DefaultHasher::new();
-    for f in truth.iter().flatten() {
-        (f.width(), f.height(), f.as_raw()).hash(&mut h);
-    }
-    truth.iter().map(Vec::len).collect::<Vec<_>>().hash(&mut h);
-    let key = (h.finish(), length, net);
+    let key = (key, length, net);
     if let Some(f) = CACHE.lock().map_err(|_| anyhow::anyhow!("feature cache poisoned"))?.get(&key) {
         bar.inc(match net {
             FeatureNet::Inception => truth.iter().map(Vec::len).sum::<usize>(),
@@ -264,6 +259,17 @@ fn truth_features(truth: &[Vec<RgbImage>], length: Option<usize>, net: FeatureNe
     let f = compute()?;
     CACHE.lock().map_err(|_| anyhow::anyhow!("feature cache poisoned"))?.insert(key, f.clone());
     Ok(f)
+}
+
+/// A hash of a set of clips' frames (sizes, pixels and clip lengths).
+fn set_key(clips: &[Vec<RgbImage>]) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    for f in clips.iter().flatten() {
+        (f.width(), f.height(), f.as_raw()).hash(&mut h);
+    }
+    clips.iter().map(Vec::len).collect::<Vec<_>>().hash(&mut h);
+    h.finish()
 }
 
 /// A metric's `progress(done, total)` callback that moves `bar` on by what is new.
@@ -636,13 +642,13 @@ mod tests {
         let bar = Progress::new(0, "frames");
         let calls = std::cell::Cell::new(0);
         let (a, b) = (clips(7), clips(8));
-        let first = truth_features(&a, None, FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(1.0)) })?;
-        let again = truth_features(&a, None, FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(2.0)) })?;
+        let first = truth_features(&a, set_key(&a), None, FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(1.0)) })?;
+        let again = truth_features(&a, set_key(&a), None, FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(2.0)) })?;
         assert_eq!((calls.get(), &first, &again), (1, &features(1.0), &features(1.0)), "a second pass over the same frames is cached");
         // Other frames, another length or another network are other sets.
-        truth_features(&b, None, FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(3.0)) })?;
-        truth_features(&a, Some(2), FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(4.0)) })?;
-        truth_features(&a, None, FeatureNet::I3d, &bar, || { calls.set(calls.get() + 1); Ok(features(5.0)) })?;
+        truth_features(&b, set_key(&b), None, FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(3.0)) })?;
+        truth_features(&a, set_key(&a), Some(2), FeatureNet::Inception, &bar, || { calls.set(calls.get() + 1); Ok(features(4.0)) })?;
+        truth_features(&a, set_key(&a), None, FeatureNet::I3d, &bar, || { calls.set(calls.get() + 1); Ok(features(5.0)) })?;
         assert_eq!(calls.get(), 4);
         Ok(())
     }
