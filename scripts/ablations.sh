@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The paper's Table 3 ablations (and the GPT-2 baseline) at one equal budget, on the token
 # cache of the shipped tokenizer: full, w/o balanced attention, w/o RMS, neither, gpt2.
-# Resumable like scripts/train.sh; each run lands in runs/ablation-<name>/.
+# Resumable like scripts/train.sh; each run lands in runs/ablation-<name>/ and is shipped
+# by scripts/ship_ablation.py.
 #   nohup nice scripts/ablations.sh > runs/ablations.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,11 +16,10 @@ run() {
   local name=$1; shift
   local out="runs/ablation-$name"
   [ -f "$out/world-f16.safetensors" ] || "$BIN" train world --tokens "$TOKENS" --preset small --out "$out" --steps "$STEPS" --resume "$@"
-  # A checkpoint folder (tokenizer + world model) for `eval all --variant` and `serve --variant`.
+  # Shipped as models/weights/ablation/world-NAME.safetensors (with its manifest entry),
+  # which `eval all` reports and `serve --variant NAME=FILE` offers.
   if [ "$name" != gpt2 ]; then
-    mkdir -p "$out/ship"
-    cp "$TOKENIZER" "$out/ship/tokenizer.safetensors"
-    cp "$out/world-f16.safetensors" "$out/ship/world.safetensors"
+    python3 scripts/ship_ablation.py "$name" "$@"
   fi
 }
 run full
@@ -27,5 +27,5 @@ run no-ba --no-balanced-attention
 run no-rms --no-rms
 run neither --no-balanced-attention --no-rms
 run gpt2 --arch gpt2
-echo "all ablations done; the report:"
-echo "  $BIN eval all --data data/world-v1 --out docs/results --per-frame-tokenizer models/weights/ablation/tokenizer-per-frame.safetensors --variant full-1k=runs/ablation-full/ship --variant no-ba=runs/ablation-no-ba/ship --variant no-rms=runs/ablation-no-rms/ship --variant neither=runs/ablation-neither/ship --gpt2 runs/ablation-gpt2/world-f16.safetensors"
+echo "all ablations done; commit models/weights/ablation/ and models/weights/manifest.json, then the report:"
+echo "  $BIN eval all --data data/world-v1 --out docs/results --gpt2 runs/ablation-gpt2/world-f16.safetensors"

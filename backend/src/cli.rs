@@ -57,8 +57,9 @@ pub struct GenerateArgs {
     /// (`DIR/`: numbered PNGs of the generated frames). A JSON sidecar goes next to it.
     #[arg(long)]
     pub out: std::path::PathBuf,
-    /// Checkpoint folder (tokenizer.safetensors + world.safetensors); default: the shipped
-    /// weights in models/weights/, else the tiny random model.
+    /// Checkpoint folder (tokenizer.safetensors + world.safetensors), or a world model's
+    /// weights alone (run with the shipped tokenizer); default: the shipped weights in
+    /// models/weights/, else the tiny random model.
     #[arg(long)]
     pub checkpoint: Option<std::path::PathBuf>,
     /// Context frames (default: 10, at most the model's window).
@@ -142,8 +143,8 @@ pub struct EvalSetupArgs {
 
 #[derive(Debug, Args)]
 pub struct EvalWorldArgs {
-    /// Checkpoint folder (tokenizer + world model; default: the shipped weights, else the
-    /// tiny random model).
+    /// Checkpoint folder (tokenizer + world model), or a world model's weights alone (run
+    /// with the shipped tokenizer); default: the shipped weights, else the tiny random model.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Dataset folder whose held-out clips give the contexts.
@@ -311,7 +312,8 @@ pub struct EvalAllArgs {
     /// A few clips per table (minutes): smoke-test numbers, marked as such in the report.
     #[arg(long)]
     pub quick: bool,
-    /// Checkpoint folder (default: the shipped weights, else the tiny random model).
+    /// Checkpoint folder, or a world model's weights alone (default: the shipped weights,
+    /// else the tiny random model).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Sections to run, comma-separated (default all): tokenizer, world, ablation,
@@ -321,13 +323,17 @@ pub struct EvalAllArgs {
     /// Tokenizer weights for Table 1 (default: the checkpoint's, else the shipped one).
     #[arg(long)]
     pub tokenizer: Option<PathBuf>,
-    /// Per-frame tokenizer weights (`train tokenizer --no-temporal`) for Table 1.
+    /// Per-frame tokenizer weights (`train tokenizer --no-temporal`) for Table 1 (default:
+    /// the shipped models/weights/ablation/tokenizer-per-frame.safetensors, if there).
     #[arg(long)]
     pub per_frame_tokenizer: Option<PathBuf>,
-    /// Ablation checkpoint folders for Table 3, `NAME=DIR` (repeat).
+    /// Ablation variants for Table 3, `NAME=PATH` (repeat): a checkpoint folder or a world
+    /// model's weights (run with the shipped tokenizer). Default: the shipped ones,
+    /// models/weights/ablation/world-{full,no-ba,no-rms,neither}.safetensors.
     #[arg(long)]
     pub variant: Vec<String>,
-    /// GPT-2 baseline weights (`train world --arch gpt2`) for the attention-dilution table.
+    /// GPT-2 baseline weights (`train world --arch gpt2`) for the attention-dilution table
+    /// (default: the shipped models/weights/gpt2.safetensors, if there).
     #[arg(long)]
     pub gpt2: Option<PathBuf>,
     /// Motion-estimator weights.

@@ -261,6 +261,16 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
     let o = dw(&["generate", "--seed", "3", "--path", &p("gen.json"), "--frames", "6", "--context", "4", "--sampling-seed", "2", "--out", &again]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(std::fs::read(&again).unwrap(), bytes);
+    // The shipped world model given as a file runs with the shipped tokenizer: the same run.
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights");
+    if dw_pipeline::files_exist(std::path::Path::new(shipped)) {
+        let file = format!("{shipped}/world.safetensors");
+        let o = dw(&["generate", "--checkpoint", &file, "--seed", "3", "--path", "left", "--frames", "6", "--context", "4", "--sampling-seed", "2", "--out", &again]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(std::fs::read(&again).unwrap(), bytes);
+        let side2: serde_json::Value = serde_json::from_slice(&std::fs::read(p("again.json")).unwrap()).unwrap();
+        assert_eq!(side2["checkpoint"], side["checkpoint"]);
+    }
 
     // MP4 with ffmpeg on the machine (CI installs it), else a message saying how to get it.
     let mp4 = p("clip.mp4");
@@ -297,6 +307,7 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
     let o_gif = p("o.gif");
     let base = |extra: &[&str]| -> Vec<String> { ["generate", "--frames", "3", "--out", o_gif.as_str()].iter().chain(extra).map(|s| s.to_string()).collect() };
     let bad_dir = bad.to_str().unwrap().to_string();
+    let bad_world = bad.join("world.safetensors").to_str().unwrap().to_string();
     let own = |args: &[&str]| -> Vec<String> { args.iter().map(|s| s.to_string()).collect() };
     let cases: Vec<(Vec<String>, &str)> = vec![
         (base(&["--path", &nan]), "NaN and Infinity are not JSON"),
@@ -307,6 +318,7 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
         (base(&["--speed", "500"]), "--speed must be in 0..=60"),
         (base(&["--checkpoint", &bad_dir]), "4x8 grid of image tokens per frame, but the world model"),
         (base(&["--checkpoint", "/nonexistent/weights"]), "does not exist"),
+        (base(&["--checkpoint", &bad_world]), "a world-model file runs with the shipped tokenizer"),
         (base(&["--context", "99"]), "--context must be in 1..=15"),
         (own(&["generate", "--frames", "641", "--out", &o_gif]), "--frames must be in 1..=640"),
     ];
@@ -393,6 +405,12 @@ fn eval_all_quick_writes_every_table() {
     let windows = r["drift"]["windows"].as_array().unwrap();
     assert_eq!(windows.len(), 2);
     assert!(windows.iter().all(|w| w["psnr"].as_f64().unwrap() > 0.0), "{windows:?}");
+    // Without --variant, the shipped ablation variants are Table 3's rows.
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation");
+    for name in ["full", "no-ba", "no-rms", "neither"] {
+        let there = std::path::Path::new(&format!("{shipped}/world-{name}.safetensors")).is_file();
+        assert_eq!(r["ablation"][name].is_object(), there, "{name}: {}", r["ablation"]);
+    }
     let series = r["dilution"]["series"].as_object().unwrap();
     let first = |name: &str| series[name][0]["share"].as_f64().unwrap();
     assert!(first("with BA (as trained)") > first("without BA (switched at inference)"), "{series:?}");

@@ -114,6 +114,25 @@ struct AllReport {
     commands: Vec<String>,
 }
 
+/// Table 3's variants as shipped, `ablation/world-NAME.safetensors` in the weights folder:
+/// world models alone, trained at one budget on the shipped tokenizer's token cache.
+const SHIPPED_VARIANTS: [&str; 4] = ["full", "no-ba", "no-rms", "neither"];
+/// Table 1's per-frame tokenizer as shipped.
+const SHIPPED_PER_FRAME_TOKENIZER: &str = "ablation/tokenizer-per-frame.safetensors";
+/// The trained GPT-2 baseline as shipped (also what `serve` shows).
+const SHIPPED_GPT2: &str = "gpt2.safetensors";
+
+/// A file of the shipped weights folder, if it is there.
+fn shipped_file(name: &str) -> Option<PathBuf> {
+    Some(crate::server::default_weights_dir().join(name)).filter(|p| p.is_file())
+}
+
+/// The shipped ablation variants that are there, by name: the variants `eval all` reports
+/// when no `--variant` is given.
+fn shipped_variants() -> Vec<(String, PathBuf)> {
+    SHIPPED_VARIANTS.iter().filter_map(|n| shipped_file(&format!("ablation/world-{n}.safetensors")).map(|f| (n.to_string(), f))).collect()
+}
+
 /// The model the report is about: `--checkpoint`, else the shipped weights, else tiny random.
 /// The model under test, its folder (None for the tiny model) and a name for the report.
 fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, String)> {
@@ -252,17 +271,29 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         ensure!(SECTIONS.contains(&s.as_str()), "--sections: unknown section `{s}` (known: {})", SECTIONS.join(", "));
     }
     let on = |name: &str| sections.iter().any(|s| s == name);
+    // The command as given, before the shipped defaults fill in.
+    let mut commands = vec![reproduce(&a)];
     // Bad variants fail before any work is done.
     let mut variants = Vec::new();
     for v in &a.variant {
         let (name, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected NAME=DIR"))?;
         ensure!(!name.is_empty() && name != "model" && name != FLOOR_ROW, "--variant `{v}`: the name must be non-empty and neither `model` nor `{FLOOR_ROW}`");
-        let p = Pipeline::load(dir, &Device::Cpu).with_context(|| format!("--variant {v}"))?;
+        let p = crate::server::load_checkpoint(Path::new(dir)).with_context(|| format!("--variant {v}"))?;
         variants.push((name.to_string(), PathBuf::from(dir), p));
     }
+    if a.variant.is_empty() {
+        for (name, file) in shipped_variants() {
+            let p = crate::server::load_checkpoint(&file).with_context(|| format!("the shipped ablation variant {}", file.display()))?;
+            variants.push((name, file, p));
+        }
+    }
+    let a = EvalAllArgs {
+        per_frame_tokenizer: a.per_frame_tokenizer.clone().or_else(|| shipped_file(SHIPPED_PER_FRAME_TOKENIZER)),
+        gpt2: a.gpt2.clone().or_else(|| shipped_file(SHIPPED_GPT2)),
+        ..a
+    };
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let (pipe, model_dir, model_name) = pipeline(a.checkpoint.as_deref())?;
-    let mut commands = vec![reproduce(&a)];
 
     let tokenizer = match on("tokenizer") {
         true => {
@@ -584,6 +615,24 @@ fn world_md(s: &mut String, r: &AllReport) {
     let _ = writeln!(s);
 }
 
+/// The paper's Table 3 ordering, best (lowest FVD) first.
+const PAPER_ORDER: [&str; 4] = ["full", "no-rms", "no-ba", "neither"];
+
+/// Whether the four variants rank at horizon `h` as in the paper, in words; None unless
+/// all four have an FVD there.
+fn ordering_verdict(ablation: &BTreeMap<String, BTreeMap<String, f64>>, h: usize) -> Option<String> {
+    let mut ranked: Vec<(&str, f64)> = PAPER_ORDER.iter().map(|n| Some((*n, *ablation.get(*n)?.get(&h.to_string())?))).collect::<Option<_>>()?;
+    ranked.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let order: Vec<&str> = ranked.iter().map(|r| r.0).collect();
+    let paper = PAPER_ORDER.join(" < ");
+    Some(if order == PAPER_ORDER {
+        format!("{} (the paper's order)", order.join(" < "))
+    } else {
+        let best = if order[0] == "full" { "full is still best" } else { "full is not best" };
+        format!("{}; the paper has {paper} ({best})", order.join(" < "))
+    })
+}
+
 fn ablation_md(s: &mut String, r: &AllReport) {
     let _ = writeln!(s, "## 4. Ablation (paper Table 3): FVD by horizon\n");
     let Some(ablation) = &r.ablation else {
@@ -596,9 +645,14 @@ fn ablation_md(s: &mut String, r: &AllReport) {
         let cells: Vec<String> = FVD_HORIZONS.iter().map(|h| opt(at.get(&h.to_string()).copied(), 1)).collect();
         let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
     }
-    let _ = writeln!(s, "\n`model` is the model under test; `{FLOOR_ROW}` is the tokenizer's reconstructions of the same true futures (what a perfect world model would score); the other rows are `--variant` checkpoints (`scripts/ablations.sh` trains full / no-ba / no-rms / neither at one equal budget, so compare those rows with each other).");
+    let _ = writeln!(s, "\n`model` is the model under test; `{FLOOR_ROW}` is the tokenizer's reconstructions of the same true futures (what a perfect world model would score); the other rows are the ablation variants (`--variant`, else the shipped `models/weights/ablation/world-*.safetensors`; `scripts/ablations.sh` trains full / no-ba / no-rms / neither at one equal budget, so compare those rows with each other).");
     if !ablation.keys().any(|k| k != "model" && k != FLOOR_ROW) {
-        let _ = writeln!(s, "No ablation checkpoints were given (`--variant NAME=DIR`).");
+        let _ = writeln!(s, "No ablation variants were given (`--variant NAME=DIR`) or shipped.");
+    }
+    for h in FVD_HORIZONS {
+        if let Some(line) = ordering_verdict(ablation, h) {
+            let _ = writeln!(s, "- FVD {h}f: {line}");
+        }
     }
     if !ablation.contains_key("model") {
         let _ = writeln!(s, "The `world` section was not run, so the model under test has no row.");
@@ -671,4 +725,26 @@ fn drift_md(s: &mut String, r: &AllReport) {
         let _ = writeln!(s, "| {}-{} | {:.2} | {} | {} |", w.first, w.last, w.psnr, opt(w.fid, 1), opt(w.fvd, 1));
     }
     let _ = writeln!(s, "\n![drift PSNR](drift_psnr.png){}", if d.windows.iter().any(|w| w.fid.is_some()) { " ![drift FID/FVD](drift_fid_fvd.png)" } else { "" });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table(rows: &[(&str, f64)]) -> BTreeMap<String, BTreeMap<String, f64>> {
+        rows.iter().map(|(n, f)| (n.to_string(), BTreeMap::from([("10".to_string(), *f)]))).collect()
+    }
+
+    #[test]
+    fn the_ordering_verdict_compares_with_the_paper() {
+        let paper = table(&[("full", 1.0), ("no-rms", 2.0), ("no-ba", 3.0), ("neither", 4.0), ("model", 0.5)]);
+        assert_eq!(ordering_verdict(&paper, 10).unwrap(), "full < no-rms < no-ba < neither (the paper's order)");
+        let swapped = table(&[("full", 1.0), ("no-rms", 3.0), ("no-ba", 2.0), ("neither", 4.0)]);
+        assert_eq!(ordering_verdict(&swapped, 10).unwrap(), "full < no-ba < no-rms < neither; the paper has full < no-rms < no-ba < neither (full is still best)");
+        let lost = table(&[("full", 5.0), ("no-rms", 3.0), ("no-ba", 2.0), ("neither", 4.0)]);
+        assert!(ordering_verdict(&lost, 10).unwrap().ends_with("(full is not best)"));
+        // A missing variant or horizon: no verdict.
+        assert!(ordering_verdict(&table(&[("full", 1.0), ("no-ba", 2.0), ("neither", 3.0)]), 10).is_none());
+        assert!(ordering_verdict(&paper, 25).is_none());
+    }
 }

@@ -52,13 +52,14 @@ pub struct ServeArgs {
     /// Address to listen on (port 0 picks a free port; the chosen address is printed).
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: String,
-    /// World-model checkpoint folder (tokenizer.safetensors + world.safetensors). Without
-    /// it: the shipped weights in models/weights/ when both files are there, else the tiny
+    /// World-model checkpoint folder (tokenizer.safetensors + world.safetensors), or a world
+    /// model's weights alone (run with the shipped tokenizer). Without it: the shipped weights in models/weights/ when both files are there, else the tiny
     /// random model. The ground-truth renderer is always offered too.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// More world models to offer beside the default, as `ID=DIR` (repeatable): model
-    /// variants (e.g. `no-ba=runs/world-noba/export`) for comparisons and user studies.
+    /// More world models to offer beside the default, as `ID=PATH` (repeatable; a folder
+    /// or a world model's weights, as --checkpoint): model variants (e.g.
+    /// `no-ba=models/weights/ablation/world-no-ba.safetensors`) for comparisons and user studies.
     #[arg(long = "variant", value_name = "ID=DIR")]
     pub variants: Vec<String>,
     /// A trained GPT-2 baseline (`train world --arch gpt2`) whose full attention matrix the
@@ -230,17 +231,30 @@ pub fn default_weights_dir() -> PathBuf {
     }
 }
 
-/// The pipeline of the default world model: `checkpoint` if given, else the shipped
-/// weights when both files exist, else the tiny random model (seed 0); with the folder it
-/// was loaded from (None for the tiny model).
+/// A checkpoint: a folder (tokenizer.safetensors + world.safetensors), or a world model's
+/// weights alone (an ablation variant), which run with the shipped tokenizer, the one
+/// whose token cache they were trained on.
+pub fn load_checkpoint(path: &Path) -> Result<dw_pipeline::Pipeline> {
+    let cpu = candle_core::Device::Cpu;
+    if path.is_file() {
+        let tokenizer = default_weights_dir().join(dw_pipeline::TOKENIZER_FILE);
+        dw_pipeline::Pipeline::load_files(&tokenizer, path, &cpu).context("a world-model file runs with the shipped tokenizer")
+    } else {
+        dw_pipeline::Pipeline::load(path, &cpu)
+    }
+}
+
+/// The pipeline of the default world model: `checkpoint` if given (see
+/// [`load_checkpoint`]), else the shipped weights when both files exist, else the tiny
+/// random model (seed 0); with the path it was loaded from (None for the tiny model).
 pub fn default_pipeline(checkpoint: Option<&Path>) -> Result<(dw_pipeline::Pipeline, Option<PathBuf>)> {
-    let load = |dir: &Path| dw_pipeline::Pipeline::load(dir, &candle_core::Device::Cpu);
     match checkpoint {
-        Some(dir) => Ok((load(dir).with_context(|| format!("--checkpoint {}", dir.display()))?, Some(dir.to_path_buf()))),
+        Some(path) => Ok((load_checkpoint(path).with_context(|| format!("--checkpoint {}", path.display()))?, Some(path.to_path_buf()))),
         None => {
             let shipped = default_weights_dir();
             if dw_pipeline::files_exist(&shipped) {
-                Ok((load(&shipped).with_context(|| format!("the shipped weights in {}", shipped.display()))?, Some(shipped)))
+                let p = dw_pipeline::Pipeline::load(&shipped, &candle_core::Device::Cpu).with_context(|| format!("the shipped weights in {}", shipped.display()))?;
+                Ok((p, Some(shipped)))
             } else {
                 Ok((dw_pipeline::Pipeline::tiny_random(0).context("cannot build the tiny random model")?, None))
             }
@@ -275,7 +289,7 @@ pub fn load_generators(a: &ServeArgs, camera: &dw_world::Camera, limits: &Limits
         let (id, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected ID=DIR"))?;
         let ok = !id.is_empty() && id.len() <= 40 && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
         anyhow::ensure!(ok, "--variant `{v}`: the id must be 1-40 letters, digits, '-' or '_'");
-        let pipeline = dw_pipeline::Pipeline::load(dir, &candle_core::Device::Cpu).with_context(|| format!("--variant {id}={dir}"))?;
+        let pipeline = load_checkpoint(Path::new(dir)).with_context(|| format!("--variant {id}={dir}"))?;
         out.push(Arc::new(ModelGenerator::new(id, pipeline, limits.max_frames)));
     }
     out.push(Arc::new(GroundTruth::new(camera.clone(), limits.max_frames)?));

@@ -80,6 +80,10 @@ impl ModelGenerator {
                 let step = info.world_step.map_or(String::new(), |s| format!(", {s} training steps"));
                 ("DrivingWorld".to_string(), format!("{}Trained world model from {}: {size}{step}.", shown.unwrap_or_default(), dir.display()))
             }
+            PipelineSource::Files { tokenizer, world } => {
+                let step = info.world_step.map_or(String::new(), |s| format!(", {s} training steps"));
+                ("DrivingWorld".to_string(), format!("Trained world model {} with the tokenizer {}: {size}{step}.", world.display(), tokenizer.display()))
+            }
         };
         ModelGenerator { id: id.to_string(), name, description, pipeline, max_frames: max_frames.max(1), gpt2: OnceLock::new() }
     }

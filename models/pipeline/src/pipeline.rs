@@ -32,6 +32,9 @@ const ENCODE_CHUNK: usize = 16;
 pub enum PipelineSource {
     /// A checkpoint folder.
     Folder { dir: PathBuf },
+    /// A world model's weights paired with a tokenizer's from elsewhere (an ablation
+    /// variant trained on the shipped tokenizer's token cache).
+    Files { tokenizer: PathBuf, world: PathBuf },
     /// Random weights from a seed ([`Pipeline::tiny_random`]).
     TinyRandom { seed: u64 },
 }
@@ -43,9 +46,9 @@ pub struct PipelineInfo {
     /// Hex SHA-256 naming the weights: of the two files' hashes for a folder, of the
     /// configs and seed for a random pipeline. Same weights, same hash.
     pub hash: String,
-    /// Hex SHA-256 of `tokenizer.safetensors` (folders only).
+    /// Hex SHA-256 of the tokenizer weights (loaded pipelines only).
     pub tokenizer_sha256: Option<String>,
-    /// Hex SHA-256 of `world.safetensors` (folders only).
+    /// Hex SHA-256 of the world-model weights (loaded pipelines only).
     pub world_sha256: Option<String>,
     /// Training steps behind the world model (from its metadata).
     pub world_step: Option<usize>,
@@ -167,23 +170,34 @@ impl Pipeline {
         for (p, what) in [(&tok_path, "dw-tokenizer weights"), (&world_path, "dw-worldmodel weights")] {
             ensure!(p.is_file(), "{} is missing: a checkpoint folder holds {TOKENIZER_FILE} and {WORLD_FILE} ({what})", p.display());
         }
-        let tokenizer = dw_tokenizer::load_with_stored_config(&tok_path, device)
+        let mut p = Self::load_files(&tok_path, &world_path, device)?;
+        p.info.source = PipelineSource::Folder { dir: dir.to_path_buf() };
+        p.info.manifest = std::fs::read(dir.join(MANIFEST_FILE)).ok().and_then(|b| serde_json::from_slice(&b).ok());
+        Ok(p)
+    }
+
+    /// Loads tokenizer and world-model weights from two files (e.g. an ablation variant's
+    /// world model with the tokenizer whose token cache it was trained on), checked as
+    /// [`Pipeline::load`] checks a folder. The hash is a folder's with the same two files.
+    pub fn load_files(tok_path: &Path, world_path: &Path, device: &Device) -> Result<Self> {
+        for (p, what) in [(tok_path, "dw-tokenizer weights"), (world_path, "dw-worldmodel weights")] {
+            ensure!(p.is_file(), "{} ({what}) does not exist", p.display());
+        }
+        let tokenizer = dw_tokenizer::load_with_stored_config(tok_path, device)
             .with_context(|| format!("cannot load the tokenizer {}", tok_path.display()))?;
-        let meta = dw_worldmodel::read_meta(&world_path).with_context(|| format!("cannot load the world model {}", world_path.display()))?;
-        let world: DrivingWorld = dw_worldmodel::load_model(&world_path, device)
+        let meta = dw_worldmodel::read_meta(world_path).with_context(|| format!("cannot load the world model {}", world_path.display()))?;
+        let world: DrivingWorld = dw_worldmodel::load_model(world_path, device)
             .with_context(|| format!("cannot load the world model {}", world_path.display()))?;
         let poses = PoseTokenizer::new(PoseTokenizerConfig::default())?;
-        check_compatible(tokenizer.config(), world.config(), &poses, Some((&tok_path, &world_path)))?;
-        let (tok_sha, world_sha) = (file_sha256(&tok_path)?, file_sha256(&world_path)?);
-        let manifest_path = dir.join(MANIFEST_FILE);
-        let manifest = std::fs::read(&manifest_path).ok().and_then(|b| serde_json::from_slice(&b).ok());
+        check_compatible(tokenizer.config(), world.config(), &poses, Some((tok_path, world_path)))?;
+        let (tok_sha, world_sha) = (file_sha256(tok_path)?, file_sha256(world_path)?);
         let info = PipelineInfo {
-            source: PipelineSource::Folder { dir: dir.to_path_buf() },
+            source: PipelineSource::Files { tokenizer: tok_path.to_path_buf(), world: world_path.to_path_buf() },
             hash: sha256_hex(format!("dw-pipeline/1\n{tok_sha}\n{world_sha}\n").as_bytes()),
             tokenizer_sha256: Some(tok_sha),
             world_sha256: Some(world_sha),
             world_step: Some(meta.step),
-            manifest,
+            manifest: None,
             tokenizer: tokenizer.config().clone(),
             world: world.config().clone(),
             world_params: world.config().param_count().total,

@@ -8,7 +8,7 @@ use dw_data::{Pose, PoseTokenizer, PoseTokenizerConfig};
 use image::RgbImage;
 
 use crate::{
-    tiny_tokenizer_config, tiny_world_config, write_random_checkpoint, AttentionKind, AttentionRequest, BranchPlan, Head, Pipeline,
+    tiny_tokenizer_config, tiny_world_config, write_random_checkpoint, AttentionKind, AttentionRequest, BranchPlan, Head, Pipeline, PipelineSource,
     RolloutSettings, SamplerConfig, StepOutput,
 };
 
@@ -234,6 +234,17 @@ fn loading_checks_every_part_against_the_others_and_names_both_numbers() {
     let other = dir.path().join("other");
     write_random_checkpoint(&other, &tok, &world, 6).unwrap();
     assert_ne!(Pipeline::load(&other, &Device::Cpu).unwrap().hash(), a.hash());
+    // Two files from different places: one folder's tokenizer with another's world model.
+    let (t, w) = (good.join(crate::TOKENIZER_FILE), other.join(crate::WORLD_FILE));
+    let mixed = Pipeline::load_files(&t, &w, &Device::Cpu).unwrap();
+    assert_eq!(mixed.info().source, PipelineSource::Files { tokenizer: t.clone(), world: w.clone() });
+    assert_eq!(mixed.info().tokenizer_sha256, a.info().tokenizer_sha256);
+    assert_eq!(mixed.info().world_sha256, Pipeline::load(&other, &Device::Cpu).unwrap().info().world_sha256);
+    // The same two files are the same pipeline, wherever they lie.
+    let same = Pipeline::load_files(&t, &good.join(crate::WORLD_FILE), &Device::Cpu).unwrap();
+    assert_eq!(same.hash(), a.hash());
+    let e = format!("{:#}", Pipeline::load_files(&t, &dir.path().join("nowhere.safetensors"), &Device::Cpu).unwrap_err());
+    assert!(e.contains("nowhere.safetensors (dw-worldmodel weights) does not exist"), "{e}");
     // A loaded pipeline generates.
     let (f, poses) = context(&a, 3);
     let ctx = a.tokenize_context(&f, &poses).unwrap();

@@ -1,0 +1,64 @@
+//! The shipped weights are what the manifest says they are, and each one loads for what
+//! it is for: every file in models/weights/ has a manifest entry whose sha256 matches it,
+//! and every world model runs with the shipped tokenizer (as `eval all` and `serve
+//! --variant` run the ablation variants).
+
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+
+fn weights() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/weights")
+}
+
+/// Every `.safetensors` under `dir`, as paths relative to `root`.
+fn safetensors(root: &Path, dir: &Path, out: &mut Vec<String>) {
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            safetensors(root, &p, out);
+        } else if p.extension().is_some_and(|x| x == "safetensors") {
+            out.push(p.strip_prefix(root).unwrap().to_string_lossy().replace('\\', "/"));
+        }
+    }
+}
+
+#[test]
+fn every_shipped_file_has_a_manifest_entry_that_matches_it() {
+    let root = weights();
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(root.join("manifest.json")).unwrap()).unwrap();
+    let mut files = Vec::new();
+    safetensors(&root, &root, &mut files);
+    assert!(!files.is_empty(), "no shipped weights in {}", root.display());
+    for f in &files {
+        let entry = &manifest[f.as_str()];
+        assert!(entry.is_object(), "{f} has no entry in manifest.json");
+        assert!(entry["what"].is_string() && entry["command"].is_string(), "{f}: the entry says what it is and how it was made");
+        if let Some(want) = entry["sha256"].as_str() {
+            let got = format!("{:x}", Sha256::digest(std::fs::read(root.join(f)).unwrap()));
+            assert_eq!(got, want, "{f}: the file is not the one the manifest describes");
+        }
+        let mb = std::fs::metadata(root.join(f)).unwrap().len() as f64 / 1e6;
+        assert!(mb < 40.0, "{f} is {mb:.1} MB: shipped files stay under 40 MB");
+    }
+    for name in manifest.as_object().unwrap().keys() {
+        assert!(files.contains(name), "manifest.json describes {name}, which is not shipped");
+    }
+}
+
+#[test]
+fn every_shipped_world_model_runs_with_the_shipped_tokenizer() {
+    let root = weights();
+    if !dw_pipeline::files_exist(&root) {
+        eprintln!("no trained weights shipped: nothing to check");
+        return;
+    }
+    let folder = drivingworld::load_checkpoint(&root).unwrap();
+    let mut files = Vec::new();
+    safetensors(&root, &root, &mut files);
+    for f in files.iter().filter(|f| f.starts_with("ablation/world-")) {
+        let p = drivingworld::load_checkpoint(&root.join(f)).unwrap_or_else(|e| panic!("{f}: {e:#}"));
+        assert_eq!(p.info().tokenizer_sha256, folder.info().tokenizer_sha256, "{f}");
+    }
+    // The shipped folder's world model alone is the same pipeline as the folder.
+    assert_eq!(drivingworld::load_checkpoint(&root.join(dw_pipeline::WORLD_FILE)).unwrap().hash(), folder.hash());
+}
