@@ -379,6 +379,10 @@ pub struct EvalTokenizerArgs {
     /// networks, fetched on first use).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub distribution: bool,
+    /// Also write DIR/NAME.png per checkpoint: the first clip's frames over their
+    /// reconstructions over the error (x 4), to see where the tokenizer loses detail.
+    #[arg(long, value_name = "DIR")]
+    pub save: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,

@@ -145,6 +145,14 @@ fn tokenize_then_train_world_model_and_resume() {
     let o = warm(&p("tok-warm2"), "small");
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("not a small tokenizer"), "{}", stderr(&o));
+    // Its quality, with a picture of where it loses detail: frames over reconstructions
+    // over the error, one column per frame.
+    let o = dw(&["eval", "tokenizer", "--checkpoint", &format!("t={weights}"), "--data", &ds, "--clips", "2", "--frames", "4", "--distribution", "false", "--save", &p("viz"), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let q: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let bands: Vec<f64> = q["variants"]["t"]["psnr_bands"].as_array().unwrap().iter().map(|b| b.as_f64().unwrap()).collect();
+    assert!(bands.len() == 3 && bands.iter().all(|b| b.is_finite() && *b > 0.0), "{q}");
+    assert_eq!(image_size(&dir.path().join("viz/t.png")), (4 * 32, 3 * 16));
     let o = dw(&["data", "tokenize", "--data", &ds, "--tokenizer", &weights, "--out", &cache, "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let rep: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -382,7 +390,7 @@ fn eval_all_quick_writes_every_table() {
     for part in ["Tokenizer (paper Table 1)", "Controllability", "Planning (paper Table 2)", "Ablation (paper Table 3)", "Compute per generated frame", "Attention dilution", "Long rollouts", "quick mode"] {
         assert!(md.contains(part), "report lacks `{part}`:\n{md}");
     }
-    for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png", "drift_psnr.png"] {
+    for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png", "drift_psnr.png", "tokenizer_temporal.png", "tokenizer_per_frame.png"] {
         assert!(image::open(out.join(png)).is_ok(), "{png}");
     }
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();

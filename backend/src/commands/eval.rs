@@ -6,11 +6,12 @@ use super::train::open_split;
 use crate::cli::{EvalCommand, EvalTokenizerArgs};
 use crate::progress::Progress;
 use anyhow::{bail, Context, Result};
-use candle_core::{Device, Tensor};
+use candle_core::{Device, Tensor, D};
+use image::{Rgb, RgbImage};
 use dw_tokenizer::{load_with_stored_config, psnr, ssim, CodeUsage, VideoTokenizer};
 use serde::Serialize;
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 pub fn run(cmd: EvalCommand) -> Result<()> {
     match cmd {
@@ -40,6 +41,9 @@ pub struct TokenizerQuality {
     /// The same decoded from the encoder's latents before the codebook: the gap to `psnr`
     /// is what quantization costs, the rest is the autoencoder's.
     pub psnr_unquantized: f64,
+    /// Mean PSNR of the top, middle and bottom third of each frame (sky and horizon, the
+    /// middle distance, the road near the car): where the error lies.
+    pub psnr_bands: [f64; 3],
     /// Mean SSIM (11x11 Gaussian window, sigma 1.5).
     pub ssim: f64,
     /// Mean |(r_t - r_{t-1}) - (x_t - x_{t-1})| in 8-bit levels: how much the
@@ -53,6 +57,9 @@ pub struct TokenizerQuality {
     /// FVD of the reconstructed clips against the originals (Kinetics-400 I3D; clips of
     /// at least 9 frames).
     pub fvd: Option<f64>,
+    /// The first clip: its frames and their reconstructions (for `--save`).
+    #[serde(skip)]
+    pub first_clip: Option<(Vec<RgbImage>, Vec<RgbImage>)>,
 }
 
 #[derive(Debug, Serialize)]
@@ -80,6 +87,8 @@ fn flicker(recon: &Tensor, orig: &Tensor) -> Result<f64> {
 pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::SplitReader, clips: usize, frames: usize, distribution: bool, device: &Device, bar: &Progress) -> Result<TokenizerQuality> {
     let mut usage = CodeUsage::new(model.config().codebook_size);
     let (mut p, mut pu, mut s, mut f) = (0.0, 0.0, 0.0, 0.0);
+    let mut bands = [0.0; 3];
+    let mut first_clip = None;
     let (mut originals, mut recons) = (Vec::new(), Vec::new());
     for c in 0..clips {
         let clip = split.read_window(c, 0, frames)?;
@@ -88,6 +97,15 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
         let recon = model.decode_codes(&enc.codes)?.clamp(-1.0, 1.0)?;
         usage.add(&enc.codes)?;
         p += psnr(&recon, &x)?;
+        let h = x.dim(D::Minus2)?;
+        for (k, band) in bands.iter_mut().enumerate() {
+            let (from, to) = (k * h / 3, (k + 1) * h / 3);
+            let part = |t: &Tensor| t.narrow(D::Minus2, from, to - from)?.contiguous();
+            *band += psnr(&part(&recon)?, &part(&x)?)?;
+        }
+        if c == 0 {
+            first_clip = Some((clip.frames.clone(), dw_pipeline::tensor_to_frames(&recon.squeeze(0)?)?));
+        }
         pu += psnr(&model.decode_vectors(&enc.latents)?.clamp(-1.0, 1.0)?, &x)?;
         s += ssim(&recon, &x, 11, 1.5)?.to_scalar::<f32>()? as f64;
         f += flicker(&recon, &x)?;
@@ -112,11 +130,49 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
         temporal: model.config().temporal,
         psnr: p / n,
         psnr_unquantized: pu / n,
+        psnr_bands: bands.map(|b| b / n),
+        first_clip,
         ssim: s / n,
         flicker: f / n,
         code_usage: usage.usage_fraction(),
         perplexity: usage.perplexity(),
     })
+}
+
+/// Frames of the montage `--save` writes: enough to see flicker, few enough to look at.
+const MONTAGE_FRAMES: usize = 8;
+
+/// Original frames over their reconstructions over the error (|difference| x 4, grey),
+/// one column per frame.
+fn montage(originals: &[RgbImage], recons: &[RgbImage]) -> RgbImage {
+    let n = originals.len().min(recons.len()).min(MONTAGE_FRAMES);
+    let (w, h) = originals.first().map_or((0, 0), |f| f.dimensions());
+    let mut out = RgbImage::new(w * n as u32, h * 3);
+    for (k, (o, r)) in originals.iter().zip(recons).take(n).enumerate() {
+        let x0 = k as u32 * w;
+        for (x, y, po) in o.enumerate_pixels() {
+            let pr = r.get_pixel(x, y);
+            let err = (0..3).map(|c| (po[c] as i32 - pr[c] as i32).unsigned_abs()).max().unwrap_or(0);
+            out.put_pixel(x0 + x, y, *po);
+            out.put_pixel(x0 + x, h + y, *pr);
+            let e = (err * 4).min(255) as u8;
+            out.put_pixel(x0 + x, 2 * h + y, Rgb([e, e, e]));
+        }
+    }
+    out
+}
+
+/// Writes `DIR/PREFIXNAME.png`, the first clip's [`montage`] per variant.
+pub fn save_montages(dir: &Path, prefix: &str, variants: &BTreeMap<String, TokenizerQuality>) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    for (name, q) in variants {
+        if let Some((o, r)) = &q.first_clip {
+            let path = dir.join(format!("{prefix}{name}.png"));
+            montage(o, r).save(&path).with_context(|| format!("cannot write {}", path.display()))?;
+            eprintln!("wrote {} (originals, reconstructions, error x 4)", path.display());
+        }
+    }
+    Ok(())
 }
 
 fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {
@@ -143,6 +199,9 @@ fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {
         variants.insert(name, q);
     }
     bar.finish();
+    if let Some(dir) = &a.save {
+        save_montages(dir, "", &variants).context("--save")?;
+    }
     let report = Report { split: a.split.clone(), clips, frames_per_clip: frames, variants };
     if a.json {
         super::print_json(&report)
@@ -150,8 +209,8 @@ fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {
         println!("tokenizer quality on {} clips x {} frames of `{}`:", clips, frames, a.split);
         for (name, q) in &report.variants {
             println!(
-                "  {name:<10} PSNR {:.2} dB (unquantized {:.2})  SSIM {:.4}  flicker {:.2} levels  code usage {:.1}%  perplexity {:.0}  FID {}  FVD {}",
-                q.psnr, q.psnr_unquantized, q.ssim, q.flicker, q.code_usage * 100.0, q.perplexity,
+                "  {name:<10} PSNR {:.2} dB (unquantized {:.2}; top / middle / bottom third {:.2} / {:.2} / {:.2})  SSIM {:.4}  flicker {:.2} levels  code usage {:.1}%  perplexity {:.0}  FID {}  FVD {}",
+                q.psnr, q.psnr_unquantized, q.psnr_bands[0], q.psnr_bands[1], q.psnr_bands[2], q.ssim, q.flicker, q.code_usage * 100.0, q.perplexity,
                 q.fid.map_or("-".into(), |v| format!("{v:.1}")), q.fvd.map_or("-".into(), |v| format!("{v:.1}"))
             );
         }

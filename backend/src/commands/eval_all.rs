@@ -424,6 +424,7 @@ fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, model_dir: Opt
         out.insert("per_frame".to_string(), quality(&m, pf.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
     }
     bar.finish();
+    super::eval::save_montages(&a.out, "tokenizer_", &out)?;
     if let Some(f) = &file {
         let pf = a.per_frame_tokenizer.as_ref().map_or(String::new(), |p| format!(" --checkpoint {}", p.display()));
         commands.push(format!("drivingworld eval tokenizer --checkpoint {}{pf} --data {} --clips {clips} --frames {frames} --json", f.display(), a.data.display()));
@@ -540,15 +541,18 @@ fn tokenizer_md(s: &mut String, r: &AllReport) {
     };
     let files: Vec<String> = tokenizer.iter().map(|(n, q)| format!("{n}: `{}`", q.checkpoint.display())).collect();
     let _ = writeln!(s, "Held-out test clips, reconstruction against the original frames ({}).\n", files.join(", "));
-    let _ = writeln!(s, "| tokenizer | FVD | FID | PSNR (dB) | PSNR before the codebook (dB) | SSIM | flicker (8-bit levels) | code usage |\n|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "| tokenizer | FVD | FID | PSNR (dB) | PSNR before the codebook (dB) | PSNR top / middle / bottom third (dB) | SSIM | flicker (8-bit levels) | code usage |\n|---|---|---|---|---|---|---|---|---|");
     for (name, q) in tokenizer {
         let _ = writeln!(
             s,
-            "| {name} | {} | {} | {:.2} | {:.2} | {:.4} | {:.2} | {:.1}% |",
+            "| {name} | {} | {} | {:.2} | {:.2} | {:.2} / {:.2} / {:.2} | {:.4} | {:.2} | {:.1}% |",
             opt(q.fvd, 1),
             opt(q.fid, 1),
             q.psnr,
             q.psnr_unquantized,
+            q.psnr_bands[0],
+            q.psnr_bands[1],
+            q.psnr_bands[2],
             q.ssim,
             q.flicker,
             100.0 * q.code_usage
@@ -556,6 +560,9 @@ fn tokenizer_md(s: &mut String, r: &AllReport) {
     }
     if !tokenizer.contains_key("per_frame") {
         let _ = writeln!(s, "\nThe per-frame baseline was not given (`--per-frame-tokenizer`), so its row is missing.");
+    }
+    for name in tokenizer.keys() {
+        let _ = writeln!(s, "\n{name}, the first test clip: frames, reconstructions and their error (x 4):\n\n![{name} reconstructions](tokenizer_{name}.png)");
     }
     let _ = writeln!(s);
 }
