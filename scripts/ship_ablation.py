@@ -21,6 +21,10 @@ raw = src.read_bytes()
 header = json.loads(raw[8:8 + struct.unpack("<Q", raw[:8])[0]])
 steps = json.loads(header["__metadata__"]["dw.meta"])["step"]
 shutil.copyfile(src, dst)
+# Exports made before `train world` recorded the tokenizer get it from the run.
+sys.path.insert(0, str(root / "scripts"))
+from stamp_tokenizer import stamp
+stamp(dst, info["tokenizer_sha256"])
 manifest_path = root / "models/weights/manifest.json"
 manifest = json.loads(manifest_path.read_text())
 manifest[f"ablation/world-{name}.safetensors"] = {

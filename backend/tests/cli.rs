@@ -198,6 +198,10 @@ fn tokenize_then_train_world_model_and_resume() {
     let vals = std::fs::read_to_string(format!("{wm}/val.jsonl")).unwrap();
     assert_eq!(vals.lines().count(), 2, "{vals}");
     assert!(Path::new(&format!("{wm}/loss.png")).is_file() && Path::new(&format!("{wm}/world-f16.safetensors")).is_file());
+    // The export names the tokenizer whose codes it learned, so no loader pairs it with another.
+    let meta = dw_worldmodel::read_meta(format!("{wm}/world-f16.safetensors")).unwrap();
+    assert_eq!(meta.tokenizer_sha256.as_deref(), manifest["tokenizer_sha256"].as_str());
+    assert!(meta.tokenizer_sha256.is_some());
     // A second fresh run into the same folder is refused; --resume of a finished run
     // takes no step and leaves the validation log alone.
     let o = train("4", &[]);

@@ -55,9 +55,12 @@ fn every_shipped_world_model_runs_with_the_shipped_tokenizer() {
     let folder = drivingworld::load_checkpoint(&root).unwrap();
     let mut files = Vec::new();
     safetensors(&root, &root, &mut files);
-    for f in files.iter().filter(|f| f.starts_with("ablation/world-")) {
+    for f in files.iter().filter(|f| f.starts_with("ablation/world-") || *f == dw_pipeline::WORLD_FILE) {
         let p = drivingworld::load_checkpoint(&root.join(f)).unwrap_or_else(|e| panic!("{f}: {e:#}"));
         assert_eq!(p.info().tokenizer_sha256, folder.info().tokenizer_sha256, "{f}");
+        // The file names its tokenizer, so no other tokenizer can be paired with it.
+        let meta = dw_worldmodel::read_meta(root.join(f)).unwrap();
+        assert_eq!(meta.tokenizer_sha256, folder.info().tokenizer_sha256, "{f} does not name the tokenizer it was trained on");
     }
     // The shipped folder's world model alone is the same pipeline as the folder.
     assert_eq!(drivingworld::load_checkpoint(&root.join(dw_pipeline::WORLD_FILE)).unwrap().hash(), folder.hash());

@@ -173,12 +173,12 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
     if tr.steps_done() < total {
         // A snapshot to ship or to warm-start from (`--init-from`: the step is in the file).
         let snapshot = a.out.join(format!("world-f16-step{}.safetensors", tr.steps_done()));
-        tr.export_f16(&snapshot)?;
+        tr.export_f16(&snapshot, Some(&info.tokenizer_sha256))?;
         eprintln!("stopped at step {} of {total} (--until): {}; continue with --resume", tr.steps_done(), snapshot.display());
         return Ok(());
     }
     let export = a.out.join("world-f16.safetensors");
-    tr.export_f16(&export)?;
+    tr.export_f16(&export, Some(&info.tokenizer_sha256))?;
     eprintln!("done: {} (f16 weights for shipping)", export.display());
     Ok(())
 }

@@ -125,8 +125,13 @@ pub fn write_random_checkpoint(dir: &Path, tokenizer: &TokenizerConfig, world: &
     VideoTokenizer::new(tokenizer, dw_tokenizer::seeded_var_builder(&varmap, seed, DType::F32, &Device::Cpu))?;
     dw_tokenizer::save_varmap(&dir.join(TOKENIZER_FILE), &varmap, tokenizer, DType::F32)?;
     let trainer = Trainer::<DrivingWorld>::new(world, TrainConfig { seed, ..TrainConfig::default() }, &Device::Cpu)?;
-    trainer.export_f16(dir.join(WORLD_FILE))?;
+    trainer.export_f16(dir.join(WORLD_FILE), Some(&file_sha256(&dir.join(TOKENIZER_FILE))?))?;
     Ok(())
+}
+
+/// The first 12 hex digits of a hash, for messages.
+fn short(sha: &str) -> &str {
+    &sha[..sha.len().min(12)]
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
@@ -191,6 +196,12 @@ impl Pipeline {
         let poses = PoseTokenizer::new(PoseTokenizerConfig::default())?;
         check_compatible(tokenizer.config(), world.config(), &poses, Some((tok_path, world_path)))?;
         let (tok_sha, world_sha) = (file_sha256(tok_path)?, file_sha256(world_path)?);
+        if let Some(want) = meta.tokenizer_sha256.as_deref().filter(|w| *w != tok_sha) {
+            bail!(
+                "the world model ({}) was trained on the codes of tokenizer {}, but the tokenizer ({}) is {}: a world model reads only its own tokenizer's codes",
+                world_path.display(), short(want), tok_path.display(), short(&tok_sha)
+            );
+        }
         let info = PipelineInfo {
             source: PipelineSource::Files { tokenizer: tok_path.to_path_buf(), world: world_path.to_path_buf() },
             hash: sha256_hex(format!("dw-pipeline/1\n{tok_sha}\n{world_sha}\n").as_bytes()),

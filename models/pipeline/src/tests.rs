@@ -234,15 +234,19 @@ fn loading_checks_every_part_against_the_others_and_names_both_numbers() {
     let other = dir.path().join("other");
     write_random_checkpoint(&other, &tok, &world, 6).unwrap();
     assert_ne!(Pipeline::load(&other, &Device::Cpu).unwrap().hash(), a.hash());
-    // Two files from different places: one folder's tokenizer with another's world model.
-    let (t, w) = (good.join(crate::TOKENIZER_FILE), other.join(crate::WORLD_FILE));
-    let mixed = Pipeline::load_files(&t, &w, &Device::Cpu).unwrap();
-    assert_eq!(mixed.info().source, PipelineSource::Files { tokenizer: t.clone(), world: w.clone() });
-    assert_eq!(mixed.info().tokenizer_sha256, a.info().tokenizer_sha256);
-    assert_eq!(mixed.info().world_sha256, Pipeline::load(&other, &Device::Cpu).unwrap().info().world_sha256);
-    // The same two files are the same pipeline, wherever they lie.
-    let same = Pipeline::load_files(&t, &good.join(crate::WORLD_FILE), &Device::Cpu).unwrap();
+    // Two files from different places: a world model with the tokenizer it was trained
+    // on is the folder's pipeline, wherever the files lie.
+    let elsewhere = dir.path().join("elsewhere");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    let (t, w) = (good.join(crate::TOKENIZER_FILE), elsewhere.join("variant.safetensors"));
+    std::fs::copy(good.join(crate::WORLD_FILE), &w).unwrap();
+    let same = Pipeline::load_files(&t, &w, &Device::Cpu).unwrap();
+    assert_eq!(same.info().source, PipelineSource::Files { tokenizer: t.clone(), world: w.clone() });
     assert_eq!(same.hash(), a.hash());
+    // With another tokenizer (same shapes, other weights) it is refused by name: its
+    // codes would mean nothing to it.
+    let e = format!("{:#}", Pipeline::load_files(&t, &other.join(crate::WORLD_FILE), &Device::Cpu).unwrap_err());
+    assert!(e.contains("was trained on the codes of tokenizer") && e.contains("other/world.safetensors"), "{e}");
     let e = format!("{:#}", Pipeline::load_files(&t, &dir.path().join("nowhere.safetensors"), &Device::Cpu).unwrap_err());
     assert!(e.contains("nowhere.safetensors (dw-worldmodel weights) does not exist"), "{e}");
     // A loaded pipeline generates.

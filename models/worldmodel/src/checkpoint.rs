@@ -36,6 +36,10 @@ pub struct CheckpointMeta {
     pub model: WorldModelConfig,
     /// Training steps behind these weights.
     pub step: usize,
+    /// Hex SHA-256 of the tokenizer file whose codes the weights were trained on, when
+    /// known: a world model reads only its own tokenizer's codes, so loaders check it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tokenizer_sha256: Option<String>,
 }
 
 /// Trainer state beyond the weights and moments.
@@ -157,7 +161,7 @@ pub fn load_weights<M: WorldModel>(path: impl AsRef<Path>, cfg: &WorldModelConfi
             bail!("{}: its metadata describes a different model ({} {:?}) than the config given", path.display(), meta.arch, meta.model);
         }
     }
-    let meta = CheckpointMeta { format: FORMAT_VERSION, arch: M::ARCH.to_string(), model: cfg.clone(), step: 0 };
+    let meta = CheckpointMeta { format: FORMAT_VERSION, arch: M::ARCH.to_string(), model: cfg.clone(), step: 0, tokenizer_sha256: None };
     Ok(model_from::<M>(&meta, &tensors, device, &path.display().to_string())?.0)
 }
 
@@ -170,7 +174,7 @@ pub fn read_meta(path: impl AsRef<Path>) -> Result<CheckpointMeta> {
 
 impl<M: WorldModel> Trainer<M> {
     fn meta(&self) -> CheckpointMeta {
-        CheckpointMeta { format: FORMAT_VERSION, arch: M::ARCH.to_string(), model: self.model.config().clone(), step: self.step }
+        CheckpointMeta { format: FORMAT_VERSION, arch: M::ARCH.to_string(), model: self.model.config().clone(), step: self.step, tokenizer_sha256: None }
     }
 
     /// Saves weights, AdamW moments and trainer state into `dir` (created if needed).
@@ -242,9 +246,11 @@ impl<M: WorldModel> Trainer<M> {
     }
 
     /// Writes the weights as one f16 safetensors file with the config in its metadata
-    /// (half the size; [`load_model`] reads it back as f32).
-    pub fn export_f16(&self, path: impl AsRef<Path>) -> Result<()> {
-        write_tensors(sorted_vars(&self.varmap)?, DType::F16, Some(&self.meta()), path.as_ref())
+    /// (half the size; [`load_model`] reads it back as f32), naming the tokenizer whose
+    /// codes they were trained on when given.
+    pub fn export_f16(&self, path: impl AsRef<Path>, tokenizer_sha256: Option<&str>) -> Result<()> {
+        let meta = CheckpointMeta { tokenizer_sha256: tokenizer_sha256.map(str::to_string), ..self.meta() };
+        write_tensors(sorted_vars(&self.varmap)?, DType::F16, Some(&meta), path.as_ref())
     }
 }
 

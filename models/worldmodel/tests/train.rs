@@ -100,7 +100,7 @@ fn checkpoint_resume_is_exact_and_exports_load_back() {
     let l0 = reference.model().logits(&probe).unwrap().image;
     assert_eq!(common::max_diff(&saved.logits(&probe).unwrap().image, &l0), 0.0);
     let f16_path = dir.join("model-f16.safetensors");
-    reference.export_f16(&f16_path).unwrap();
+    reference.export_f16(&f16_path, None).unwrap();
     let f32_len = std::fs::metadata(dir.join("model.safetensors")).unwrap().len();
     assert!(std::fs::metadata(&f16_path).unwrap().len() < f32_len * 6 / 10);
     let half: DrivingWorld = load_model(&f16_path, &Device::Cpu).unwrap();
@@ -116,7 +116,7 @@ fn warm_start_from_an_export_continues_the_schedule_with_a_ramp() {
     for i in 0..3 {
         a.step(&common::tokens(&cfg, 2, 3, 200 + i)).unwrap();
     }
-    a.export_f16(&path).unwrap();
+    a.export_f16(&path, None).unwrap();
     let mut b = Trainer::<DrivingWorld>::warm_start(&path, quick(), 4, &Device::Cpu).unwrap();
     assert_eq!(b.steps_done(), 3, "the step comes from the export's metadata");
     let probe = common::tokens(&cfg, 1, 3, 9);
