@@ -58,7 +58,7 @@ pub struct GenerateArgs {
     #[arg(long)]
     pub out: std::path::PathBuf,
     /// Checkpoint folder (tokenizer.safetensors + world.safetensors), or a world model's
-    /// weights alone (run with the shipped tokenizer); default: the shipped weights in
+    /// weights alone (run with the shipped tokenizer it names); default: the shipped weights in
     /// models/weights/, else the tiny random model.
     #[arg(long)]
     pub checkpoint: Option<std::path::PathBuf>,
@@ -144,7 +144,7 @@ pub struct EvalSetupArgs {
 #[derive(Debug, Args)]
 pub struct EvalWorldArgs {
     /// Checkpoint folder (tokenizer + world model), or a world model's weights alone (run
-    /// with the shipped tokenizer); default: the shipped weights, else the tiny random model.
+    /// with the shipped tokenizer it names); default: the shipped weights, else the tiny random model.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Dataset folder whose held-out clips give the contexts.
@@ -328,7 +328,7 @@ pub struct EvalAllArgs {
     #[arg(long)]
     pub per_frame_tokenizer: Option<PathBuf>,
     /// Ablation variants for Table 3, `NAME=PATH` (repeat): a checkpoint folder or a world
-    /// model's weights (run with the shipped tokenizer). Default: the shipped ones,
+    /// model's weights (run with the shipped tokenizer it names). Default: the shipped ones,
     /// models/weights/ablation/world-{full,no-ba,no-rms,neither}.safetensors.
     #[arg(long)]
     pub variant: Vec<String>,

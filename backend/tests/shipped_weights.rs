@@ -65,3 +65,27 @@ fn every_shipped_world_model_runs_with_the_shipped_tokenizer() {
     // The shipped folder's world model alone is the same pipeline as the folder.
     assert_eq!(drivingworld::load_checkpoint(&root.join(dw_pipeline::WORLD_FILE)).unwrap().hash(), folder.hash());
 }
+
+/// A world-model file runs with the shipped tokenizer it names, whichever that is; one
+/// that names a tokenizer not shipped is refused by name.
+#[test]
+fn a_world_model_file_finds_the_tokenizer_it_names() {
+    let root = weights();
+    let per_frame = root.join("ablation/tokenizer-per-frame.safetensors");
+    if !dw_pipeline::files_exist(&root) || !per_frame.is_file() {
+        eprintln!("no trained weights shipped: nothing to check");
+        return;
+    }
+    let cfg = dw_worldmodel::read_meta(root.join(dw_pipeline::WORLD_FILE)).unwrap().model;
+    let trainer = dw_worldmodel::Trainer::<dw_worldmodel::DrivingWorld>::new(&cfg, Default::default(), &candle_core::Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (on_per_frame, on_unknown) = (dir.path().join("a.safetensors"), dir.path().join("b.safetensors"));
+    let sha = dw_pipeline::file_sha256(&per_frame).unwrap();
+    trainer.export_f16(&on_per_frame, Some(&sha)).unwrap();
+    trainer.export_f16(&on_unknown, Some(&"0".repeat(64))).unwrap();
+    let p = drivingworld::load_checkpoint(&on_per_frame).unwrap();
+    assert_eq!(p.info().tokenizer_sha256.as_deref(), Some(sha.as_str()));
+    assert!(!p.tokenizer().config().temporal, "the per-frame tokenizer");
+    let e = format!("{:#}", drivingworld::load_checkpoint(&on_unknown).unwrap_err());
+    assert!(e.contains("was trained on the codes of tokenizer 000000000000"), "{e}");
+}

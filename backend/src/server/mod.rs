@@ -53,7 +53,7 @@ pub struct ServeArgs {
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: String,
     /// World-model checkpoint folder (tokenizer.safetensors + world.safetensors), or a world
-    /// model's weights alone (run with the shipped tokenizer). Without it: the shipped weights in models/weights/ when both files are there, else the tiny
+    /// model's weights alone (run with the shipped tokenizer it names). Without it: the shipped weights in models/weights/ when both files are there, else the tiny
     /// random model. The ground-truth renderer is always offered too.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
@@ -232,16 +232,35 @@ pub fn default_weights_dir() -> PathBuf {
 }
 
 /// A checkpoint: a folder (tokenizer.safetensors + world.safetensors), or a world model's
-/// weights alone (an ablation variant), which run with the shipped tokenizer, the one
-/// whose token cache they were trained on.
+/// weights alone (an ablation variant). Those run with the shipped tokenizer whose codes
+/// they were trained on, as their metadata names it (the default tokenizer when it names
+/// none, or none shipped is it: then the pipeline's check says so).
 pub fn load_checkpoint(path: &Path) -> Result<dw_pipeline::Pipeline> {
     let cpu = candle_core::Device::Cpu;
-    if path.is_file() {
-        let tokenizer = default_weights_dir().join(dw_pipeline::TOKENIZER_FILE);
-        dw_pipeline::Pipeline::load_files(&tokenizer, path, &cpu).context("a world-model file runs with the shipped tokenizer")
-    } else {
-        dw_pipeline::Pipeline::load(path, &cpu)
+    if !path.is_file() {
+        return dw_pipeline::Pipeline::load(path, &cpu);
     }
+    let meta = dw_worldmodel::read_meta(path).with_context(|| format!("cannot load the world model {}", path.display()))?;
+    let shipped = shipped_tokenizers();
+    let named = meta.tokenizer_sha256.and_then(|want| shipped.iter().find(|t| dw_pipeline::file_sha256(t).is_ok_and(|h| h == want)).cloned());
+    let tokenizer = named.unwrap_or_else(|| default_weights_dir().join(dw_pipeline::TOKENIZER_FILE));
+    dw_pipeline::Pipeline::load_files(&tokenizer, path, &cpu).context("a world-model file runs with the shipped tokenizer whose codes it was trained on")
+}
+
+/// The shipped tokenizers: `tokenizer.safetensors`, then `ablation/tokenizer-*.safetensors`.
+fn shipped_tokenizers() -> Vec<PathBuf> {
+    let dir = default_weights_dir();
+    let mut out = vec![dir.join(dw_pipeline::TOKENIZER_FILE)];
+    if let Ok(entries) = std::fs::read_dir(dir.join("ablation")) {
+        let mut more: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("tokenizer") && n.ends_with(".safetensors")))
+            .collect();
+        more.sort();
+        out.extend(more);
+    }
+    out.retain(|p| p.is_file());
+    out
 }
 
 /// The pipeline of the default world model: `checkpoint` if given (see

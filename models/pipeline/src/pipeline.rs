@@ -138,7 +138,8 @@ fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
-fn file_sha256(path: &Path) -> Result<String> {
+/// Hex SHA-256 of a file's bytes (how weights are named in manifests and metadata).
+pub fn file_sha256(path: &Path) -> Result<String> {
     Ok(sha256_hex(&std::fs::read(path).with_context(|| format!("reading {}", path.display()))?))
 }
 
