@@ -53,8 +53,9 @@ pub struct ServeArgs {
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: String,
     /// World-model checkpoint folder (tokenizer.safetensors + world.safetensors), or a world
-    /// model's weights alone (run with the shipped tokenizer it names). Without it: the shipped weights in models/weights/ when both files are there, else the tiny
-    /// random model. The ground-truth renderer is always offered too.
+    /// model's weights alone (run with the shipped tokenizer it names). Without it: the
+    /// shipped weights in models/weights/ when both files are there, else the tiny random
+    /// model. The ground-truth renderer is always offered too.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// More world models to offer beside the default, as `ID=PATH` (repeatable; a folder
