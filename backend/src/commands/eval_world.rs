@@ -213,26 +213,27 @@ pub(crate) fn distribution_scores(truth: &[Vec<RgbImage>], sets: &[&[Vec<RgbImag
         .into_iter()
         .zip(fvds)
         .map(|(fid, fvd)| {
-            let full = fvd.get(&None).copied();
-            // A horizon at the full length is the whole-clip FVD.
-            let fvd_at = horizons
-                .iter()
-                .filter_map(|&h| match h == longest && h == shortest {
-                    true => full.map(|v| (h.to_string(), v)),
-                    false => fvd.get(&Some(h)).map(|&v| (h.to_string(), v)),
-                })
-                .collect();
-            DistributionScores { fid, fvd: full, fvd_at }
+            let fvd_at = horizons.iter().filter_map(|&h| Some((h.to_string(), *fvd.get(&horizon_length(h, shortest, longest)?)?))).collect();
+            DistributionScores { fid, fvd: fvd.get(&None).copied(), fvd_at }
         })
         .collect())
 }
 
 /// The clip lengths FVD is taken at: None for whole clips (when all reach the I3D's 9
-/// frames), then each horizon shorter than the clips (a horizon at their length is the
-/// whole-clip FVD).
+/// frames), then each horizon that needs a cut of its own (see [`horizon_length`]).
 fn fvd_lengths(shortest: usize, longest: usize, horizons: &[usize]) -> Vec<Option<usize>> {
     let whole = (shortest >= 9).then_some(None);
-    whole.into_iter().chain(horizons.iter().filter(|&&h| h >= 9 && h <= shortest && h < longest).map(|&h| Some(h))).collect()
+    whole.into_iter().chain(horizons.iter().filter_map(|&h| horizon_length(h, shortest, longest)).filter(Option::is_some)).collect()
+}
+
+/// Which FVD gives horizon `h`: the whole clips' (None) when all clips are `h` frames
+/// long, the first `h` frames' when every clip reaches it, else none (I3D needs 9 frames).
+fn horizon_length(h: usize, shortest: usize, longest: usize) -> Option<Option<usize>> {
+    match h {
+        _ if h < 9 || h > shortest => None,
+        _ if h == longest => Some(None),
+        _ => Some(Some(h)),
+    }
 }
 
 /// The network whose features a cached true set holds.
@@ -662,5 +663,10 @@ mod tests {
         // Below the I3D's 9 frames there is no FVD at all.
         assert_eq!(fvd_lengths(8, 8, &FVD_HORIZONS), Vec::<Option<usize>>::new());
         assert_eq!(fvd_lengths(16, 16, &[]), vec![None]);
+        // Which pass each horizon reads: 40 of 40-frame clips is the whole clip's.
+        assert_eq!(horizon_length(40, 40, 40), Some(None));
+        assert_eq!(horizon_length(25, 40, 40), Some(Some(25)));
+        assert_eq!(horizon_length(40, 30, 40), None, "a clip stops short of it");
+        assert_eq!(horizon_length(8, 30, 30), None);
     }
 }
