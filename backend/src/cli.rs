@@ -129,8 +129,9 @@ pub struct TrainMotionArgs {
     /// Fine-tune these estimator weights (e.g. the shipped one) instead of starting fresh.
     #[arg(long)]
     pub init_from: Option<PathBuf>,
-    /// Network size: small (the shipped estimator) or tiny (tests; 2 convs).
-    #[arg(long, default_value = "small")]
+    /// Network size: small (the shipped estimator) or tiny (tests; 2 convs). Not with
+    /// --init-from, whose weights bring their own.
+    #[arg(long, default_value = "small", conflicts_with = "init_from")]
     pub preset: String,
 }
 

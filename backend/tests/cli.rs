@@ -173,6 +173,9 @@ fn tokenize_then_train_world_model_and_resume() {
     let est = format!("{motion}/motion-f16.safetensors");
     let o = dw(&["train", "motion", "--data", &ds, "--out", &p("motion-ft"), "--steps", "2", "--batch", "4", "--val-every", "2", "--val-clips", "1", "--init-from", &est]);
     assert!(o.status.success() && stderr(&o).contains("fine-tuning"), "{}", stderr(&o));
+    let o = dw(&["train", "motion", "--data", &ds, "--out", &p("motion-ft2"), "--steps", "2", "--init-from", &est, "--preset", "tiny"]);
+    assert_eq!(o.status.code(), Some(2), "the weights bring their own size: {}", stderr(&o));
+    assert!(stderr(&o).contains("--preset") && stderr(&o).contains("--init-from"), "{}", stderr(&o));
     let eval_motion = |extra: &[&str]| {
         let mut args = vec!["eval", "motion", "--weights", &est, "--data", &ds, "--clips", "2", "--json"];
         args.extend_from_slice(extra);
