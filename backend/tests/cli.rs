@@ -351,23 +351,38 @@ fn serve_offers_model_variants() {
     let v = dir.path().join("v");
     dw_pipeline::write_random_checkpoint(&v, &tok, &world, 1).unwrap();
     let variant = format!("no-ba={}", v.display());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_drivingworld"))
-        .args(["serve", "--addr", "127.0.0.1:0", "--study-dir", dir.path().join("studies").to_str().unwrap(), "--variant", &variant])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    while !line.contains("explorer listening") {
-        line.clear();
-        if out.read_line(&mut line).unwrap() == 0 {
-            break;
+    // The server's startup line, which names the generators it offers.
+    let listening = |extra: &[&str]| -> String {
+        let studies = tempfile::tempdir().unwrap();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_drivingworld"))
+            .args(["serve", "--addr", "127.0.0.1:0", "--study-dir", studies.path().to_str().unwrap()])
+            .args(extra)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        let mut out = BufReader::new(child.stdout.take().unwrap());
+        while !line.contains("explorer listening") {
+            line.clear();
+            if out.read_line(&mut line).unwrap() == 0 {
+                break;
+            }
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        line
+    };
+    let line = listening(&["--variant", &variant]);
+    assert!(line.contains("generators: ") && line.contains("no-ba") && line.contains("ground-truth"), "{line}");
+    // --ablations adds the shipped Table 3 variants, each under its own id.
+    let ablations = drivingworld::shipped_ablations();
+    if !ablations.is_empty() {
+        let line = listening(&["--ablations"]);
+        for (name, _) in &ablations {
+            assert!(line.contains(&format!("ablation-{name}")), "{line}");
         }
     }
-    child.kill().unwrap();
-    child.wait().unwrap();
-    assert!(line.contains("generators: ") && line.contains("no-ba") && line.contains("ground-truth"), "{line}");
     let bad = format!("bad id!={}", v.display());
     assert_fails_with(vec![
         (vec!["serve", "--addr", "127.0.0.1:0", "--variant", "nodir"], "expected ID=DIR"),

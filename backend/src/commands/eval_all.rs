@@ -114,9 +114,6 @@ struct AllReport {
     commands: Vec<String>,
 }
 
-/// Table 3's variants as shipped, `ablation/world-NAME.safetensors` in the weights folder:
-/// world models alone, trained at one budget on the shipped tokenizer's token cache.
-const SHIPPED_VARIANTS: [&str; 4] = ["full", "no-ba", "no-rms", "neither"];
 /// Table 1's per-frame tokenizer as shipped.
 const SHIPPED_PER_FRAME_TOKENIZER: &str = "ablation/tokenizer-per-frame.safetensors";
 /// The trained GPT-2 baseline as shipped (also what `serve` shows).
@@ -125,12 +122,6 @@ const SHIPPED_GPT2: &str = "gpt2.safetensors";
 /// A file of the shipped weights folder, if it is there.
 fn shipped_file(name: &str) -> Option<PathBuf> {
     Some(crate::server::default_weights_dir().join(name)).filter(|p| p.is_file())
-}
-
-/// The shipped ablation variants that are there, by name: the variants `eval all` reports
-/// when no `--variant` is given.
-fn shipped_variants() -> Vec<(String, PathBuf)> {
-    SHIPPED_VARIANTS.iter().filter_map(|n| shipped_file(&format!("ablation/world-{n}.safetensors")).map(|f| (n.to_string(), f))).collect()
 }
 
 /// The model the report is about: `--checkpoint`, else the shipped weights, else tiny random.
@@ -282,7 +273,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         variants.push((name.to_string(), PathBuf::from(dir), p));
     }
     if a.variant.is_empty() {
-        for (name, file) in shipped_variants() {
+        for (name, file) in crate::server::shipped_ablations() {
             let p = crate::server::load_checkpoint(&file).with_context(|| format!("the shipped ablation variant {}", file.display()))?;
             variants.push((name, file, p));
         }

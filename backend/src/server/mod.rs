@@ -63,6 +63,10 @@ pub struct ServeArgs {
     /// `no-ba=models/weights/ablation/world-no-ba.safetensors`) for comparisons and user studies.
     #[arg(long = "variant", value_name = "ID=DIR")]
     pub variants: Vec<String>,
+    /// Also offer the shipped Table 3 ablation variants
+    /// (models/weights/ablation/world-NAME.safetensors) as generators `ablation-NAME`.
+    #[arg(long)]
+    pub ablations: bool,
     /// A trained GPT-2 baseline (`train world --arch gpt2`) whose full attention matrix the
     /// attention panel shows beside the world model's (default: `models/weights/gpt2.safetensors`
     /// if it exists, else a random initialisation, labelled as such).
@@ -248,6 +252,17 @@ pub fn load_checkpoint(path: &Path) -> Result<dw_pipeline::Pipeline> {
     dw_pipeline::Pipeline::load_files(&tokenizer, path, &cpu).context("a world-model file runs with the shipped tokenizer whose codes it was trained on")
 }
 
+/// Table 3's ablation variants as shipped, `ablation/world-NAME.safetensors`
+/// for full, no-ba, no-rms and neither, those that are there.
+pub fn shipped_ablations() -> Vec<(String, PathBuf)> {
+    let dir = default_weights_dir().join("ablation");
+    ["full", "no-ba", "no-rms", "neither"]
+        .iter()
+        .map(|n| (n.to_string(), dir.join(format!("world-{n}.safetensors"))))
+        .filter(|(_, f)| f.is_file())
+        .collect()
+}
+
 /// The shipped tokenizers: `tokenizer.safetensors`, then `ablation/tokenizer-*.safetensors`.
 fn shipped_tokenizers() -> Vec<PathBuf> {
     let dir = default_weights_dir();
@@ -305,7 +320,13 @@ pub fn load_generators(a: &ServeArgs, camera: &dw_world::Camera, limits: &Limits
         }
     }
     let mut out: Vec<Arc<dyn Generator>> = vec![Arc::new(model)];
-    for v in &a.variants {
+    let mut variants = a.variants.clone();
+    if a.ablations {
+        let shipped = shipped_ablations();
+        anyhow::ensure!(!shipped.is_empty(), "--ablations: no ablation variants are shipped in {}", default_weights_dir().join("ablation").display());
+        variants.extend(shipped.iter().map(|(name, file)| format!("ablation-{name}={}", file.display())));
+    }
+    for v in &variants {
         let (id, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected ID=DIR"))?;
         let ok = !id.is_empty() && id.len() <= 40 && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
         anyhow::ensure!(ok, "--variant `{v}`: the id must be 1-40 letters, digits, '-' or '_'");

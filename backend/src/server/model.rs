@@ -85,6 +85,8 @@ impl ModelGenerator {
                 ("DrivingWorld".to_string(), format!("Trained world model {} with the tokenizer {}: {size}{step}.", world.display(), tokenizer.display()))
             }
         };
+        // Variants share the architecture's name; their id tells them apart in the UI.
+        let name = if id == Self::ID || id == Self::TINY_ID { name } else { format!("{name} · {id}") };
         ModelGenerator { id: id.to_string(), name, description, pipeline, max_frames: max_frames.max(1), gpt2: OnceLock::new() }
     }
 
