@@ -20,18 +20,21 @@ val = [json.loads(l) for l in (run / "val.jsonl").read_text().splitlines() if l.
 raw = src.read_bytes()
 header = json.loads(raw[8:8 + struct.unpack("<Q", raw[:8])[0]])
 steps = json.loads(header["__metadata__"]["dw.meta"])["step"]
-shutil.copyfile(src, dst)
-# Exports made before `train world` recorded the tokenizer get it from the run.
+# Exports made before `train world` recorded the tokenizer get it from the run; the
+# stamped copy replaces the shipped file only once it is complete.
 sys.path.insert(0, str(root / "scripts"))
 from stamp_tokenizer import stamp
-stamp(dst, info["tokenizer_sha256"])
+tmp = dst.with_suffix(".tmp")
+shutil.copyfile(src, tmp)
+stamp(tmp, info["tokenizer_sha256"])
+tmp.replace(dst)
 manifest_path = root / "models/weights/manifest.json"
 manifest = json.loads(manifest_path.read_text())
 manifest[f"ablation/world-{name}.safetensors"] = {
-    "what": f"Table 3 ablation variant `{name}`: the small world model trained at the ablations' one budget (not used by the explorer unless given as a --variant; `eval all` reports it)",
+    "what": f"Table 3 ablation variant `{name}`: the small world model trained at the ablations' one budget (`eval all` reports it; `serve --ablations` offers it)",
     "preset": info["preset"],
     "arch": info["arch"],
-    "command": " ".join(["drivingworld train world --tokens data/world-v1-tokens --preset small", f"--out runs/ablation-{name}", f"--steps {steps}", *flags]),
+    "command": " ".join([f"drivingworld train world --tokens {info['tokens']} --preset {info['preset']}", f"--out runs/ablation-{name}", f"--steps {steps}", *flags]),
     "seed": 0,
     "steps": steps,
     "batch": f"{info['batch']} sequences x {info['frames']} frames",

@@ -9,9 +9,11 @@ cd "$(dirname "$0")/.."
 RUN=${1:-runs/world-small}
 SRC=${2:-$RUN/world-f16.safetensors}
 [ -f "$SRC" ] || { echo "no $SRC: finish the run (or export a snapshot with train world --resume --until N)" >&2; exit 1; }
-cp "$SRC" models/weights/world.safetensors
-# Exports made before `train world` recorded the tokenizer get it from the run.
-python3 scripts/stamp_tokenizer.py models/weights/world.safetensors "$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["tokenizer_sha256"])' "$RUN/run.json")"
+# Exports made before `train world` recorded the tokenizer get it from the run; the
+# stamped copy replaces the shipped file only once it is complete.
+cp "$SRC" models/weights/world.safetensors.tmp
+python3 scripts/stamp_tokenizer.py models/weights/world.safetensors.tmp "$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["tokenizer_sha256"])' "$RUN/run.json")"
+mv models/weights/world.safetensors.tmp models/weights/world.safetensors
 python3 - "$RUN" "$SRC" <<'PY'
 import hashlib, json, struct, sys
 run, src = sys.argv[1], sys.argv[2]

@@ -11,6 +11,8 @@ import json, struct, sys
 
 
 def stamp(path, sha):
+    if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
+        sys.exit(f"{sha!r} is not a hex SHA-256 (64 lowercase hex digits)")
     raw = open(path, "rb").read()
     n = struct.unpack("<Q", raw[:8])[0]
     header = json.loads(raw[8:8 + n])

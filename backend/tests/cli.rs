@@ -228,6 +228,13 @@ fn tokenize_then_train_world_model_and_resume() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("warm start") && stderr(&o).contains("at step 2"), "{}", stderr(&o));
     assert_eq!(std::fs::read_to_string(format!("{wm}/val.jsonl")).unwrap(), vals);
+    // The snapshot learned this tokenizer's codes: a cache of another tokenizer's is refused.
+    let cache2 = p("cache2");
+    let o = dw(&["data", "tokenize", "--data", &ds, "--tokenizer", &other, "--out", &cache2]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = dw(&["train", "world", "--tokens", &cache2, "--preset", "tiny", "--out", &p("wm4"), "--steps", "4", "--batch", "2", "--frames", "4", "--init-from", &snap]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("a warm start needs the same tokenizer"), "{}", stderr(&o));
 
     // Bad inputs: wrong frame size for the tokenizer, not a cache, bad arch, bad frames.
     let big = p("big");
@@ -323,6 +330,10 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
     let base = |extra: &[&str]| -> Vec<String> { ["generate", "--frames", "3", "--out", o_gif.as_str()].iter().chain(extra).map(|s| s.to_string()).collect() };
     let bad_dir = bad.to_str().unwrap().to_string();
     let bad_world = bad.join("world.safetensors").to_str().unwrap().to_string();
+    // A world model that names no tokenizer runs with the shipped one, whose grid it lacks.
+    let unstamped = p("unstamped.safetensors");
+    let trainer = dw_worldmodel::Trainer::<dw_worldmodel::DrivingWorld>::new(&dw_pipeline::tiny_world_config(&tok), Default::default(), &candle_core::Device::Cpu).unwrap();
+    trainer.export_f16(&unstamped, None).unwrap();
     let own = |args: &[&str]| -> Vec<String> { args.iter().map(|s| s.to_string()).collect() };
     let cases: Vec<(Vec<String>, &str)> = vec![
         (base(&["--path", &nan]), "NaN and Infinity are not JSON"),
@@ -333,14 +344,16 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
         (base(&["--speed", "500"]), "--speed must be in 0..=60"),
         (base(&["--checkpoint", &bad_dir]), "4x8 grid of image tokens per frame, but the world model"),
         (base(&["--checkpoint", "/nonexistent/weights"]), "does not exist"),
-        (base(&["--checkpoint", &bad_world]), "a world-model file runs with the shipped tokenizer"),
+        (base(&["--checkpoint", &bad_world]), "which is not shipped: pass a checkpoint folder"),
+        (base(&["--checkpoint", &unstamped]), "8x16 grid of image tokens per frame, but the world model"),
+        (base(&["--checkpoint", "/nonexistent/w.safetensors"]), "world-model file /nonexistent/w.safetensors does not exist"),
         (base(&["--context", "99"]), "--context must be in 1..=15"),
         (own(&["generate", "--frames", "641", "--out", &o_gif]), "--frames must be in 1..=640"),
     ];
     assert_fails_with(cases.iter().map(|(args, needle)| (args.iter().map(String::as_str).collect(), *needle)).collect());
 }
 
-/// `serve --variant ID=DIR` offers each variant as its own generator (for comparisons and
+/// `serve --variant ID=PATH` offers each variant as its own generator (for comparisons and
 /// user studies); a bad variant stops the server at start with a message.
 #[test]
 fn serve_offers_model_variants() {
@@ -385,7 +398,7 @@ fn serve_offers_model_variants() {
     }
     let bad = format!("bad id!={}", v.display());
     assert_fails_with(vec![
-        (vec!["serve", "--addr", "127.0.0.1:0", "--variant", "nodir"], "expected ID=DIR"),
+        (vec!["serve", "--addr", "127.0.0.1:0", "--variant", "nodir"], "expected ID=PATH"),
         (vec!["serve", "--addr", "127.0.0.1:0", "--variant", &bad], "the id must be"),
         (vec!["serve", "--addr", "127.0.0.1:0", "--variant", "x=/nonexistent/w"], "--variant x=/nonexistent/w"),
     ]);
@@ -412,7 +425,9 @@ fn eval_all_quick_writes_every_table() {
     for part in ["Tokenizer (paper Table 1)", "Controllability", "Planning (paper Table 2)", "Ablation (paper Table 3)", "Compute per generated frame", "Attention dilution", "Long rollouts", "quick mode"] {
         assert!(md.contains(part), "report lacks `{part}`:\n{md}");
     }
-    for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png", "drift_psnr.png", "tokenizer_temporal.png", "tokenizer_per_frame.png"] {
+    let per_frame_shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-per-frame.safetensors")).is_file();
+    assert_eq!(out.join("tokenizer_per_frame.png").is_file(), per_frame_shipped, "the shipped per-frame tokenizer is Table 1's baseline");
+    for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png", "drift_psnr.png", "tokenizer_temporal.png"] {
         assert!(image::open(out.join(png)).is_ok(), "{png}");
     }
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
@@ -435,11 +450,13 @@ fn eval_all_quick_writes_every_table() {
     let windows = r["drift"]["windows"].as_array().unwrap();
     assert_eq!(windows.len(), 2);
     assert!(windows.iter().all(|w| w["psnr"].as_f64().unwrap() > 0.0), "{windows:?}");
-    // Without --variant, the shipped ablation variants are Table 3's rows.
+    // Without --variant, the shipped ablation variants are Table 3's rows (empty here:
+    // with --distribution false there is no FVD, so they are not rolled out).
     let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation");
     for name in ["full", "no-ba", "no-rms", "neither"] {
         let there = std::path::Path::new(&format!("{shipped}/world-{name}.safetensors")).is_file();
         assert_eq!(r["ablation"][name].is_object(), there, "{name}: {}", r["ablation"]);
+        assert!(!there || r["ablation"][name].as_object().unwrap().is_empty(), "{}", r["ablation"]);
     }
     let series = r["dilution"]["series"].as_object().unwrap();
     let first = |name: &str| series[name][0]["share"].as_f64().unwrap();
@@ -447,7 +464,7 @@ fn eval_all_quick_writes_every_table() {
 
     let o = run(&["--variant", "broken"]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("--variant `broken`: expected NAME=DIR"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--variant `broken`: expected NAME=PATH"), "{}", stderr(&o));
     let o = run(&["--sections", "tokenizer,speed"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("unknown section `speed`"), "{}", stderr(&o));

@@ -33,10 +33,9 @@ fn every_shipped_file_has_a_manifest_entry_that_matches_it() {
         let entry = &manifest[f.as_str()];
         assert!(entry.is_object(), "{f} has no entry in manifest.json");
         assert!(entry["what"].is_string() && entry["command"].is_string(), "{f}: the entry says what it is and how it was made");
-        if let Some(want) = entry["sha256"].as_str() {
-            let got = format!("{:x}", Sha256::digest(std::fs::read(root.join(f)).unwrap()));
-            assert_eq!(got, want, "{f}: the file is not the one the manifest describes");
-        }
+        let want = entry["sha256"].as_str().unwrap_or_else(|| panic!("{f}: the entry has no sha256"));
+        let got = format!("{:x}", Sha256::digest(std::fs::read(root.join(f)).unwrap()));
+        assert_eq!(got, want, "{f}: the file is not the one the manifest describes");
         let mb = std::fs::metadata(root.join(f)).unwrap().len() as f64 / 1e6;
         assert!(mb < 40.0, "{f} is {mb:.1} MB: shipped files stay under 40 MB");
     }
@@ -46,7 +45,7 @@ fn every_shipped_file_has_a_manifest_entry_that_matches_it() {
 }
 
 #[test]
-fn every_shipped_world_model_runs_with_the_shipped_tokenizer() {
+fn every_shipped_world_model_runs_with_the_tokenizer_it_names() {
     let root = weights();
     if !dw_pipeline::files_exist(&root) {
         eprintln!("no trained weights shipped: nothing to check");
@@ -57,10 +56,9 @@ fn every_shipped_world_model_runs_with_the_shipped_tokenizer() {
     safetensors(&root, &root, &mut files);
     for f in files.iter().filter(|f| f.starts_with("ablation/world-") || *f == dw_pipeline::WORLD_FILE) {
         let p = drivingworld::load_checkpoint(&root.join(f)).unwrap_or_else(|e| panic!("{f}: {e:#}"));
-        assert_eq!(p.info().tokenizer_sha256, folder.info().tokenizer_sha256, "{f}");
-        // The file names its tokenizer, so no other tokenizer can be paired with it.
+        // The file names its tokenizer (the one it was paired with), so no other can be.
         let meta = dw_worldmodel::read_meta(root.join(f)).unwrap();
-        assert_eq!(meta.tokenizer_sha256, folder.info().tokenizer_sha256, "{f} does not name the tokenizer it was trained on");
+        assert!(meta.tokenizer_sha256.is_some() && meta.tokenizer_sha256 == p.info().tokenizer_sha256, "{f} does not name the tokenizer it was trained on");
     }
     // The shipped folder's world model alone is the same pipeline as the folder.
     assert_eq!(drivingworld::load_checkpoint(&root.join(dw_pipeline::WORLD_FILE)).unwrap().hash(), folder.hash());
@@ -87,5 +85,5 @@ fn a_world_model_file_finds_the_tokenizer_it_names() {
     assert_eq!(p.info().tokenizer_sha256.as_deref(), Some(sha.as_str()));
     assert!(!p.tokenizer().config().temporal, "the per-frame tokenizer");
     let e = format!("{:#}", drivingworld::load_checkpoint(&on_unknown).unwrap_err());
-    assert!(e.contains("was trained on the codes of tokenizer 000000000000"), "{e}");
+    assert!(e.contains("was trained on the codes of tokenizer 000000000000, which is not shipped"), "{e}");
 }

@@ -3,7 +3,8 @@
 //!
 //! 1. Tokenizer (Table 1): temporal-aware vs per-frame tokenizer, FID / FVD / PSNR / SSIM.
 //! 2. Controllability, path following and planning (Table 2): `eval world` on the model.
-//! 3. Ablation (Table 3): FVD at 10 / 25 / 40 frames for each `--variant` checkpoint.
+//! 3. Ablation (Table 3): FVD at 10 / 25 / 40 frames for each ablation variant (`--variant`,
+//!    else the shipped ones), with whether the paper's ordering holds.
 //! 4. Compute (Fig. 6): FLOPs and cache memory per frame against context length, computed
 //!    from the config and measured, DrivingWorld vs GPT-2.
 //! 5. Attention dilution (Fig. 3): the pose tokens' share of image-token attention per
@@ -21,7 +22,7 @@ use crate::plot::{line_plot, Series};
 use crate::progress::Progress;
 use anyhow::{ensure, Context, Result};
 use candle_core::Device;
-use dw_pipeline::Pipeline;
+use dw_pipeline::{Pipeline, PipelineSource};
 use dw_worldmodel::dilution::{drivingworld_pose_share, gpt2_pose_share, PoseShare};
 use dw_worldmodel::{cost, Gpt2Baseline};
 use serde::Serialize;
@@ -119,13 +120,23 @@ const SHIPPED_PER_FRAME_TOKENIZER: &str = "ablation/tokenizer-per-frame.safetens
 /// The trained GPT-2 baseline as shipped (also what `serve` shows).
 const SHIPPED_GPT2: &str = "gpt2.safetensors";
 
+/// Whether world-model weights at `path` read the codes `pipe` makes: the same token
+/// grid and codebook, and the same tokenizer when the file names one.
+fn reads_codes_of(path: &Path, pipe: &Pipeline) -> bool {
+    let Ok(meta) = dw_worldmodel::read_meta(path) else { return false };
+    let (m, w) = (&meta.model, pipe.world_config());
+    let same_tokenizer = meta.tokenizer_sha256.is_none() || meta.tokenizer_sha256 == pipe.info().tokenizer_sha256;
+    (m.image_h, m.image_w, m.codebook_size) == (w.image_h, w.image_w, w.codebook_size) && same_tokenizer
+}
+
 /// A file of the shipped weights folder, if it is there.
 fn shipped_file(name: &str) -> Option<PathBuf> {
     Some(crate::server::default_weights_dir().join(name)).filter(|p| p.is_file())
 }
 
 /// The model the report is about: `--checkpoint`, else the shipped weights, else tiny random.
-/// The model under test, its folder (None for the tiny model) and a name for the report.
+/// The model under test, the path it was loaded from (None for the tiny model) and a name
+/// for the report.
 fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, String)> {
     let (p, dir) = crate::server::default_pipeline(checkpoint)?;
     let name = match &dir {
@@ -267,29 +278,31 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     // Bad variants fail before any work is done.
     let mut variants = Vec::new();
     for v in &a.variant {
-        let (name, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected NAME=DIR"))?;
+        let (name, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected NAME=PATH"))?;
         ensure!(!name.is_empty() && name != "model" && name != FLOOR_ROW, "--variant `{v}`: the name must be non-empty and neither `model` nor `{FLOOR_ROW}`");
         let p = crate::server::load_checkpoint(Path::new(dir)).with_context(|| format!("--variant {v}"))?;
         variants.push((name.to_string(), PathBuf::from(dir), p));
     }
-    if a.variant.is_empty() {
+    let (pipe, model_dir, model_name) = pipeline(a.checkpoint.as_deref())?;
+    // The shipped defaults, where the sections that use them run. Table 3's variants are
+    // scored against the true frames, so they count whatever the model under test is.
+    if a.variant.is_empty() && (on("ablation") || on("dilution")) {
         for (name, file) in crate::server::shipped_ablations() {
             let p = crate::server::load_checkpoint(&file).with_context(|| format!("the shipped ablation variant {}", file.display()))?;
             variants.push((name, file, p));
         }
     }
     let a = EvalAllArgs {
-        per_frame_tokenizer: a.per_frame_tokenizer.clone().or_else(|| shipped_file(SHIPPED_PER_FRAME_TOKENIZER)),
-        gpt2: a.gpt2.clone().or_else(|| shipped_file(SHIPPED_GPT2)),
+        per_frame_tokenizer: a.per_frame_tokenizer.clone().or_else(|| shipped_file(SHIPPED_PER_FRAME_TOKENIZER).filter(|_| on("tokenizer"))),
+        gpt2: a.gpt2.clone().or_else(|| shipped_file(SHIPPED_GPT2).filter(|g| on("dilution") && reads_codes_of(g, &pipe))),
         ..a
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
-    let (pipe, model_dir, model_name) = pipeline(a.checkpoint.as_deref())?;
 
     let tokenizer = match on("tokenizer") {
         true => {
             eprintln!("[tokenizer] reconstruction quality");
-            Some(tokenizer_table(&a, &plan, &pipe, model_dir.as_deref(), &mut commands)?)
+            Some(tokenizer_table(&a, &plan, &pipe, &mut commands)?)
         }
         false => None,
     };
@@ -313,8 +326,12 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
                 }
             }
             for (name, dir, _) in &variants {
-                let r = evaluate(&world_args(&a, Some(dir.clone()), &plan, false)).with_context(|| format!("--variant {name}"))?;
-                rows.insert(name.clone(), r.fvd_at);
+                // Table 3 is FVD: without it a variant's rollouts would score nothing.
+                let fvd_at = match a.distribution {
+                    true => evaluate(&world_args(&a, Some(dir.clone()), &plan, false)).with_context(|| format!("ablation variant {name}"))?.fvd_at,
+                    false => BTreeMap::new(),
+                };
+                rows.insert(name.clone(), fvd_at);
             }
             Some(rows)
         }
@@ -392,14 +409,19 @@ fn reproduce(a: &EvalAllArgs) -> String {
 
 /// Table 1: the temporal tokenizer (`--tokenizer`, else the checkpoint's, else the shipped
 /// one, else the pipeline's) and the per-frame baseline when given.
-fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, model_dir: Option<&Path>, commands: &mut Vec<String>) -> Result<BTreeMap<String, TokenizerQuality>> {
+fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, commands: &mut Vec<String>) -> Result<BTreeMap<String, TokenizerQuality>> {
     let split = open_split(&a.data, "test")?;
     ensure!(!split.is_empty(), "{}: the test split has no clips", a.data.display());
     let clips = plan.tokenizer_clips.min(split.len());
     let frames = (0..clips).map(|c| split.clip_len(c)).collect::<Result<Vec<_>, _>>()?.into_iter().min().unwrap_or(0).min(plan.tokenizer_frames);
     ensure!(frames >= 2, "{}: test clips are too short for the tokenizer table", a.data.display());
     let shipped = crate::server::default_weights_dir().join(dw_pipeline::TOKENIZER_FILE);
-    let file = a.tokenizer.clone().or_else(|| model_dir.map(|d| d.join(dw_pipeline::TOKENIZER_FILE))).or_else(|| shipped.is_file().then_some(shipped));
+    let own = match &pipe.info().source {
+        PipelineSource::Folder { dir } => Some(dir.join(dw_pipeline::TOKENIZER_FILE)),
+        PipelineSource::Files { tokenizer, .. } => Some(tokenizer.clone()),
+        PipelineSource::TinyRandom { .. } => None,
+    };
+    let file = a.tokenizer.clone().or(own).or_else(|| shipped.is_file().then_some(shipped));
     let loaded = match &file {
         Some(f) => Some(dw_tokenizer::load_with_stored_config(f, &Device::Cpu).with_context(|| format!("tokenizer {}", f.display()))?),
         None => None,
@@ -462,7 +484,9 @@ fn dilution_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(St
     series.insert(label(trained_ba, "as trained"), drivingworld_pose_share(model, &tokens)?);
     series.insert(label(!trained_ba, "switched at inference"), drivingworld_pose_share(&model.with_balanced_attention(!trained_ba)?, &tokens)?);
     for (name, _, p) in variants {
-        if p.world_config().balanced_attention != trained_ba && p.world_config().frame_tokens() == cfg.frame_tokens() {
+        // Its attention on this model's test tokens means something only if it reads them.
+        let same_codes = p.info().tokenizer_sha256 == pipe.info().tokenizer_sha256;
+        if p.world_config().balanced_attention != trained_ba && p.world_config().frame_tokens() == cfg.frame_tokens() && same_codes {
             series.insert(format!("{} (variant {name})", label(!trained_ba, "trained")), drivingworld_pose_share(p.world(), &tokens)?);
         }
     }
@@ -645,7 +669,7 @@ fn ablation_md(s: &mut String, r: &AllReport) {
     }
     let _ = writeln!(s, "\n`model` is the model under test; `{FLOOR_ROW}` is the tokenizer's reconstructions of the same true futures (what a perfect world model would score); the other rows are the ablation variants (`--variant`, else the shipped `models/weights/ablation/world-*.safetensors`; `scripts/ablations.sh` trains full / no-ba / no-rms / neither at one equal budget, so compare those rows with each other).");
     if !ablation.keys().any(|k| k != "model" && k != FLOOR_ROW) {
-        let _ = writeln!(s, "No ablation variants were given (`--variant NAME=DIR`) or shipped.");
+        let _ = writeln!(s, "No ablation variants were given (`--variant NAME=PATH`) or shipped.");
     }
     for h in FVD_HORIZONS {
         if let Some(line) = ordering_verdict(ablation, h) {

@@ -93,6 +93,10 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         let train = TrainConfig { lr: a.lr, min_lr: a.lr / 10.0, warmup_steps: a.warmup, total_steps: a.steps, seed: a.seed, ..TrainConfig::default() };
         match &a.init_from {
             Some(w) => {
+                let named = dw_worldmodel::read_meta(w).with_context(|| format!("--init-from {}", w.display()))?.tokenizer_sha256;
+                if let Some(t) = named.filter(|t| *t != info.tokenizer_sha256) {
+                    bail!("--init-from {} learned the codes of tokenizer {t}, but --tokens holds the codes of tokenizer {}: a warm start needs the same tokenizer", w.display(), info.tokenizer_sha256);
+                }
                 let tr = Trainer::<M>::warm_start(w, train, a.rewarm, &device).with_context(|| format!("--init-from {}", w.display()))?;
                 if tr.model().config() != &cfg {
                     bail!("--init-from {}: its config differs from --preset {} with these flags on this token cache", w.display(), a.preset);

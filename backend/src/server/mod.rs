@@ -61,7 +61,7 @@ pub struct ServeArgs {
     /// More world models to offer beside the default, as `ID=PATH` (repeatable; a folder
     /// or a world model's weights, as --checkpoint): model variants (e.g.
     /// `no-ba=models/weights/ablation/world-no-ba.safetensors`) for comparisons and user studies.
-    #[arg(long = "variant", value_name = "ID=DIR")]
+    #[arg(long = "variant", value_name = "ID=PATH")]
     pub variants: Vec<String>,
     /// Also offer the shipped Table 3 ablation variants
     /// (models/weights/ablation/world-NAME.safetensors) as generators `ablation-NAME`.
@@ -243,11 +243,19 @@ pub fn default_weights_dir() -> PathBuf {
 pub fn load_checkpoint(path: &Path) -> Result<dw_pipeline::Pipeline> {
     let cpu = candle_core::Device::Cpu;
     if !path.is_file() {
+        anyhow::ensure!(path.extension().is_none_or(|x| x != "safetensors"), "world-model file {} does not exist", path.display());
         return dw_pipeline::Pipeline::load(path, &cpu);
     }
     let meta = dw_worldmodel::read_meta(path).with_context(|| format!("cannot load the world model {}", path.display()))?;
     let shipped = shipped_tokenizers();
-    let named = meta.tokenizer_sha256.and_then(|want| shipped.iter().find(|t| dw_pipeline::file_sha256(t).is_ok_and(|h| h == want)).cloned());
+    let named = match &meta.tokenizer_sha256 {
+        Some(want) => {
+            let found = shipped.iter().find(|t| dw_pipeline::file_sha256(t).is_ok_and(|h| &h == want)).cloned();
+            let hint = || format!("{} was trained on the codes of tokenizer {}, which is not shipped: pass a checkpoint folder holding that tokenizer.safetensors and the world model as world.safetensors", path.display(), &want[..want.len().min(12)]);
+            Some(found.with_context(hint)?)
+        }
+        None => None,
+    };
     let tokenizer = named.unwrap_or_else(|| default_weights_dir().join(dw_pipeline::TOKENIZER_FILE));
     dw_pipeline::Pipeline::load_files(&tokenizer, path, &cpu).context("a world-model file runs with the shipped tokenizer whose codes it was trained on")
 }
@@ -320,18 +328,20 @@ pub fn load_generators(a: &ServeArgs, camera: &dw_world::Camera, limits: &Limits
         }
     }
     let mut out: Vec<Arc<dyn Generator>> = vec![Arc::new(model)];
-    let mut variants = a.variants.clone();
-    if a.ablations {
-        let shipped = shipped_ablations();
-        anyhow::ensure!(!shipped.is_empty(), "--ablations: no ablation variants are shipped in {}", default_weights_dir().join("ablation").display());
-        variants.extend(shipped.iter().map(|(name, file)| format!("ablation-{name}={}", file.display())));
-    }
-    for v in &variants {
-        let (id, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected ID=DIR"))?;
+    for v in &a.variants {
+        let (id, dir) = v.split_once('=').with_context(|| format!("--variant `{v}`: expected ID=PATH"))?;
         let ok = !id.is_empty() && id.len() <= 40 && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
         anyhow::ensure!(ok, "--variant `{v}`: the id must be 1-40 letters, digits, '-' or '_'");
         let pipeline = load_checkpoint(Path::new(dir)).with_context(|| format!("--variant {id}={dir}"))?;
         out.push(Arc::new(ModelGenerator::new(id, pipeline, limits.max_frames)));
+    }
+    if a.ablations {
+        let shipped = shipped_ablations();
+        anyhow::ensure!(!shipped.is_empty(), "--ablations: no ablation variants are shipped in {}", default_weights_dir().join("ablation").display());
+        for (name, file) in shipped {
+            let pipeline = load_checkpoint(&file).with_context(|| format!("--ablations: {}", file.display()))?;
+            out.push(Arc::new(ModelGenerator::new(&format!("ablation-{name}"), pipeline, limits.max_frames)));
+        }
     }
     out.push(Arc::new(GroundTruth::new(camera.clone(), limits.max_frames)?));
     Ok(out)

@@ -43,8 +43,8 @@ pub enum PipelineSource {
 #[derive(Debug, Clone, Serialize)]
 pub struct PipelineInfo {
     pub source: PipelineSource,
-    /// Hex SHA-256 naming the weights: of the two files' hashes for a folder, of the
-    /// configs and seed for a random pipeline. Same weights, same hash.
+    /// Hex SHA-256 naming the weights: of the two files' hashes for a folder or a pair of
+    /// files, of the configs and seed for a random pipeline. Same weights, same hash.
     pub hash: String,
     /// Hex SHA-256 of the tokenizer weights (loaded pipelines only).
     pub tokenizer_sha256: Option<String>,
