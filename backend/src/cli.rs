@@ -612,7 +612,8 @@ pub struct InspectArgs {
 
 #[derive(Debug, Args)]
 pub struct BenchArgs {
-    /// What to measure: render, data, tokenizer, world (comma-separated), or all.
+    /// What to measure: render, data, tokenizer, world (the world model's tokens), stream
+    /// (decoded frames as the explorer streams them; comma-separated), or all.
     #[arg(long, default_value = "all")]
     pub what: String,
     /// Tokenizer weights for the tokenizer benchmark (default: the shipped ones if present,
@@ -623,6 +624,10 @@ pub struct BenchArgs {
     /// else a randomly initialised `small` model).
     #[arg(long)]
     pub world: Option<PathBuf>,
+    /// Checkpoint for the stream benchmark (a folder or a world model's weights; default:
+    /// the shipped weights, else the tiny random model).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
     /// Frames to render for the render benchmark.
     #[arg(long, default_value_t = 200)]
     pub frames: usize,

@@ -103,6 +103,30 @@ fn data_make_then_inspect_reports_splits_by_world() {
     }
 }
 
+/// `bench --what stream` times decoded frames through the explorer's generator: a fresh
+/// context, the same context again, one and two branches.
+#[test]
+fn bench_stream_reports_what_the_explorer_streams() {
+    let dir = tempfile::tempdir().unwrap();
+    let tok = dw_pipeline::tiny_tokenizer_config();
+    let ck = dir.path().join("tiny");
+    dw_pipeline::write_random_checkpoint(&ck, &tok, &dw_pipeline::tiny_world_config(&tok), 0).unwrap();
+    let o = dw(&["bench", "--what", "stream", "--checkpoint", ck.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let s = &v["stream"];
+    let rows = s["rollouts"].as_array().unwrap();
+    assert_eq!(rows.iter().map(|r| r["branches"].as_u64().unwrap()).collect::<Vec<_>>(), [1, 2]);
+    for r in rows {
+        for key in ["ms_to_first_frame", "ms_to_first_frame_cached", "frames_per_s"] {
+            assert!(r[key].as_f64().unwrap() > 0.0, "{key}: {r}");
+        }
+        assert_eq!(r["frames"], 40);
+    }
+    assert_eq!(s["frames_per_s"], rows[0]["frames_per_s"]);
+    assert_eq!(s["checkpoint"].as_str().unwrap().len(), 64);
+}
+
 #[test]
 fn bad_input_gives_a_clear_error_and_exit_code() {
     let dir = tempfile::tempdir().unwrap();

@@ -2,7 +2,7 @@
 //! measurements; they never assert timings.
 
 use crate::cli::BenchArgs;
-use anyhow::{bail, Result};
+use anyhow::{bail, ensure, Context as _, Result};
 use dw_world::{policy, Camera, Renderer, World};
 use rand::SeedableRng;
 use rayon::prelude::*;
@@ -26,7 +26,7 @@ struct RenderBench {
 
 pub fn run(a: BenchArgs) -> Result<()> {
     let what: Vec<&str> = a.what.split(',').map(str::trim).collect();
-    let known = ["all", "render", "data", "tokenizer", "world"];
+    let known = ["all", "render", "data", "tokenizer", "world", "stream"];
     if let Some(w) = what.iter().find(|w| !known.contains(w)) {
         bail!("unknown benchmark `{w}`; choose from {}", known.join(", "));
     }
@@ -61,10 +61,98 @@ pub fn run(a: BenchArgs) -> Result<()> {
     if all || what.contains(&"world") {
         report.insert("world".into(), bench_world(a.world.as_deref(), !a.json)?);
     }
+    if all || what.contains(&"stream") {
+        report.insert("stream".into(), bench_stream(a.checkpoint.as_deref(), !a.json)?);
+    }
     if a.json {
         super::print_json(&report)?;
     }
     Ok(())
+}
+
+/// One streamed rollout: decoded frames as the explorer sends them.
+#[derive(Debug, Serialize)]
+struct StreamBench {
+    branches: usize,
+    frames: usize,
+    /// From the request to the first decoded frame of every branch: context encoding,
+    /// prefill, the first frame's tokens and its decode (a scene not generated from before).
+    ms_to_first_frame: f64,
+    /// The same from a context encoded before: the explorer encodes a scene's context when
+    /// the scene is opened and keeps the latest ones (other paths, seeds, sampling).
+    ms_to_first_frame_cached: f64,
+    /// Decoded frames per second per branch after the first, best of the runs.
+    frames_per_s: f64,
+}
+
+/// Frames of each streamed rollout, as the explorer's default request.
+const STREAM_FRAMES: usize = 40;
+
+/// What a user of the explorer sees: the default world model (`checkpoint`, else the
+/// shipped weights, else the tiny random model) generating and decoding frames through the
+/// explorer's generator, from a bundled-world context along the straight preset (and the
+/// left curve for a second branch). Unlike `world`, which times the world model's tokens
+/// alone, this includes encoding the context and decoding every frame.
+fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Value> {
+    use crate::server::generator::{BranchSpec, CancelToken, Generator, RolloutRequest, Sampling};
+    use crate::server::scenes::{SceneCatalog, SceneId};
+    let limits = crate::server::protocol::Limits::default();
+    let load = || crate::server::load_model_generator(checkpoint, limits.max_frames);
+    let info = load()?.info();
+    let catalog = SceneCatalog::new(None, dw_world::Camera::default())?;
+    let ctx = catalog.context(&SceneId::World { seed: 0, clip: 0 }, info.context.default, info.frame_size)?;
+    let last = ctx.last_pose();
+    let speed = crate::server::paths::default_speed(&ctx.poses[ctx.poses.len().saturating_sub(2)..], ctx.fps);
+    let branch = |kind: &str| -> Result<BranchSpec> {
+        let points = crate::server::paths::preset(kind, speed, STREAM_FRAMES)?;
+        Ok(BranchSpec::Path { name: kind.into(), poses: crate::server::protocol::ego_to_world(&last, &points) })
+    };
+    let mut rows = Vec::new();
+    for kinds in [&["straight"][..], &["straight", "left"][..]] {
+        let req = RolloutRequest {
+            context: ctx.clone(),
+            branches: kinds.iter().map(|k| branch(k)).collect::<Result<_>>()?,
+            frames: STREAM_FRAMES,
+            sampling: Sampling::default(),
+            seed: 0,
+            attention: false,
+            attention_map: None,
+            cancel: CancelToken::new(),
+        };
+        // A fresh generator, so the first run encodes the context and the second reuses it.
+        let generator = load()?;
+        let (mut first, mut rate) = (Vec::new(), 0.0f64);
+        for _ in 0..2 {
+            let t0 = Instant::now();
+            let mut stream = generator.start(&req)?;
+            stream.next_frame()?.context("the generator made no frame")?;
+            let t1 = Instant::now();
+            let mut n = 1;
+            while stream.next_frame()?.is_some() {
+                n += 1;
+            }
+            ensure!(n == STREAM_FRAMES, "the generator stopped after {n} of {STREAM_FRAMES} frames");
+            first.push((t1 - t0).as_secs_f64() * 1e3);
+            rate = rate.max((n - 1) as f64 / t1.elapsed().as_secs_f64());
+        }
+        rows.push(StreamBench { branches: kinds.len(), frames: STREAM_FRAMES, ms_to_first_frame: first[0], ms_to_first_frame_cached: first[1], frames_per_s: rate });
+    }
+    if print {
+        println!("stream ({}: decoded frames through the explorer's generator, {STREAM_FRAMES} a rollout):", info.name);
+        for r in &rows {
+            println!(
+                "  {} branch(es): first frame {:.0} ms ({:.0} ms once the scene is open: its context encoded), then {:.1} frames/s per branch",
+                r.branches, r.ms_to_first_frame, r.ms_to_first_frame_cached, r.frames_per_s
+            );
+        }
+    }
+    let mut v = serde_json::json!({ "generator": info.name, "checkpoint": info.checkpoint, "rollouts": rows });
+    if let Some(one) = rows.iter().find(|r| r.branches == 1) {
+        v["frames_per_s"] = one.frames_per_s.into();
+        v["ms_to_first_frame"] = one.ms_to_first_frame.into();
+        v["ms_to_first_frame_cached"] = one.ms_to_first_frame_cached.into();
+    }
+    Ok(v)
 }
 
 /// The shipped file if no path was given and it exists.

@@ -248,6 +248,12 @@ pub trait Generator: Send + Sync {
     /// Start a rollout (the context is already at `info().frame_size`).
     fn start(&self, req: &RolloutRequest) -> anyhow::Result<Box<dyn RolloutStream>>;
 
+    /// Get ready for rollouts from this context (the world model encodes it), so their
+    /// first frame comes sooner; called when a scene is opened. Nothing by default.
+    fn prepare(&self, _context: &Context) -> anyhow::Result<()> {
+        Ok(())
+    }
+
     /// How much of the attention of image-token queries goes to the pose tokens over this
     /// context, per layer, with balanced attention on and off (paper Fig. 3); `None` for
     /// generators without attention.

@@ -16,9 +16,11 @@ use super::generator::{
 };
 use dw_worldmodel::dilution::drivingworld_pose_share;
 use dw_worldmodel::Gpt2Baseline;
-use std::sync::OnceLock;
+use std::collections::VecDeque;
+use std::hash::{Hash, Hasher};
+use std::sync::{Mutex, OnceLock};
 use anyhow::{Context as _, Result};
-use dw_pipeline::{AttentionRequest, AttentionWeights, BranchPlan, Pipeline, PipelineRollout, PipelineSource, RolloutSettings, SamplerConfig};
+use dw_pipeline::{AttentionRequest, AttentionWeights, BranchPlan, FrameTokens, Pipeline, PipelineRollout, PipelineSource, RolloutSettings, SamplerConfig};
 
 /// The most branches one rollout may ask for (they are batched in one forward pass).
 const MAX_BRANCHES: usize = 8;
@@ -34,6 +36,25 @@ pub struct ModelGenerator {
     max_frames: usize,
     /// The GPT-2 baseline for its attention matrix: given, or a random one made on first use.
     gpt2: OnceLock<Baseline>,
+    /// The latest contexts' tokens: people generate again and again from one scene (other
+    /// paths, seeds, sampling), and encoding the context is most of the first frame's wait.
+    contexts: Mutex<VecDeque<(u64, Vec<FrameTokens>)>>,
+}
+
+/// Encoded contexts kept per generator.
+const CONTEXT_CACHE: usize = 8;
+
+/// A key naming a context's frames and poses (what its tokens depend on).
+fn context_key(ctx: &Context) -> u64 {
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    for f in &ctx.frames {
+        f.dimensions().hash(&mut h);
+        f.as_raw().hash(&mut h);
+    }
+    for p in &ctx.poses {
+        [p.x, p.y, p.yaw].map(f64::to_bits).hash(&mut h);
+    }
+    h.finish()
 }
 
 /// A GPT-2 baseline on the pipeline's tokens.
@@ -87,7 +108,7 @@ impl ModelGenerator {
         };
         // Variants share the architecture's name; their id tells them apart in the UI.
         let name = if id == Self::ID || id == Self::TINY_ID { name } else { format!("{name} · {id}") };
-        ModelGenerator { id: id.to_string(), name, description, pipeline, max_frames: max_frames.max(1), gpt2: OnceLock::new() }
+        ModelGenerator { id: id.to_string(), name, description, pipeline, max_frames: max_frames.max(1), gpt2: OnceLock::new(), contexts: Mutex::new(VecDeque::new()) }
     }
 
     /// Shows this trained GPT-2 baseline's attention (it must share the world model's
@@ -115,9 +136,26 @@ impl ModelGenerator {
         Ok(self.gpt2.get().expect("just set"))
     }
 
+    /// The context's tokens, from the cache when it was encoded lately (encoding is
+    /// deterministic, so a cached encoding is the encoding).
+    fn encode_context(&self, ctx: &Context) -> Result<Vec<FrameTokens>> {
+        let key = context_key(ctx);
+        let cached = |q: &VecDeque<(u64, Vec<FrameTokens>)>| q.iter().find(|(k, _)| *k == key).map(|(_, t)| t.clone());
+        if let Some(t) = cached(&self.contexts.lock().expect("context cache")) {
+            return Ok(t);
+        }
+        let tokens = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
+        let mut q = self.contexts.lock().expect("context cache");
+        if cached(&q).is_none() {
+            q.push_front((key, tokens.clone()));
+            q.truncate(CONTEXT_CACHE);
+        }
+        Ok(tokens)
+    }
+
     /// A context as one (1, K, S) token tensor for the attention probes.
     fn context_tokens(&self, ctx: &Context) -> Result<candle_core::Tensor> {
-        let tokens = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
+        let tokens = self.encode_context(ctx)?;
         dw_worldmodel::tokens::tokens_from_frames(self.pipeline.world_config(), &[tokens], &candle_core::Device::Cpu)
     }
 
@@ -198,10 +236,14 @@ impl Generator for ModelGenerator {
         }
     }
 
+    fn prepare(&self, context: &Context) -> Result<()> {
+        self.encode_context(context).map(|_| ())
+    }
+
     fn start(&self, req: &RolloutRequest) -> Result<Box<dyn RolloutStream>> {
         let ctx = &req.context;
         let last = ctx.last_pose();
-        let context = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
+        let context = self.encode_context(ctx)?;
         let mut plans = Vec::with_capacity(req.branches.len());
         for b in &req.branches {
             plans.push(match b {
@@ -336,5 +378,31 @@ mod tests {
         assert_eq!((a.layers, a.internal_layers, a.heads), (2, 1, 4));
         assert_eq!(i.checkpoint.unwrap().len(), 64);
         assert_eq!(i.context.max, 15);
+    }
+
+    #[test]
+    fn a_context_is_encoded_once_and_its_tokens_are_the_encoding() {
+        let g = ModelGenerator::tiny(0, 640).unwrap();
+        let size = g.info().frame_size;
+        let frames: Vec<_> = (0..3u8).map(|k| image::RgbImage::from_pixel(size.width, size.height, image::Rgb([40 * k, 90, 200 - 30 * k]))).collect();
+        let poses: Vec<_> = (0..3).map(|k| dw_data::Pose { x: k as f64, y: 0.0, yaw: 0.0 }).collect();
+        let ctx = Context { frames, poses, fps: 10.0, start_time: 0.0, world: None, recorded_future: None };
+        let direct = g.pipeline().tokenize_context(&ctx.frames, &ctx.poses).unwrap();
+        assert_eq!(g.encode_context(&ctx).unwrap(), direct);
+        assert_eq!(g.contexts.lock().unwrap().len(), 1);
+        assert_eq!(g.encode_context(&ctx).unwrap(), direct, "from the cache");
+        assert_eq!(g.contexts.lock().unwrap().len(), 1, "not encoded twice");
+        // Another pose is another context (its pose tokens differ).
+        let mut moved = ctx.clone();
+        moved.poses[2].x += 1.0;
+        assert_eq!(g.encode_context(&moved).unwrap(), g.pipeline().tokenize_context(&moved.frames, &moved.poses).unwrap());
+        assert_eq!(g.contexts.lock().unwrap().len(), 2);
+        // The cache stays small.
+        for k in 0..2 * CONTEXT_CACHE {
+            let mut c = ctx.clone();
+            c.poses[0].y = k as f64;
+            g.encode_context(&c).unwrap();
+        }
+        assert_eq!(g.contexts.lock().unwrap().len(), CONTEXT_CACHE);
     }
 }

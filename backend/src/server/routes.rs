@@ -257,9 +257,10 @@ pub struct SceneUrls {
 pub async fn scene_detail(State(state): State<Arc<AppState>>, Path(id): Path<String>, Query(q): Query<SceneQuery>) -> Result<Json<SceneDetail>, AppError> {
     let scene = parse_scene(&id)?;
     let e = state.engine().clone();
-    let info = q.generator(&e.infos)?.clone();
+    let (info, generator) = q.generator_arc(&e)?;
     let k = q.context(&info);
-    heavy(&state, move || {
+    let (e2, state2, scene2, info2) = (e.clone(), state.clone(), scene.clone(), info.clone());
+    let detail = heavy(&state, move || {
         let sp = e.catalog.poses(&scene).map_err(AppError::not_found)?;
         if k == 0 || k > sp.max_context() {
             return Err(AppError::bad_request(format!("context must be in 1..={} for {scene}", sp.max_context())));
@@ -315,7 +316,19 @@ pub async fn scene_detail(State(state): State<Arc<AppState>>, Path(id): Path<Str
             },
         }))
     })
-    .await
+    .await?;
+    // While the person looks and draws a path, the generator gets ready for this context
+    // (the world model encodes it), so the rollout's first frame skips that wait.
+    tokio::spawn(async move {
+        let prepared = heavy(&state2, move || {
+            let ctx = e2.catalog.context(&scene2, k, info2.frame_size).map_err(AppError::not_found)?;
+            generator.prepare(&ctx).map_err(AppError::from)
+        });
+        if let Err(e) = prepared.await {
+            tracing::debug!(error = ?e, "preparing a context failed");
+        }
+    });
+    Ok(detail)
 }
 
 /// `GET /api/scenes/{id}/context.png?context=K`: the context frames, stacked vertically.
