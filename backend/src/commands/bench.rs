@@ -98,7 +98,9 @@ fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Va
     use crate::server::scenes::{SceneCatalog, SceneId};
     let limits = crate::server::protocol::Limits::default();
     let load = || crate::server::load_model_generator(checkpoint, limits.max_frames);
-    let info = load()?.info();
+    // The first rollout's generator is the one read for its info (its cache still empty).
+    let mut unused = Some(load()?);
+    let info = unused.as_ref().expect("just loaded").info();
     let catalog = SceneCatalog::new(None, dw_world::Camera::default())?;
     let ctx = catalog.context(&SceneId::World { seed: 0, clip: 0 }, info.context.default, info.frame_size)?;
     let last = ctx.last_pose();
@@ -120,7 +122,10 @@ fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Va
             cancel: CancelToken::new(),
         };
         // A fresh generator, so the first run encodes the context and the second reuses it.
-        let generator = load()?;
+        let generator = match unused.take() {
+            Some(g) => g,
+            None => load()?,
+        };
         let (mut first, mut rate) = (Vec::new(), 0.0f64);
         for _ in 0..2 {
             let t0 = Instant::now();
