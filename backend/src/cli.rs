@@ -166,6 +166,11 @@ pub struct EvalWorldArgs {
     /// (the clip's own logged drive after the context, as far as the clip goes).
     #[arg(long, default_value = "recorded,straight,left,right,lane,stop")]
     pub paths: String,
+    /// Score each rollout against its true future: PSNR / SSIM beside the tokenizer's
+    /// ceiling, path error, pose likelihood (false: roll out only the paths that reach
+    /// --frames, for FID / FVD; about half the time, which is what Table 3's variants need).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub controllability: bool,
     /// Also let the model drive itself and score its plan (L2, collisions).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub planning: bool,

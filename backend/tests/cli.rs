@@ -446,7 +446,7 @@ fn eval_all_quick_writes_every_table() {
     let o = run(&[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let md = std::fs::read_to_string(out.join("README.md")).unwrap();
-    for part in ["Tokenizer (paper Table 1)", "Controllability", "Planning (paper Table 2)", "Ablation (paper Table 3)", "Compute per generated frame", "Attention dilution", "Long rollouts", "quick mode"] {
+    for part in ["Tokenizer (paper Table 1)", "Controllability", "Planning (paper Table 2)", "Ablation (paper Table 3)", "Compute per generated frame", "Attention dilution", "Long rollouts", "ego-motion estimator accuracy", "quick mode"] {
         assert!(md.contains(part), "report lacks `{part}`:\n{md}");
     }
     let per_frame_shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-per-frame.safetensors")).is_file();
@@ -482,6 +482,12 @@ fn eval_all_quick_writes_every_table() {
         assert_eq!(r["ablation"][name].is_object(), there, "{name}: {}", r["ablation"]);
         assert!(!there || r["ablation"][name].as_object().unwrap().is_empty(), "{}", r["ablation"]);
     }
+    // The estimator's accuracy on the same test clips, rendered and through the tokenizer
+    // (whose frames differ, so its reading does too).
+    let m = &r["motion"];
+    assert_eq!(m["clips"], 2, "{m}");
+    assert!(m["rendered"]["steps"].as_u64().unwrap() > 0 && m["rendered"]["steps"] == m["tokenized"]["steps"], "{m}");
+    assert!(m["rendered"]["dx_mae_m"].as_f64().unwrap() > 0.0 && m["rendered"]["dx_mae_m"] != m["tokenized"]["dx_mae_m"], "{m}");
     let series = r["dilution"]["series"].as_object().unwrap();
     let first = |name: &str| series[name][0]["share"].as_f64().unwrap();
     assert!(first("with BA (as trained)") > first("without BA (switched at inference)"), "{series:?}");
@@ -496,7 +502,7 @@ fn eval_all_quick_writes_every_table() {
     let o = run(&["--sections", "compute"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let md = std::fs::read_to_string(out.join("README.md")).unwrap();
-    assert_eq!(md.matches("Not run in this report").count(), 6, "{md}");
+    assert_eq!(md.matches("Not run in this report").count(), 7, "{md}");
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
     assert!(r["tokenizer"].is_null() && r["compute"].is_array(), "{r}");
 }
@@ -555,7 +561,23 @@ fn eval_world_reports_controllability_path_following_and_planning() {
     let frames = |k: &str| r["paths"][k]["psnr_per_frame"].as_array().map(|a| a.len());
     assert_eq!((frames("recorded"), frames("straight")), (Some(12), Some(14)), "{r}");
     assert!(r["planning"].is_null());
+    // Without controllability (Table 3's variants roll out for FVD only; planning stands
+    // in for it here): the recorded drive, shorter than --frames, is not rolled out, and
+    // the straight rollout is the same one as above.
+    let mut fvd_only = long.clone();
+    let at = fvd_only.iter().position(|s| s == "--planning").unwrap();
+    fvd_only[at + 1] = "true".into();
+    fvd_only.extend(["--controllability".to_string(), "false".into()]);
+    let o = dw(&fvd_only.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let only: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(only["paths"].as_object().unwrap().is_empty() && only["ssim"].is_null(), "{only}");
+    assert!((only["psnr"].as_f64().unwrap() - r["paths"]["straight"]["psnr"].as_f64().unwrap()).abs() < 1e-9, "{only} vs {r}");
+    assert_eq!(only["planning"]["rollouts"], 1, "{only}");
+    let mut nothing = args("straight", "4", "test", motion);
+    nothing.extend(["--controllability", "false", "--planning", "false"].map(String::from));
     let bad = [
+        (nothing, "nothing to measure"),
         (args("zigzag", "4", "test", motion), "unknown path preset `zigzag`"),
         (args("straight", "99", "test", motion), "--context must be in"),
         (args("straight", "4", "nope", motion), "nope"),

@@ -10,6 +10,9 @@
 //! 5. Attention dilution (Fig. 3): the pose tokens' share of image-token attention per
 //!    layer, with balanced attention as trained and switched at inference, and for the
 //!    GPT-2 baseline when its weights are given.
+//! 6. Long rollouts: PSNR / FID / FVD per 40-frame window of 640-frame rollouts.
+//! 7. The ruler of path following: the ego-motion estimator's own accuracy, on rendered
+//!    and on tokenized test frames.
 //!
 //! Sections whose inputs are missing (no per-frame tokenizer, no variants) say so in the
 //! report instead of being left out silently.
@@ -22,6 +25,7 @@ use crate::plot::{line_plot, Series};
 use crate::progress::Progress;
 use anyhow::{ensure, Context, Result};
 use candle_core::Device;
+use dw_motion::{AccuracyMeter, MotionAccuracy, MotionNet};
 use dw_pipeline::{Pipeline, PipelineSource};
 use dw_worldmodel::dilution::{drivingworld_pose_share, gpt2_pose_share, PoseShare};
 use dw_worldmodel::{cost, Gpt2Baseline};
@@ -41,6 +45,7 @@ struct Plan {
     sweep_frames: usize,
     drift_clips: usize,
     drift_frames: usize,
+    motion_clips: usize,
 }
 
 /// The ablation table's row of the tokenizer floor.
@@ -52,8 +57,8 @@ const DRIFT_WINDOW: usize = 40;
 impl Plan {
     fn new(quick: bool) -> Self {
         match quick {
-            true => Plan { tokenizer_clips: 2, tokenizer_frames: 10, world_clips: 2, world_frames: 10, dilution_clips: 1, sweep_frames: 1, drift_clips: 2, drift_frames: 80 },
-            false => Plan { tokenizer_clips: 40, tokenizer_frames: 16, world_clips: 30, world_frames: 40, dilution_clips: 4, sweep_frames: 3, drift_clips: 4, drift_frames: 640 },
+            true => Plan { tokenizer_clips: 2, tokenizer_frames: 10, world_clips: 2, world_frames: 10, dilution_clips: 1, sweep_frames: 1, drift_clips: 2, drift_frames: 80, motion_clips: 2 },
+            false => Plan { tokenizer_clips: 40, tokenizer_frames: 16, world_clips: 30, world_frames: 40, dilution_clips: 4, sweep_frames: 3, drift_clips: 4, drift_frames: 640, motion_clips: 60 },
         }
     }
 }
@@ -98,6 +103,18 @@ struct DriftReport {
     windows: Vec<DriftWindow>,
 }
 
+/// The estimator that reads path following from video, scored on test clips against
+/// their logged poses.
+#[derive(Debug, Serialize)]
+struct MotionSection {
+    clips: usize,
+    /// On the rendered frames.
+    rendered: MotionAccuracy,
+    /// On the same frames through the tokenizer (encoded, then decoded as a rollout is),
+    /// which is what generated video is made of.
+    tokenized: MotionAccuracy,
+}
+
 #[derive(Debug, Serialize)]
 struct AllReport {
     quick: bool,
@@ -112,6 +129,7 @@ struct AllReport {
     compute_config: String,
     dilution: Option<DilutionTable>,
     drift: Option<DriftReport>,
+    motion: Option<MotionSection>,
     commands: Vec<String>,
 }
 
@@ -146,8 +164,9 @@ fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, Str
     Ok((p, dir, name))
 }
 
-/// Planning, FID and the tokenizer floor are run for the model under test, not again for
-/// each ablation variant (Table 3 is FVD, and their tokenizer is the same).
+/// Controllability, planning, FID and the tokenizer floor are run for the model under
+/// test, not again for each ablation variant (Table 3 is FVD, and their tokenizer is the
+/// same).
 fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, under_test: bool) -> EvalWorldArgs {
     EvalWorldArgs {
         checkpoint,
@@ -157,6 +176,7 @@ fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, under_t
         context: 10,
         frames: plan.world_frames,
         paths: "recorded,straight,left,right,lane,stop".into(),
+        controllability: under_test,
         planning: under_test,
         distribution: a.distribution,
         floor: under_test,
@@ -255,7 +275,7 @@ fn test_tokens(p: &Pipeline, data: &Path, clips: usize) -> Result<candle_core::T
 }
 
 /// The report's sections, in order (`--sections` picks some).
-pub const SECTIONS: [&str; 6] = ["tokenizer", "world", "ablation", "compute", "dilution", "drift"];
+pub const SECTIONS: [&str; 7] = ["tokenizer", "world", "ablation", "compute", "dilution", "drift", "motion"];
 
 pub fn run(a: EvalAllArgs) -> Result<()> {
     let mut plan = Plan::new(a.quick);
@@ -367,7 +387,16 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         false => None,
     };
 
-    let report = AllReport { quick: a.quick, model: model_name, sections, tokenizer, world, ablation, compute, compute_config, dilution, drift, commands };
+    let motion = match on("motion") {
+        true => {
+            eprintln!("[motion] the estimator's own accuracy");
+            commands.push(format!("drivingworld eval motion --weights {} --data {} --clips {} --json", a.motion.display(), a.data.display(), plan.motion_clips));
+            Some(motion_table(&a, &plan, &pipe)?)
+        }
+        false => None,
+    };
+
+    let report = AllReport { quick: a.quick, model: model_name, sections, tokenizer, world, ablation, compute, compute_config, dilution, drift, motion, commands };
     std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
     write_plots(&report, &a.out)?;
     std::fs::write(a.out.join("README.md"), markdown(&report))?;
@@ -377,6 +406,28 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         println!("report: {}", a.out.join("README.md").display());
     }
     Ok(())
+}
+
+/// Horizons (frames) of the estimator's integrated-path error: 1 / 2 / 3 s.
+const MOTION_HORIZONS: [usize; 3] = [10, 20, 30];
+
+/// Section 7: the estimator on the first test clips, rendered and through the tokenizer.
+fn motion_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline) -> Result<MotionSection> {
+    let net = MotionNet::load(&a.motion, &Device::Cpu).with_context(|| format!("--motion {}", a.motion.display()))?;
+    let split = open_split(&a.data, "test")?;
+    let clips = plan.motion_clips.min(split.len());
+    ensure!(clips > 0, "{}: the test split has no clips", a.data.display());
+    let rendered = super::motion::accuracy(&net, &split, None, clips, &MOTION_HORIZONS)?;
+    let bar = Progress::new(clips as u64, "tokenized clips");
+    let mut meter = AccuracyMeter::new(&MOTION_HORIZONS);
+    for c in 0..clips {
+        let clip = split.read_clip(c)?;
+        let decoded = pipe.decode_frames(&pipe.encode_frames(&clip.frames)?)?;
+        meter.add(&clip.poses, &net.estimate(&decoded)?);
+        bar.inc(1);
+    }
+    bar.finish();
+    Ok(MotionSection { clips, rendered, tokenized: meter.finish() })
 }
 
 /// The command line that regenerates this report.
@@ -545,7 +596,28 @@ fn markdown(r: &AllReport) -> String {
     compute_md(&mut s, r);
     dilution_md(&mut s, r);
     drift_md(&mut s, r);
+    motion_md(&mut s, r);
     s
+}
+
+fn motion_md(s: &mut String, r: &AllReport) {
+    let _ = writeln!(s, "## 8. The ruler of path following: ego-motion estimator accuracy
+");
+    let Some(m) = &r.motion else {
+        let _ = writeln!(s, "{NOT_RUN}");
+        return;
+    };
+    let _ = writeln!(
+        s,
+        "The estimator that reads the driven path from video (section 2), against the logged poses of the first {} test clips: mean absolute error per step, and the error of the path integrated from its steps. Generated video is decoded by the tokenizer, so the tokenized row is the one that applies to it.\n",
+        m.clips
+    );
+    let _ = writeln!(s, "| frames | steps | dx (m) | dy (m) | yaw (deg) | path 1 s / 2 s / 3 s (m) |\n|---|---|---|---|---|---|");
+    for (name, acc) in [("rendered", &m.rendered), ("tokenized", &m.tokenized)] {
+        let path: Vec<String> = acc.path_error_m.iter().map(|(_, e)| format!("{e:.2}")).collect();
+        let _ = writeln!(s, "| {name} | {} | {:.3} | {:.4} | {:.3} | {} |", acc.steps, acc.dx_mae_m, acc.dy_mae_m, acc.yaw_mae_deg, path.join(" / "));
+    }
+    let _ = writeln!(s);
 }
 
 fn tokenizer_md(s: &mut String, r: &AllReport) {
@@ -602,7 +674,7 @@ fn world_md(s: &mut String, r: &AllReport) {
             .collect();
         let _ = writeln!(s, "| {k} | {:.2} | {:.2} | {:.3} | {} |", p.psnr, p.tokenizer_psnr, p.ssim, if errs.is_empty() { "-".into() } else { errs.join(", ") });
     }
-    let _ = writeln!(s, "| all | {:.2} | | {:.3} | |\n", w.psnr, w.ssim);
+    let _ = writeln!(s, "| all | {:.2} | | {} | |\n", w.psnr, opt(w.ssim, 3));
     let _ = writeln!(
         s,
         "Does the model read its poses? The teacher-forced NLL of each path's true future frames after the context (nats per image token, the first frames the model's window holds), under the path's own pose tokens and under the other paths'; a model that ignores its poses prefers its own in 50%.\n"

@@ -126,9 +126,9 @@ pub struct WorldReport {
     pub seed: u64,
     pub sampling: Sampling,
     pub paths: BTreeMap<String, PathReport>,
-    /// Mean over all paths.
+    /// Mean over all paths (None without --controllability).
     pub psnr: f64,
-    pub ssim: f64,
+    pub ssim: Option<f64>,
     /// FID of all generated frames against the true frames along the same paths.
     pub fid: Option<f64>,
     /// FVD of the generated against the true clips (all paths; None below 9 frames).
@@ -395,6 +395,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         }
     }
     ensure!(!kinds.is_empty(), "--paths names no path");
+    ensure!(a.controllability || a.planning || a.distribution, "--controllability, --planning and --distribution are all false: nothing to measure");
     for k in kinds.iter().filter(|k| *k != RECORDED) {
         paths::preset(k, 1.0, 1).map_err(|e| anyhow::anyhow!("{e}, or `{RECORDED}`"))?;
     }
@@ -430,7 +431,9 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                     let spec = BranchSpec::Path { name: k.clone(), poses: logged[..n].to_vec() };
                     match n == a.frames {
                         true => groups[0].1.push(spec),
-                        false => groups.push((n, vec![spec])),
+                        // Shorter than the others, so only controllability scores it.
+                        false if a.controllability => groups.push((n, vec![spec])),
+                        false => {}
                     }
                 }
                 _ => groups[0].1.push(BranchSpec::Path { name: k.clone(), poses: ego_to_world(&last, &paths::preset(k, speed, a.frames)?) }),
@@ -463,6 +466,14 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             for (k, (g, t)) in gen.iter().zip(&tru).enumerate() {
                 psnr.entry(name.clone()).or_default().add(k, psnr_u8(g, t));
             }
+            // FID / FVD compare rollouts of one length (the recorded drive may be shorter).
+            if a.distribution && gen.len() == a.frames {
+                gen_clips.push(gen.iter().map(|f| (*f).clone()).collect());
+                true_clips.push(tru.iter().map(|f| (*f).clone()).collect());
+            }
+            if !a.controllability {
+                continue;
+            }
             for (k, (g, t)) in gen.iter().zip(&tru).enumerate() {
                 let v = dw_tokenizer::ssim(&images_tensor(&[g], &Device::Cpu)?, &images_tensor(&[t], &Device::Cpu)?, 11, 1.5)?.to_scalar::<f32>()? as f64;
                 ssim.entry(name.clone()).or_default().add(k, v);
@@ -480,26 +491,23 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             }
             followed_error(&motion, decoded_last, last, &recon_future.iter().collect::<Vec<_>>(), poses, recon_floor.entry(name.clone()).or_default())?;
             followed_error(&motion, decoded_last, last, &gen, poses, follow.entry(name.clone()).or_default())?;
-            // FID / FVD compare rollouts of one length (the recorded drive may be shorter).
-            if a.distribution && gen.len() == a.frames {
-                gen_clips.push(gen.iter().map(|f| (*f).clone()).collect());
-                true_clips.push(tru.iter().map(|f| (*f).clone()).collect());
-                if a.floor {
-                    recon_clips.push(recon_future.clone());
-                }
+            if a.distribution && a.floor && gen.len() == a.frames {
+                recon_clips.push(recon_future.clone());
             }
             followed_error(&motion, last_frame, last, &tru, poses, floor.entry(name.clone()).or_default())?;
             future_codes.push(codes[ctx.frames.len()..].to_vec());
             path_poses.push(model.pipeline().path_tokens(last, poses)?.tokens);
         }
-        let (scored, matrix) = pose_likelihoods(model.pipeline(), &ctx, &future_codes, &path_poses)?;
-        for (own, row) in matrix.into_iter().enumerate() {
-            let entry = nll.entry(names[own].clone()).or_default();
-            entry.own.push(row[own]);
-            entry.frames = Some(entry.frames.map_or(scored, |f| f.min(scored)));
-            for (_, &v) in row.iter().enumerate().filter(|&(given, _)| given != own) {
-                entry.others.push(v);
-                entry.preferred.push(if row[own] < v { 1.0 } else if row[own] == v { 0.5 } else { 0.0 });
+        if a.controllability {
+            let (scored, matrix) = pose_likelihoods(model.pipeline(), &ctx, &future_codes, &path_poses)?;
+            for (own, row) in matrix.into_iter().enumerate() {
+                let entry = nll.entry(names[own].clone()).or_default();
+                entry.own.push(row[own]);
+                entry.frames = Some(entry.frames.map_or(scored, |f| f.min(scored)));
+                for (_, &v) in row.iter().enumerate().filter(|&(given, _)| given != own) {
+                    entry.others.push(v);
+                    entry.preferred.push(if row[own] < v { 1.0 } else if row[own] == v { 0.5 } else { 0.0 });
+                }
             }
         }
         if a.planning && info.supports_drive_itself {
@@ -531,7 +539,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         false => (None, None),
     };
     let mut paths_out = BTreeMap::new();
-    for k in &kinds {
+    for k in kinds.iter().filter(|_| a.controllability) {
         let (p, s) = (&psnr[k], &ssim[k]);
         paths_out.insert(
             k.clone(),
@@ -554,7 +562,9 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             },
         );
     }
-    let n = paths_out.len().max(1) as f64;
+    // Means over the paths rolled out (without controllability, those that reach --frames).
+    let n = psnr.len().max(1) as f64;
+    let ssim_mean = a.controllability.then(|| ssim.values().map(Curve::mean).sum::<f64>() / n);
     let report = WorldReport {
         generator: info.id.clone(),
         checkpoint: info.checkpoint.clone(),
@@ -564,8 +574,8 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         frames: a.frames,
         seed: a.seed,
         sampling,
-        psnr: paths_out.values().map(|p| p.psnr).sum::<f64>() / n,
-        ssim: paths_out.values().map(|p| p.ssim).sum::<f64>() / n,
+        psnr: psnr.values().map(Curve::mean).sum::<f64>() / n,
+        ssim: ssim_mean,
         paths: paths_out,
         fid: model_scores.as_ref().and_then(|s| s.fid),
         fvd: model_scores.as_ref().and_then(|s| s.fvd),
@@ -594,20 +604,26 @@ fn print_report(r: &WorldReport) {
         r.frames,
         r.seed
     );
-    println!("  path       PSNR dB [tokenizer]  SSIM   path error vs requested (m) [estimator on true frames | on tokenized true frames]");
+    if r.paths.is_empty() {
+        println!("  (no controllability scores: --controllability false)");
+    } else {
+        println!("  path       PSNR dB [tokenizer]  SSIM   path error vs requested (m) [estimator on true frames | on tokenized true frames]");
+    }
     for (k, p) in &r.paths {
         let at = |m: &BTreeMap<String, f64>, h: &str| m.get(h).copied().unwrap_or(f64::NAN);
         let errs: Vec<String> = p.path_error_m.iter().map(|(h, e)| format!("{h} {e:.2} [{:.2} | {:.2}]", at(&p.estimator_error_m, h), at(&p.tokenizer_error_m, h))).collect();
         println!("  {k:<10} {:>7.2} [{:>5.2}]  {:.3}  {}", p.psnr, p.tokenizer_psnr, p.ssim, errs.join(", "));
     }
-    println!("  pose likelihood (teacher-forced NLL of the true future, nats/token, first frames after the context):");
+    if !r.paths.is_empty() {
+        println!("  pose likelihood (teacher-forced NLL of the true future, nats/token, first frames after the context):");
+    }
     for (k, p) in &r.paths {
         let l = &p.pose_likelihood;
         let other = l.nll_other_poses.map_or("-".into(), |v| format!("{v:.4}"));
         let pref = l.own_preferred.map_or("-".into(), |v| format!("{:.0}%", 100.0 * v));
         println!("  {k:<10} {} frames: own poses {:.4}, other paths' poses {other}; own likelier in {pref}", l.frames, l.nll_own_poses);
     }
-    println!("  all paths  {:>7.2}          {:.3}", r.psnr, r.ssim);
+    println!("  all paths  {:>7.2}          {}", r.psnr, r.ssim.map_or("-".into(), |v| format!("{v:.3}")));
     let num = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1}"));
     if r.fid.is_some() || r.fvd.is_some() {
         println!("  FID {} (generated vs true frames), FVD {} (generated vs true clips)", num(r.fid), num(r.fvd));
