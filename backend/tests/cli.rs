@@ -560,6 +560,14 @@ fn eval_world_reports_controllability_path_following_and_planning() {
     let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let frames = |k: &str| r["paths"][k]["psnr_per_frame"].as_array().map(|a| a.len());
     assert_eq!((frames("recorded"), frames("straight")), (Some(12), Some(14)), "{r}");
+    // 14 frames reach the 1 s horizon: position and heading errors there, the heading
+    // wrapped to [0, 180] degrees.
+    let p = &r["paths"]["straight"];
+    for k in ["path_error_m", "estimator_error_m", "tokenizer_error_m", "heading_error_deg", "estimator_heading_error_deg", "tokenizer_heading_error_deg"] {
+        let m = p[k].as_object().unwrap();
+        assert_eq!(m.keys().collect::<Vec<_>>(), ["1s"], "{k}: {p}");
+        assert!((0.0..=180.0).contains(&m["1s"].as_f64().unwrap()), "{k}: {p}");
+    }
     assert!(r["planning"].is_null());
     // Without controllability (Table 3's variants roll out for FVD only; planning stands
     // in for it here): the recorded drive, shorter than --frames, is not rolled out, and

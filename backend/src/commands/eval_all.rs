@@ -601,8 +601,7 @@ fn markdown(r: &AllReport) -> String {
 }
 
 fn motion_md(s: &mut String, r: &AllReport) {
-    let _ = writeln!(s, "## 8. The ruler of path following: ego-motion estimator accuracy
-");
+    let _ = writeln!(s, "## 8. The ruler of path following: ego-motion estimator accuracy\n");
     let Some(m) = &r.motion else {
         let _ = writeln!(s, "{NOT_RUN}");
         return;
@@ -665,16 +664,19 @@ fn world_md(s: &mut String, r: &AllReport) {
         "{} test contexts of {} frames, {} future frames per path, seed {}. The world renders the TRUE future along the same path; path error is the ego-motion estimator's reading of the generated video against the requested path. In brackets: the same estimator on the true frames (its own floor) and on the true frames passed through the tokenizer (the floor of a perfect world model on this tokenizer); the tokenizer column is the PSNR of that reconstruction, the ceiling of the model's PSNR.\n",
         w.clips, w.context_frames, w.frames, w.seed
     );
-    let _ = writeln!(s, "| path | PSNR (dB) | tokenizer PSNR (dB) | SSIM | path error 1 s / 2 s / 3 s (m) [true frames / tokenized] |\n|---|---|---|---|---|");
+    let _ = writeln!(s, "| path | PSNR (dB) | tokenizer PSNR (dB) | SSIM | path error 1 s / 2 s / 3 s (m) [true frames / tokenized] | heading error 1 s / 2 s / 3 s (deg) [true frames / tokenized] |\n|---|---|---|---|---|---|");
+    // `1s 3.25 [1.54 / 2.15], ...`: the model's error at each horizon and its two floors.
+    let errors = |model: &BTreeMap<String, f64>, truth: &BTreeMap<String, f64>, tokenized: &BTreeMap<String, f64>, digits: usize| -> String {
+        let at = |m: &BTreeMap<String, f64>, h: &String| opt(m.get(h).copied(), digits);
+        let parts: Vec<String> = model.iter().map(|(h, e)| format!("{h} {e:.digits$} [{} / {}]", at(truth, h), at(tokenized, h))).collect();
+        if parts.is_empty() { "-".into() } else { parts.join(", ") }
+    };
     for (k, p) in &w.paths {
-        let errs: Vec<String> = p
-            .path_error_m
-            .iter()
-            .map(|(h, e)| format!("{h} {e:.2} [{} / {}]", opt(p.estimator_error_m.get(h).copied(), 2), opt(p.tokenizer_error_m.get(h).copied(), 2)))
-            .collect();
-        let _ = writeln!(s, "| {k} | {:.2} | {:.2} | {:.3} | {} |", p.psnr, p.tokenizer_psnr, p.ssim, if errs.is_empty() { "-".into() } else { errs.join(", ") });
+        let position = errors(&p.path_error_m, &p.estimator_error_m, &p.tokenizer_error_m, 2);
+        let heading = errors(&p.heading_error_deg, &p.estimator_heading_error_deg, &p.tokenizer_heading_error_deg, 1);
+        let _ = writeln!(s, "| {k} | {:.2} | {:.2} | {:.3} | {position} | {heading} |", p.psnr, p.tokenizer_psnr, p.ssim);
     }
-    let _ = writeln!(s, "| all | {:.2} | | {} | |\n", w.psnr, opt(w.ssim, 3));
+    let _ = writeln!(s, "| all | {:.2} | | {} | | |\n", w.psnr, opt(w.ssim, 3));
     let _ = writeln!(
         s,
         "Does the model read its poses? The teacher-forced NLL of each path's true future frames after the context (nats per image token, the first frames the model's window holds), under the path's own pose tokens and under the other paths'; a model that ignores its poses prefers its own in 50%.\n"

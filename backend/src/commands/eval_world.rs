@@ -77,14 +77,19 @@ pub struct PathReport {
     pub ssim_per_frame: Vec<f64>,
     /// Requested vs estimated-from-generated path, metres, at 1/2/3 s.
     pub path_error_m: BTreeMap<String, f64>,
+    /// The same in heading, degrees: how much of the error is steering (a speed error
+    /// moves the position, not the heading).
+    pub heading_error_deg: BTreeMap<String, f64>,
     /// Requested vs estimated-from-TRUE-frames path: the estimator's own floor.
     pub estimator_error_m: BTreeMap<String, f64>,
+    pub estimator_heading_error_deg: BTreeMap<String, f64>,
     /// PSNR (dB) of the true future through the tokenizer (encoded, decoded as a rollout
     /// decodes) against the true future: the reference for `psnr` on this tokenizer.
     pub tokenizer_psnr: f64,
     /// Requested vs estimated-from-the-tokenized-true-frames path: the floor of
     /// `path_error_m` for a perfect world model on this tokenizer.
     pub tokenizer_error_m: BTreeMap<String, f64>,
+    pub tokenizer_heading_error_deg: BTreeMap<String, f64>,
     /// Pose reading in likelihood terms (no sampling, no estimator): see [`PoseLikelihood`].
     pub pose_likelihood: PoseLikelihood,
 }
@@ -343,16 +348,33 @@ fn distance(p: &Pose, q: &Pose) -> f64 {
     (p.x - q.x).hypot(p.y - q.y)
 }
 
+/// How far an estimated path is from the requested one at each horizon.
+#[derive(Default)]
+struct Following {
+    /// Metres.
+    position: Curve,
+    /// Degrees, wrapped to [0, 180].
+    heading: Curve,
+}
+
+/// The angle between two headings (radians), in degrees from 0 to 180.
+fn heading_error_deg(a: f64, b: f64) -> f64 {
+    let d = a - b;
+    d.sin().atan2(d.cos()).abs().to_degrees()
+}
+
 /// Errors of the path the estimator reads from `frames` (after the last context frame)
 /// against `requested`, at each horizon.
-fn followed_error(motion: &MotionNet, last_frame: &RgbImage, last: Pose, frames: &[&RgbImage], requested: &[Pose], curve: &mut Curve) -> Result<()> {
+fn followed_error(motion: &MotionNet, last_frame: &RgbImage, last: Pose, frames: &[&RgbImage], requested: &[Pose], out: &mut Following) -> Result<()> {
     let mut seq: Vec<RgbImage> = Vec::with_capacity(frames.len() + 1);
     seq.push(last_frame.clone());
     seq.extend(frames.iter().map(|f| (*f).clone()));
     let est = dw_motion::integrate(last, &motion.estimate(&seq)?);
     for &h in &HORIZONS {
         if h <= est.len() && h <= requested.len() {
-            curve.add(h - 1, distance(&est[h - 1], &requested[h - 1]));
+            let (e, r) = (&est[h - 1], &requested[h - 1]);
+            out.position.add(h - 1, distance(e, r));
+            out.heading.add(h - 1, heading_error_deg(e.yaw, r.yaw));
         }
     }
     Ok(())
@@ -406,8 +428,8 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         bail!("{}: split `{}` has no clips", a.data.display(), a.split);
     }
     let bar = Progress::new(clips as u64, "contexts");
-    let (mut psnr, mut ssim, mut follow, mut floor) = (BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new());
-    let (mut recon_psnr, mut recon_floor) = (BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new());
+    let (mut psnr, mut ssim, mut recon_psnr) = (BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new(), BTreeMap::<String, Curve>::new());
+    let (mut follow, mut floor, mut recon_floor) = (BTreeMap::<String, Following>::new(), BTreeMap::<String, Following>::new(), BTreeMap::<String, Following>::new());
     let mut counts = BTreeMap::<String, usize>::new();
     let mut nll = BTreeMap::<String, NllSamples>::new();
     // Every generated and true rollout, for FID (frames) and FVD (clips).
@@ -549,10 +571,13 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 ssim: s.mean(),
                 psnr_per_frame: p.means(),
                 ssim_per_frame: s.means(),
-                path_error_m: horizon_map(&follow[k]),
-                estimator_error_m: horizon_map(&floor[k]),
+                path_error_m: horizon_map(&follow[k].position),
+                heading_error_deg: horizon_map(&follow[k].heading),
+                estimator_error_m: horizon_map(&floor[k].position),
+                estimator_heading_error_deg: horizon_map(&floor[k].heading),
                 tokenizer_psnr: recon_psnr[k].mean(),
-                tokenizer_error_m: horizon_map(&recon_floor[k]),
+                tokenizer_error_m: horizon_map(&recon_floor[k].position),
+                tokenizer_heading_error_deg: horizon_map(&recon_floor[k].heading),
                 pose_likelihood: PoseLikelihood {
                     frames: nll[k].frames.unwrap_or(0),
                     nll_own_poses: mean(&nll[k].own),
@@ -612,7 +637,8 @@ fn print_report(r: &WorldReport) {
     for (k, p) in &r.paths {
         let at = |m: &BTreeMap<String, f64>, h: &str| m.get(h).copied().unwrap_or(f64::NAN);
         let errs: Vec<String> = p.path_error_m.iter().map(|(h, e)| format!("{h} {e:.2} [{:.2} | {:.2}]", at(&p.estimator_error_m, h), at(&p.tokenizer_error_m, h))).collect();
-        println!("  {k:<10} {:>7.2} [{:>5.2}]  {:.3}  {}", p.psnr, p.tokenizer_psnr, p.ssim, errs.join(", "));
+        let heading: Vec<String> = p.heading_error_deg.iter().map(|(h, e)| format!("{h} {e:.1} [{:.1} | {:.1}]", at(&p.estimator_heading_error_deg, h), at(&p.tokenizer_heading_error_deg, h))).collect();
+        println!("  {k:<10} {:>7.2} [{:>5.2}]  {:.3}  {}; heading (deg) {}", p.psnr, p.tokenizer_psnr, p.ssim, errs.join(", "), heading.join(", "));
     }
     if !r.paths.is_empty() {
         println!("  pose likelihood (teacher-forced NLL of the true future, nats/token, first frames after the context):");
@@ -668,6 +694,14 @@ mod tests {
         truth_features(&a, set_key(&a), None, FeatureNet::I3d, &bar, || { calls.set(calls.get() + 1); Ok(features(5.0)) })?;
         assert_eq!(calls.get(), 4);
         Ok(())
+    }
+
+    #[test]
+    fn heading_error_is_the_angle_between_headings() {
+        let deg = f64::to_radians;
+        for (a, b, want) in [(10.0, 30.0, 20.0), (179.0, -179.0, 2.0), (0.0, 360.0, 0.0), (90.0, -90.0, 180.0), (-45.0, 45.0 + 720.0, 90.0)] {
+            assert!((heading_error_deg(deg(a), deg(b)) - want).abs() < 1e-9, "{a} vs {b}");
+        }
     }
 
     #[test]
