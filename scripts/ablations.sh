@@ -2,7 +2,7 @@
 # The paper's Table 3 ablations (and the GPT-2 baseline) at one equal budget, on the token
 # cache of the shipped tokenizer: full, w/o balanced attention, w/o RMS, neither, gpt2.
 # Resumable like scripts/train.sh; each run lands in runs/ablation-<name>/ and is shipped
-# by scripts/ship_ablation.py.
+# by scripts/ship.py.
 #   nohup nice scripts/ablations.sh > runs/ablations.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,7 +19,7 @@ run() {
   # Shipped as models/weights/ablation/world-NAME.safetensors (with its manifest entry),
   # which `eval all` reports and `serve --variant NAME=FILE` offers.
   if [ "$name" != gpt2 ]; then
-    python3 scripts/ship_ablation.py "$name" "$@"
+    python3 scripts/ship.py ablation "$name" "$@"
   fi
 }
 run full

@@ -3,7 +3,8 @@
 # dataset -> tokenizer -> token cache -> motion estimator -> world model. Run it
 # again after an interruption; finished stages are skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
-# Then copy the f16 exports into models/weights/ and record them in its manifest.json.
+# Then ship the f16 exports into models/weights/ with their manifest.json entries
+# (`scripts/ship.py world` for the world model).
 # On a fresh machine (no runs/ folder) each stage warm-starts from the shipped weights at
 # the step the manifest records, so a run split across machines still adds up.
 set -euo pipefail
