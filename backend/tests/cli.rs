@@ -449,6 +449,11 @@ fn eval_all_quick_writes_every_table() {
     for part in ["Tokenizer (paper Table 1)", "Controllability", "Planning (paper Table 2)", "Ablation (paper Table 3)", "Compute per generated frame", "Attention dilution", "Long rollouts", "ego-motion estimator accuracy", "quick mode"] {
         assert!(md.contains(part), "report lacks `{part}`:\n{md}");
     }
+    // The headline table the project README quotes: a row per measure of each section.
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    for part in ["| measure | value | reference |", "Tokenizer (Table 1)", "`recorded` path: path error", "Planning (Table 2)", "Compute (Fig. 6)", "Attention dilution (Fig. 3)", "Long rollouts (80 frames)", "Ego-motion estimator"] {
+        assert!(summary.contains(part), "summary lacks `{part}`:\n{summary}");
+    }
     let per_frame_shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-per-frame.safetensors")).is_file();
     assert_eq!(out.join("tokenizer_per_frame.png").is_file(), per_frame_shipped, "the shipped per-frame tokenizer is Table 1's baseline");
     for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png", "drift_psnr.png", "tokenizer_temporal.png"] {

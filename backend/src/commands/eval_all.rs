@@ -400,6 +400,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
     write_plots(&report, &a.out)?;
     std::fs::write(a.out.join("README.md"), markdown(&report))?;
+    std::fs::write(a.out.join(SUMMARY_FILE), summary_md(&report))?;
     if a.json {
         super::print_json(&report)?;
     } else {
@@ -582,6 +583,74 @@ fn write_plots(r: &AllReport, out: &Path) -> Result<()> {
 
 /// What a report says of a section it did not run.
 const NOT_RUN: &str = "Not run in this report (see `--sections`).\n";
+
+/// The headline numbers, one table the project README quotes whole (a test keeps the two
+/// equal, so every number there comes from the committed report).
+pub const SUMMARY_FILE: &str = "summary.md";
+
+fn summary_md(r: &AllReport) -> String {
+    let mut rows: Vec<[String; 3]> = Vec::new();
+    let mut row = |what: &str, value: String, reference: String| rows.push([what.to_string(), value, reference]);
+    let join = |m: &BTreeMap<String, f64>, digits: usize| -> String {
+        let v: Vec<String> = m.values().map(|x| format!("{x:.digits$}")).collect();
+        if v.is_empty() { "-".into() } else { v.join(" / ") }
+    };
+    if let Some(t) = &r.tokenizer {
+        let q = |q: &TokenizerQuality| format!("{:.2} dB / {:.3} / {:.2} / {:.1}% / {} / {}", q.psnr, q.ssim, q.flicker, 100.0 * q.code_usage, opt(q.fid, 1), opt(q.fvd, 0));
+        if let Some(temporal) = t.get("temporal") {
+            let base = t.get("per_frame").map_or("no per-frame baseline".into(), |b| format!("per-frame: {}", q(b)));
+            row("Tokenizer (Table 1): PSNR / SSIM / flicker / code usage / FID / FVD", q(temporal), base);
+        }
+    }
+    if let Some(w) = &r.world {
+        for (k, p) in w.paths.iter().filter(|(k, _)| ["recorded", "straight", "left"].contains(&k.as_str())) {
+            row(&format!("World model, `{k}` path: PSNR against the true future"), format!("{:.2} dB", p.psnr), format!("tokenizer ceiling {:.2} dB", p.tokenizer_psnr));
+            row(&format!("World model, `{k}` path: path error 1 / 2 / 3 s"), format!("{} m", join(&p.path_error_m, 2)), format!("floor on tokenized true frames {} m", join(&p.tokenizer_error_m, 2)));
+            row(&format!("World model, `{k}` path: heading error 1 / 2 / 3 s"), format!("{} deg", join(&p.heading_error_deg, 1)), format!("floor {} deg", join(&p.tokenizer_heading_error_deg, 1)));
+        }
+        if w.fid.is_some() || w.fvd.is_some() {
+            row(&format!("World model: FID / FVD ({} frames, all paths)", w.frames), format!("{} / {}", opt(w.fid, 1), opt(w.fvd, 0)), format!("tokenizer floor {} / {}", opt(w.tokenizer_fid, 1), opt(w.tokenizer_fvd, 0)));
+        }
+        if let Some(pl) = &w.planning {
+            row("Planning (Table 2): L2 1 / 2 / 3 s, collision rate", format!("{} m, {:.0}%", join(&pl.l2_m, 2), 100.0 * pl.collision_rate), format!("logged drives collide in {:.0}%", 100.0 * pl.logged_collision_rate));
+        }
+    }
+    if let Some(ab) = &r.ablation {
+        for name in PAPER_ORDER.iter().chain(&["model", FLOOR_ROW]) {
+            if let Some(at) = ab.get(*name).filter(|at| !at.is_empty()) {
+                row(&format!("Ablation (Table 3) `{name}`: FVD 10 / 25 / 40 frames"), join(at, 0), String::new());
+            }
+        }
+        let verdicts: Vec<String> = FVD_HORIZONS.iter().filter_map(|&h| Some(format!("{h}f: {}", ordering_verdict(ab, h)?))).collect();
+        if !verdicts.is_empty() {
+            row("Ablation (Table 3): ordering", verdicts.join("; "), "paper: full < no-rms < no-ba < neither".into());
+        }
+    }
+    if let Some(c) = r.compute.as_ref().and_then(|c| c.last()) {
+        row(&format!("Compute (Fig. 6) at {} context frames: GFLOP / ms per frame", c.context), format!("{:.2} / {:.0}", c.ours_gflop, c.ours_ms), format!("GPT-2 {:.2} / {:.0}", c.gpt2_gflop, c.gpt2_ms));
+    }
+    if let Some(d) = &r.dilution {
+        let mean = |name: &str| d.series.get(name).filter(|v| !v.is_empty()).map(|v| v.iter().map(|p| p.share).sum::<f64>() / v.len() as f64);
+        if let (Some(on), Some(off)) = (mean("with BA (as trained)"), mean("without BA (switched at inference)")) {
+            row("Attention dilution (Fig. 3): pose tokens' share of image-token attention, mean over layers", format!("{:.2}% with balanced attention", 100.0 * on), format!("{:.2}% without", 100.0 * off));
+        }
+    }
+    if let Some(d) = &r.drift {
+        if let (Some(first), Some(last)) = (d.windows.first(), d.windows.last()) {
+            let w = |x: &DriftWindow| format!("{:.2} dB, FVD {}", x.psnr, opt(x.fvd, 0));
+            row(&format!("Long rollouts ({} frames): frames {}-{} vs {}-{}", d.frames, first.first, first.last, last.first, last.last), w(first), w(last));
+        }
+    }
+    if let Some(m) = &r.motion {
+        let path = |a: &MotionAccuracy| a.path_error_m.iter().map(|(_, e)| format!("{e:.2}")).collect::<Vec<_>>().join(" / ");
+        row("Ego-motion estimator on tokenized test frames: dx error per step, path 1 / 2 / 3 s", format!("{:.3} m, {} m", m.tokenized.dx_mae_m, path(&m.tokenized)), format!("rendered frames {:.3} m, {} m", m.rendered.dx_mae_m, path(&m.rendered)));
+    }
+    let mut s = String::from("| measure | value | reference |\n|---|---|---|\n");
+    for [what, value, reference] in rows {
+        let _ = writeln!(s, "| {what} | {value} | {reference} |");
+    }
+    s
+}
 
 fn markdown(r: &AllReport) -> String {
     let mut s = String::new();
