@@ -595,6 +595,8 @@ fn summary_md(r: &AllReport) -> String {
         let v: Vec<String> = m.values().map(|x| format!("{x:.digits$}")).collect();
         if v.is_empty() { "-".into() } else { v.join(" / ") }
     };
+    // The horizons a map holds, `1 / 2 / 3 s` (short rollouts reach fewer).
+    let horizons = |m: &BTreeMap<String, f64>| format!("{} s", m.keys().map(|k| k.trim_end_matches('s')).collect::<Vec<_>>().join(" / "));
     if let Some(t) = &r.tokenizer {
         let q = |q: &TokenizerQuality| format!("{:.2} dB / {:.3} / {:.2} / {:.1}% / {} / {}", q.psnr, q.ssim, q.flicker, 100.0 * q.code_usage, opt(q.fid, 1), opt(q.fvd, 0));
         if let Some(temporal) = t.get("temporal") {
@@ -605,20 +607,21 @@ fn summary_md(r: &AllReport) -> String {
     if let Some(w) = &r.world {
         for (k, p) in w.paths.iter().filter(|(k, _)| ["recorded", "straight", "left"].contains(&k.as_str())) {
             row(&format!("World model, `{k}` path: PSNR against the true future"), format!("{:.2} dB", p.psnr), format!("tokenizer ceiling {:.2} dB", p.tokenizer_psnr));
-            row(&format!("World model, `{k}` path: path error 1 / 2 / 3 s"), format!("{} m", join(&p.path_error_m, 2)), format!("floor on tokenized true frames {} m", join(&p.tokenizer_error_m, 2)));
-            row(&format!("World model, `{k}` path: heading error 1 / 2 / 3 s"), format!("{} deg", join(&p.heading_error_deg, 1)), format!("floor {} deg", join(&p.tokenizer_heading_error_deg, 1)));
+            row(&format!("World model, `{k}` path: path error {}", horizons(&p.path_error_m)), format!("{} m", join(&p.path_error_m, 2)), format!("floor on tokenized true frames {} m", join(&p.tokenizer_error_m, 2)));
+            row(&format!("World model, `{k}` path: heading error {}", horizons(&p.heading_error_deg)), format!("{} deg", join(&p.heading_error_deg, 1)), format!("floor {} deg", join(&p.tokenizer_heading_error_deg, 1)));
         }
         if w.fid.is_some() || w.fvd.is_some() {
             row(&format!("World model: FID / FVD ({} frames, all paths)", w.frames), format!("{} / {}", opt(w.fid, 1), opt(w.fvd, 0)), format!("tokenizer floor {} / {}", opt(w.tokenizer_fid, 1), opt(w.tokenizer_fvd, 0)));
         }
         if let Some(pl) = &w.planning {
-            row("Planning (Table 2): L2 1 / 2 / 3 s, collision rate", format!("{} m, {:.0}%", join(&pl.l2_m, 2), 100.0 * pl.collision_rate), format!("logged drives collide in {:.0}%", 100.0 * pl.logged_collision_rate));
+            row(&format!("Planning (Table 2): L2 {}, collision rate", horizons(&pl.l2_m)), format!("{} m, {:.0}%", join(&pl.l2_m, 2), 100.0 * pl.collision_rate), format!("logged drives collide in {:.0}%", 100.0 * pl.logged_collision_rate));
         }
     }
     if let Some(ab) = &r.ablation {
         for name in PAPER_ORDER.iter().chain(&["model", FLOOR_ROW]) {
             if let Some(at) = ab.get(*name).filter(|at| !at.is_empty()) {
-                row(&format!("Ablation (Table 3) `{name}`: FVD 10 / 25 / 40 frames"), join(at, 0), String::new());
+                let frames: Vec<&str> = at.keys().map(String::as_str).collect();
+                row(&format!("Ablation (Table 3) `{name}`: FVD {} frames", frames.join(" / ")), join(at, 0), String::new());
             }
         }
         let verdicts: Vec<String> = FVD_HORIZONS.iter().filter_map(|&h| Some(format!("{h}f: {}", ordering_verdict(ab, h)?))).collect();
@@ -643,7 +646,8 @@ fn summary_md(r: &AllReport) -> String {
     }
     if let Some(m) = &r.motion {
         let path = |a: &MotionAccuracy| a.path_error_m.iter().map(|(_, e)| format!("{e:.2}")).collect::<Vec<_>>().join(" / ");
-        row("Ego-motion estimator on tokenized test frames: dx error per step, path 1 / 2 / 3 s", format!("{:.3} m, {} m", m.tokenized.dx_mae_m, path(&m.tokenized)), format!("rendered frames {:.3} m, {} m", m.rendered.dx_mae_m, path(&m.rendered)));
+        let at: Vec<String> = m.tokenized.path_error_m.iter().map(|(h, _)| format!("{}", *h as f64 / 10.0)).collect();
+        row(&format!("Ego-motion estimator on tokenized test frames: dx error per step, path {} s", at.join(" / ")), format!("{:.3} m, {} m", m.tokenized.dx_mae_m, path(&m.tokenized)), format!("rendered frames {:.3} m, {} m", m.rendered.dx_mae_m, path(&m.rendered)));
     }
     let mut s = String::from("| measure | value | reference |\n|---|---|---|\n");
     for [what, value, reference] in rows {
