@@ -423,8 +423,7 @@ fn motion_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline) -> Result<MotionS
     let mut meter = AccuracyMeter::new(&MOTION_HORIZONS);
     for c in 0..clips {
         let clip = split.read_clip(c)?;
-        let decoded = pipe.decode_frames(&pipe.encode_frames(&clip.frames)?)?;
-        meter.add(&clip.poses, &net.estimate(&decoded)?);
+        meter.add(&clip.poses, &net.estimate(&pipe.reconstruct(&clip.frames)?)?);
         bar.inc(1);
     }
     bar.finish();
