@@ -13,9 +13,9 @@ validation losses, and the file names the tokenizer whose codes it learned.
 """
 import hashlib, json, pathlib, shutil, struct, sys
 
-from stamp_tokenizer import stamp
-
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "scripts"))
+from stamp_tokenizer import stamp
 MANIFEST = ROOT / "models/weights/manifest.json"
 
 
@@ -43,14 +43,16 @@ def step_of(path):
 
 
 def entry(run, dst, what, command):
+    """The manifest entry of `dst`, shipped from `run`; `command(info, steps)` is the
+    command line that trained it."""
     info = run_info(run)
     val = [json.loads(l) for l in (run / "val.jsonl").read_text().splitlines() if l.strip()]
     steps = step_of(dst)
     return {
-        "what": what.format(**info),
+        "what": what,
         "preset": info["preset"],
         "arch": info["arch"],
-        "command": command.format(steps=steps, **info),
+        "command": command(info, steps),
         "seed": 0,
         "steps": steps,
         "batch": f"{info['batch']} sequences x {info['frames']} frames",
@@ -76,15 +78,16 @@ def record(key, new):
 
 def ship_world(args):
     run = ROOT / (args[0] if args else "runs/world-small")
-    src = pathlib.Path(args[1]) if len(args) > 1 else run / "world-f16.safetensors"
+    src = ROOT / args[1] if len(args) > 1 else run / "world-f16.safetensors"
     dst = ROOT / "models/weights/world.safetensors"
-    install(src, dst, run_info(run)["tokenizer_sha256"])
+    info = run_info(run)
+    install(src, dst, info["tokenizer_sha256"])
     rel = run.relative_to(ROOT) if run.is_relative_to(ROOT) else run
     record("world.safetensors", {
         **entry(run, dst,
-                "DrivingWorld world model ({arch}, {preset} preset): next-frame + internal-frame AR with balanced attention and random masking, on the shipped tokenizer's tokens",
-                f"drivingworld train world --tokens {{tokens}} --preset {{preset}} --out {rel} --steps {{steps}}"),
-        "data": "{0} (drivingworld data tokenize --data data/world-v1 --tokenizer models/weights/tokenizer.safetensors --out {0})".format(run_info(run)["tokens"]),
+                f"DrivingWorld world model ({info['arch']}, {info['preset']} preset): next-frame + internal-frame AR with balanced attention and random masking, on the shipped tokenizer's tokens",
+                lambda i, steps: f"drivingworld train world --tokens {i['tokens']} --preset {i['preset']} --out {rel} --steps {steps}"),
+        "data": f"{info['tokens']} (drivingworld data tokenize --data data/world-v1 --tokenizer models/weights/tokenizer.safetensors --out {info['tokens']})",
     })
 
 
@@ -98,7 +101,7 @@ def ship_ablation(args):
     record(f"ablation/world-{name}.safetensors", entry(
         run, dst,
         f"Table 3 ablation variant `{name}`: the small world model trained at the ablations' one budget (`eval all` reports it; `serve --ablations` offers it)",
-        " ".join(["drivingworld train world --tokens {tokens} --preset {preset}", f"--out runs/ablation-{name}", "--steps {steps}", *flags]),
+        lambda i, steps: " ".join([f"drivingworld train world --tokens {i['tokens']} --preset {i['preset']} --out runs/ablation-{name} --steps {steps}", *flags]),
     ))
 
 

@@ -323,7 +323,7 @@ pub struct EvalAllArgs {
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Sections to run, comma-separated (default all): tokenizer, world, ablation,
-    /// compute, dilution, drift.
+    /// compute, dilution, drift, motion.
     #[arg(long)]
     pub sections: Option<String>,
     /// Tokenizer weights for Table 1 (default: the checkpoint's, else the shipped one).

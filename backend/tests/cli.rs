@@ -571,7 +571,9 @@ fn eval_world_reports_controllability_path_following_and_planning() {
     for k in ["path_error_m", "estimator_error_m", "tokenizer_error_m", "heading_error_deg", "estimator_heading_error_deg", "tokenizer_heading_error_deg"] {
         let m = p[k].as_object().unwrap();
         assert_eq!(m.keys().collect::<Vec<_>>(), ["1s"], "{k}: {p}");
-        assert!((0.0..=180.0).contains(&m["1s"].as_f64().unwrap()), "{k}: {p}");
+        let v = m["1s"].as_f64().unwrap();
+        let heading = k.contains("heading");
+        assert!(v >= 0.0 && (!heading || v <= 180.0), "{k}: {p}");
     }
     assert!(r["planning"].is_null());
     // Without controllability (Table 3's variants roll out for FVD only; planning stands
@@ -587,10 +589,31 @@ fn eval_world_reports_controllability_path_following_and_planning() {
     assert!(only["paths"].as_object().unwrap().is_empty() && only["ssim"].is_null(), "{only}");
     assert!((only["psnr"].as_f64().unwrap() - r["paths"]["straight"]["psnr"].as_f64().unwrap()).abs() < 1e-9, "{only} vs {r}");
     assert_eq!(only["planning"]["rollouts"], 1, "{only}");
+    // FVD without controllability (as for Table 3's variants), with its tokenizer floor:
+    // two 14-frame rollouts from one context.
+    let mut fvd = args("recorded,straight,left", "4", "test", motion);
+    let at = fvd.iter().position(|s| s == "--frames").unwrap();
+    fvd[at + 1] = "14".into();
+    let at = fvd.iter().position(|s| s == "--distribution").unwrap();
+    fvd[at + 1] = "true".into();
+    fvd.extend(["--controllability", "false", "--planning", "false", "--fid", "false", "--json"].map(String::from));
+    let o = dw(&fvd.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let f: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(f["fvd"].as_f64().unwrap() > 0.0 && f["tokenizer_fvd"].as_f64().unwrap() > 0.0 && f["fid"].is_null(), "{f}");
+    assert_eq!(f["fvd_at"].as_object().unwrap().keys().collect::<Vec<_>>(), ["10"], "{f}");
+    // Only the recorded drive, which ends before --frames: nothing would be rolled out.
+    let mut short = long.clone();
+    let at = short.iter().position(|s| s == "--paths").unwrap();
+    short[at + 1] = "recorded".into();
+    let at = short.iter().position(|s| s == "--distribution").unwrap();
+    short[at + 1] = "true".into();
+    short.extend(["--controllability".to_string(), "false".into()]);
     let mut nothing = args("straight", "4", "test", motion);
     nothing.extend(["--controllability", "false", "--planning", "false"].map(String::from));
     let bad = [
         (nothing, "nothing to measure"),
+        (short, "no path reaches --frames 14"),
         (args("zigzag", "4", "test", motion), "unknown path preset `zigzag`"),
         (args("straight", "99", "test", motion), "--context must be in"),
         (args("straight", "4", "nope", motion), "nope"),

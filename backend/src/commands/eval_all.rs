@@ -390,7 +390,8 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     let motion = match on("motion") {
         true => {
             eprintln!("[motion] the estimator's own accuracy");
-            commands.push(format!("drivingworld eval motion --weights {} --data {} --clips {} --json", a.motion.display(), a.data.display(), plan.motion_clips));
+            // The tokenized row is `eval motion --tokens` on a token cache of this tokenizer.
+            commands.push(format!("drivingworld eval motion --weights {} --data {} --clips {} --json  # add --tokens CACHE --tokenizer FILE for the tokenized row", a.motion.display(), a.data.display(), plan.motion_clips));
             Some(motion_table(&a, &plan, &pipe)?)
         }
         false => None,
@@ -412,7 +413,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
 /// Horizons (frames) of the estimator's integrated-path error: 1 / 2 / 3 s.
 const MOTION_HORIZONS: [usize; 3] = [10, 20, 30];
 
-/// Section 7: the estimator on the first test clips, rendered and through the tokenizer.
+/// The estimator on the first test clips, rendered and through the tokenizer.
 fn motion_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline) -> Result<MotionSection> {
     let net = MotionNet::load(&a.motion, &Device::Cpu).with_context(|| format!("--motion {}", a.motion.display()))?;
     let split = open_split(&a.data, "test")?;
@@ -583,8 +584,7 @@ fn write_plots(r: &AllReport, out: &Path) -> Result<()> {
 /// What a report says of a section it did not run.
 const NOT_RUN: &str = "Not run in this report (see `--sections`).\n";
 
-/// The headline numbers, one table the project README quotes whole (a test keeps the two
-/// equal, so every number there comes from the committed report).
+/// The headline numbers, one table for the project README to quote whole.
 pub const SUMMARY_FILE: &str = "summary.md";
 
 fn summary_md(r: &AllReport) -> String {
@@ -610,7 +610,7 @@ fn summary_md(r: &AllReport) -> String {
             row(&format!("World model, `{k}` path: heading error {}", horizons(&p.heading_error_deg)), format!("{} deg", join(&p.heading_error_deg, 1)), format!("floor {} deg", join(&p.tokenizer_heading_error_deg, 1)));
         }
         if w.fid.is_some() || w.fvd.is_some() {
-            row(&format!("World model: FID / FVD ({} frames, all paths)", w.frames), format!("{} / {}", opt(w.fid, 1), opt(w.fvd, 0)), format!("tokenizer floor {} / {}", opt(w.tokenizer_fid, 1), opt(w.tokenizer_fvd, 0)));
+            row(&format!("World model: FID / FVD ({} frames, the paths that reach them)", w.frames), format!("{} / {}", opt(w.fid, 1), opt(w.fvd, 0)), format!("tokenizer floor {} / {}", opt(w.tokenizer_fid, 1), opt(w.tokenizer_fvd, 0)));
         }
         if let Some(pl) = &w.planning {
             row(&format!("Planning (Table 2): L2 {}, collision rate", horizons(&pl.l2_m)), format!("{} m, {:.0}%", join(&pl.l2_m, 2), 100.0 * pl.collision_rate), format!("logged drives collide in {:.0}%", 100.0 * pl.logged_collision_rate));

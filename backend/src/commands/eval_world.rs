@@ -131,12 +131,15 @@ pub struct WorldReport {
     pub seed: u64,
     pub sampling: Sampling,
     pub paths: BTreeMap<String, PathReport>,
-    /// Mean over all paths (None without --controllability).
+    /// Mean over the paths rolled out: all of them, or without --controllability only those
+    /// that reach --frames (so not comparable with a full run's).
     pub psnr: f64,
+    /// None without --controllability.
     pub ssim: Option<f64>,
-    /// FID of all generated frames against the true frames along the same paths.
+    /// FID of the generated frames against the true frames along the same paths, over the
+    /// rollouts that reach --frames (a recorded drive may end sooner).
     pub fid: Option<f64>,
-    /// FVD of the generated against the true clips (all paths; None below 9 frames).
+    /// FVD of the generated against the true clips, the same rollouts (None below 9 frames).
     pub fvd: Option<f64>,
     /// FVD of the first 10 / 25 / 40 frames (the horizons the rollouts reach).
     pub fvd_at: BTreeMap<String, f64>,
@@ -489,9 +492,21 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 psnr.entry(name.clone()).or_default().add(k, psnr_u8(g, t));
             }
             // FID / FVD compare rollouts of one length (the recorded drive may be shorter).
-            if a.distribution && gen.len() == a.frames {
+            let scored_set = a.distribution && gen.len() == a.frames;
+            if scored_set {
                 gen_clips.push(gen.iter().map(|f| (*f).clone()).collect());
                 true_clips.push(tru.iter().map(|f| (*f).clone()).collect());
+            }
+            if !a.controllability && !(scored_set && a.floor) {
+                continue;
+            }
+            // The same future through the tokenizer, with the context ahead of it as in a rollout.
+            let clip: Vec<RgbImage> = ctx.frames.iter().cloned().chain(tru.iter().map(|f| (*f).clone())).collect();
+            let codes = model.pipeline().encode_frames(&clip)?;
+            let mut recon = model.pipeline().decode_frames(&codes)?;
+            let recon_future = recon.split_off(ctx.frames.len());
+            if scored_set && a.floor {
+                recon_clips.push(recon_future.clone());
             }
             if !a.controllability {
                 continue;
@@ -500,11 +515,6 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 let v = dw_tokenizer::ssim(&images_tensor(&[g], &Device::Cpu)?, &images_tensor(&[t], &Device::Cpu)?, 11, 1.5)?.to_scalar::<f32>()? as f64;
                 ssim.entry(name.clone()).or_default().add(k, v);
             }
-            // The same future through the tokenizer, with the context ahead of it as in a rollout.
-            let clip: Vec<RgbImage> = ctx.frames.iter().cloned().chain(tru.iter().map(|f| (*f).clone())).collect();
-            let codes = model.pipeline().encode_frames(&clip)?;
-            let mut recon = model.pipeline().decode_frames(&codes)?;
-            let recon_future = recon.split_off(ctx.frames.len());
             // Decoded video is read from the decoded last context frame, so the first step
             // does not cross from rendered to decoded frames.
             let decoded_last = recon.last().context("empty context")?;
@@ -513,9 +523,6 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
             }
             followed_error(&motion, decoded_last, last, &recon_future.iter().collect::<Vec<_>>(), poses, recon_floor.entry(name.clone()).or_default())?;
             followed_error(&motion, decoded_last, last, &gen, poses, follow.entry(name.clone()).or_default())?;
-            if a.distribution && a.floor && gen.len() == a.frames {
-                recon_clips.push(recon_future.clone());
-            }
             followed_error(&motion, last_frame, last, &tru, poses, floor.entry(name.clone()).or_default())?;
             future_codes.push(codes[ctx.frames.len()..].to_vec());
             path_poses.push(model.pipeline().path_tokens(last, poses)?.tokens);
@@ -551,6 +558,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         bar.inc(1);
     }
     bar.finish();
+    ensure!(a.controllability || !psnr.is_empty() || plans > 0, "no path reaches --frames {}: without --controllability only those are rolled out", a.frames);
     // The tokenizer's reconstructions are the floor: what a perfect world model would score.
     let (model_scores, floor_scores) = match a.distribution && gen_clips.len() >= 2 {
         true => {
