@@ -451,7 +451,7 @@ fn eval_all_quick_writes_every_table() {
     }
     // The headline table the project README quotes: a row per measure of each section.
     let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
-    for part in ["| measure | value | reference |", "Tokenizer (Table 1)", "`recorded` path: path error", "Planning (Table 2)", "Compute (Fig. 6)", "Attention dilution (Fig. 3)", "Long rollouts (80 frames)", "Ego-motion estimator"] {
+    for part in ["| measure | value | reference |", "Tokenizer (Table 1)", "`recorded` path: path error", "Planning (Table 2)", "Compute (Fig. 6)", "Explorer stream", "Attention dilution (Fig. 3)", "Long rollouts (80 frames)", "Ego-motion estimator"] {
         assert!(summary.contains(part), "summary lacks `{part}`:\n{summary}");
     }
     let per_frame_shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-per-frame.safetensors")).is_file();
@@ -493,6 +493,10 @@ fn eval_all_quick_writes_every_table() {
     assert_eq!(m["clips"], 2, "{m}");
     assert!(m["rendered"]["steps"].as_u64().unwrap() > 0 && m["rendered"]["steps"] == m["tokenized"]["steps"], "{m}");
     assert!(m["rendered"]["dx_mae_m"].as_f64().unwrap() > 0.0 && m["rendered"]["dx_mae_m"] != m["tokenized"]["dx_mae_m"], "{m}");
+    // The explorer's stream, one stream and two branches, as `bench --what stream`.
+    let st = r["stream"]["rollouts"].as_array().unwrap();
+    assert_eq!(st.iter().map(|b| b["branches"].as_u64().unwrap()).collect::<Vec<_>>(), [1, 2], "{st:?}");
+    assert!(st.iter().all(|b| b["frames_per_s"].as_f64().unwrap() > 0.0), "{st:?}");
     let series = r["dilution"]["series"].as_object().unwrap();
     let first = |name: &str| series[name][0]["share"].as_f64().unwrap();
     assert!(first("with BA (as trained)") > first("without BA (switched at inference)"), "{series:?}");

@@ -72,17 +72,25 @@ pub fn run(a: BenchArgs) -> Result<()> {
 
 /// One streamed rollout: decoded frames as the explorer sends them.
 #[derive(Debug, Serialize)]
-struct StreamBench {
-    branches: usize,
-    frames: usize,
+pub(crate) struct StreamBench {
+    pub branches: usize,
+    pub frames: usize,
     /// From the request to the first decoded frame of every branch: context encoding,
     /// prefill, the first frame's tokens and its decode (a scene not generated from before).
-    ms_to_first_frame: f64,
+    pub ms_to_first_frame: f64,
     /// The same from a context encoded before: the explorer encodes a scene's context when
     /// the scene is opened and keeps the latest ones (other paths, seeds, sampling).
-    ms_to_first_frame_cached: f64,
+    pub ms_to_first_frame_cached: f64,
     /// Decoded frames per second per branch after the first, best of the runs.
-    frames_per_s: f64,
+    pub frames_per_s: f64,
+}
+
+/// Streamed rollouts of one stream and of two branches, by [`measure_stream`].
+#[derive(Debug, Serialize)]
+pub(crate) struct StreamReport {
+    pub generator: String,
+    pub checkpoint: Option<String>,
+    pub rollouts: Vec<StreamBench>,
 }
 
 /// Frames of each streamed rollout, as the explorer's default request.
@@ -93,7 +101,7 @@ const STREAM_FRAMES: usize = 40;
 /// explorer's generator, from a bundled-world context along the straight preset (and the
 /// left curve for a second branch). Unlike `world`, which times the world model's tokens
 /// alone, this includes encoding the context and decoding every frame.
-fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Value> {
+pub(crate) fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
     use crate::server::generator::{BranchSpec, CancelToken, Generator, RolloutRequest, Sampling};
     use crate::server::scenes::{SceneCatalog, SceneId};
     let limits = crate::server::protocol::Limits::default();
@@ -142,17 +150,22 @@ fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Va
         }
         rows.push(StreamBench { branches: kinds.len(), frames: STREAM_FRAMES, ms_to_first_frame: first[0], ms_to_first_frame_cached: first[1], frames_per_s: rate });
     }
+    Ok(StreamReport { generator: info.name, checkpoint: info.checkpoint, rollouts: rows })
+}
+
+fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Value> {
+    let r = measure_stream(checkpoint)?;
     if print {
-        println!("stream ({}: decoded frames through the explorer's generator, {STREAM_FRAMES} a rollout):", info.name);
-        for r in &rows {
+        println!("stream ({}: decoded frames through the explorer's generator, {STREAM_FRAMES} a rollout):", r.generator);
+        for r in &r.rollouts {
             println!(
                 "  {} branch(es): first frame {:.0} ms ({:.0} ms once the scene is open: its context encoded), then {:.1} frames/s per branch",
                 r.branches, r.ms_to_first_frame, r.ms_to_first_frame_cached, r.frames_per_s
             );
         }
     }
-    let mut v = serde_json::json!({ "generator": info.name, "checkpoint": info.checkpoint, "rollouts": rows });
-    if let Some(one) = rows.iter().find(|r| r.branches == 1) {
+    let mut v = serde_json::to_value(&r)?;
+    if let Some(one) = r.rollouts.iter().find(|r| r.branches == 1) {
         v["frames_per_s"] = one.frames_per_s.into();
         v["ms_to_first_frame"] = one.ms_to_first_frame.into();
         v["ms_to_first_frame_cached"] = one.ms_to_first_frame_cached.into();

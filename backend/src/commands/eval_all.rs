@@ -18,6 +18,7 @@
 //! report instead of being left out silently.
 
 use super::eval::{quality, TokenizerQuality};
+use super::bench::{measure_stream, StreamReport};
 use super::eval_world::{evaluate, WorldReport, FVD_HORIZONS};
 use super::train::open_split;
 use crate::cli::{EvalAllArgs, EvalWorldArgs};
@@ -127,6 +128,8 @@ struct AllReport {
     compute: Option<Vec<ComputeRow>>,
     /// Which world-model config the compute table measured.
     compute_config: String,
+    /// What the explorer streams with the model under test (`bench --what stream`).
+    stream: Option<StreamReport>,
     dilution: Option<DilutionTable>,
     drift: Option<DriftReport>,
     motion: Option<MotionSection>,
@@ -365,12 +368,13 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
             (dw_worldmodel::WorldModelConfig::small(), format!("the `small` preset ({} matmul thread(s); no trained world model yet, and speed does not depend on the weights)", dw_worldmodel::bench::matmul_threads()))
         }
     };
-    let compute = match on("compute") {
+    let (compute, stream) = match on("compute") {
         true => {
-            eprintln!("[compute] per frame against context length");
-            Some(compute_table(&cfg, a.quick, plan.sweep_frames)?)
+            eprintln!("[compute] per frame against context length, and the explorer's stream");
+            commands.push(format!("drivingworld bench --what stream{} --json", a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()))));
+            (Some(compute_table(&cfg, a.quick, plan.sweep_frames)?), Some(measure_stream(a.checkpoint.as_deref())?))
         }
-        false => None,
+        false => (None, None),
     };
     let dilution = match on("dilution") {
         true => {
@@ -397,7 +401,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         false => None,
     };
 
-    let report = AllReport { quick: a.quick, model: model_name, sections, tokenizer, world, ablation, compute, compute_config, dilution, drift, motion, commands };
+    let report = AllReport { quick: a.quick, model: model_name, sections, tokenizer, world, ablation, compute, compute_config, stream, dilution, drift, motion, commands };
     std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
     write_plots(&report, &a.out)?;
     std::fs::write(a.out.join("README.md"), markdown(&report))?;
@@ -631,6 +635,10 @@ fn summary_md(r: &AllReport) -> String {
     if let Some(c) = r.compute.as_ref().and_then(|c| c.last()) {
         row(&format!("Compute (Fig. 6) at {} context frames: GFLOP / ms per frame", c.context), format!("{:.2} / {:.0}", c.ours_gflop, c.ours_ms), format!("GPT-2 {:.2} / {:.0}", c.gpt2_gflop, c.gpt2_ms));
     }
+    if let Some(one) = r.stream.as_ref().and_then(|st| st.rollouts.iter().find(|b| b.branches == 1)) {
+        let two = r.stream.as_ref().and_then(|st| st.rollouts.iter().find(|b| b.branches == 2));
+        row("Explorer stream (decoded frames, this machine): frames/s, first frame new scene / scene open", format!("{:.1} frames/s, {:.0} / {:.0} ms", one.frames_per_s, one.ms_to_first_frame, one.ms_to_first_frame_cached), two.map_or(String::new(), |t| format!("two branches {:.1} frames/s each, {:.0} / {:.0} ms", t.frames_per_s, t.ms_to_first_frame, t.ms_to_first_frame_cached)));
+    }
     if let Some(d) = &r.dilution {
         let mean = |name: &str| d.series.get(name).filter(|v| !v.is_empty()).map(|v| v.iter().map(|p| p.share).sum::<f64>() / v.len() as f64);
         if let (Some(on), Some(off)) = (mean("with BA (as trained)"), mean("without BA (switched at inference)")) {
@@ -847,6 +855,14 @@ fn compute_md(s: &mut String, r: &AllReport) {
         );
     }
     let _ = writeln!(s, "\n![ms per frame](compute_ms.png) ![GFLOP per frame](compute_gflop.png)\n");
+    if let Some(st) = &r.stream {
+        let _ = writeln!(s, "What the explorer streams with the model under test ({}): decoded frames through its generator (context encoding, prefill, tokens and decode), {}-frame rollouts from a bundled-world scene along the straight preset, and the left curve as a second branch; the same as `bench --what stream`.\n", st.generator, st.rollouts.first().map_or(0, |r| r.frames));
+        let _ = writeln!(s, "| branches | first frame (ms), new scene | first frame (ms), scene open | frames/s per branch |\n|---|---|---|---|");
+        for b in &st.rollouts {
+            let _ = writeln!(s, "| {} | {:.0} | {:.0} | {:.1} |", b.branches, b.ms_to_first_frame, b.ms_to_first_frame_cached, b.frames_per_s);
+        }
+        let _ = writeln!(s);
+    }
 }
 
 fn dilution_md(s: &mut String, r: &AllReport) {
