@@ -484,8 +484,8 @@ fn eval_all_quick_writes_every_table() {
     let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation");
     for name in ["full", "no-ba", "no-rms", "neither"] {
         let there = std::path::Path::new(&format!("{shipped}/world-{name}.safetensors")).is_file();
-        assert_eq!(r["ablation"][name].is_object(), there, "{name}: {}", r["ablation"]);
-        assert!(!there || r["ablation"][name].as_object().unwrap().is_empty(), "{}", r["ablation"]);
+        assert_eq!(r["ablation"]["rows"][name].is_object(), there, "{name}: {}", r["ablation"]);
+        assert!(!there || r["ablation"]["rows"][name].as_object().unwrap().is_empty(), "{}", r["ablation"]);
     }
     // The estimator's accuracy on the same test clips, rendered and through the tokenizer
     // (whose frames differ, so its reading does too).
@@ -514,6 +514,33 @@ fn eval_all_quick_writes_every_table() {
     assert_eq!(md.matches("Not run in this report").count(), 7, "{md}");
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
     assert!(r["tokenizer"].is_null() && r["compute"].is_array(), "{r}");
+}
+
+/// Table 3 with FVD: the model under test, the tokenizer floor and every shipped variant
+/// follow the same new drives, and the floor (the true drives through the tokenizer) is
+/// nearer the truth than any generated rollout.
+#[test]
+fn eval_all_ablation_scores_fvd_along_new_drives() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds").to_str().unwrap().to_string();
+    let out = dir.path().join("report");
+    let o = dw(&["data", "make", "--out", &ds, "--clips", "6", "--frames", "16", "--clips-per-world", "2", "--holdout", "0.34", "--supersample", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = dw(&["eval", "all", "--data", &ds, "--out", out.to_str().unwrap(), "--quick", "--sections", "ablation"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+    let t = &r["ablation"];
+    assert_eq!((t["clips"].as_u64(), t["context_frames"].as_u64(), t["frames"].as_u64()), (Some(2), Some(10), Some(10)), "{t}");
+    let fvd = |row: &str| t["rows"][row]["10"].as_f64().unwrap_or_else(|| panic!("{row}: {t}"));
+    let floor = fvd("tokenizer floor");
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation");
+    let mut rows = vec!["model"];
+    rows.extend(["full", "no-ba", "no-rms", "neither"].into_iter().filter(|n| Path::new(&format!("{shipped}/world-{n}.safetensors")).is_file()));
+    for row in rows {
+        assert!(fvd(row) > floor && floor >= 0.0, "{row}: {t}");
+    }
+    let md = std::fs::read_to_string(out.join("README.md")).unwrap();
+    assert!(md.contains("new drives of the data policy"), "{md}");
 }
 
 /// `eval world` on the default model (the shipped weights, else the tiny random model):

@@ -3,8 +3,10 @@
 //!
 //! 1. Tokenizer (Table 1): temporal-aware vs per-frame tokenizer, FID / FVD / PSNR / SSIM.
 //! 2. Controllability, path following and planning (Table 2): `eval world` on the model.
-//! 3. Ablation (Table 3): FVD at 10 / 25 / 40 frames for each ablation variant (`--variant`,
-//!    else the shipped ones), with whether the paper's ordering holds.
+//! 3. Ablation (Table 3): FVD at 10 / 25 / 40 frames along new drives of the data policy
+//!    (as the paper scores logged drives) for each ablation variant (`--variant`, else the
+//!    shipped ones), the model under test and the tokenizer floor, with whether the
+//!    paper's ordering holds.
 //! 4. Compute (Fig. 6): FLOPs and cache memory per frame against context length, computed
 //!    from the config and measured, DrivingWorld vs GPT-2.
 //! 5. Attention dilution (Fig. 3): the pose tokens' share of image-token attention per
@@ -47,6 +49,8 @@ struct Plan {
     drift_clips: usize,
     drift_frames: usize,
     motion_clips: usize,
+    ablation_clips: usize,
+    ablation_frames: usize,
 }
 
 /// The ablation table's row of the tokenizer floor.
@@ -58,8 +62,8 @@ const DRIFT_WINDOW: usize = 40;
 impl Plan {
     fn new(quick: bool) -> Self {
         match quick {
-            true => Plan { tokenizer_clips: 2, tokenizer_frames: 10, world_clips: 2, world_frames: 10, dilution_clips: 1, sweep_frames: 1, drift_clips: 2, drift_frames: 80, motion_clips: 2 },
-            false => Plan { tokenizer_clips: 40, tokenizer_frames: 16, world_clips: 30, world_frames: 40, dilution_clips: 4, sweep_frames: 3, drift_clips: 4, drift_frames: 640, motion_clips: 60 },
+            true => Plan { tokenizer_clips: 2, tokenizer_frames: 10, world_clips: 2, world_frames: 10, dilution_clips: 1, sweep_frames: 1, drift_clips: 2, drift_frames: 80, motion_clips: 2, ablation_clips: 2, ablation_frames: 10 },
+            false => Plan { tokenizer_clips: 40, tokenizer_frames: 16, world_clips: 30, world_frames: 40, dilution_clips: 4, sweep_frames: 3, drift_clips: 4, drift_frames: 640, motion_clips: 60, ablation_clips: 30, ablation_frames: 40 },
         }
     }
 }
@@ -96,6 +100,17 @@ struct DriftWindow {
     fvd: Option<f64>,
 }
 
+/// Table 3: FVD by horizon of each world model's rollouts along new drives of the data
+/// policy, against the true drives.
+#[derive(Debug, Serialize)]
+struct AblationTable {
+    clips: usize,
+    context_frames: usize,
+    frames: usize,
+    /// Row (model, tokenizer floor, variant) -> horizon (frames) -> FVD.
+    rows: BTreeMap<String, BTreeMap<String, f64>>,
+}
+
 #[derive(Debug, Serialize)]
 struct DriftReport {
     clips: usize,
@@ -124,7 +139,7 @@ struct AllReport {
     sections: Vec<String>,
     tokenizer: Option<BTreeMap<String, TokenizerQuality>>,
     world: Option<WorldReport>,
-    ablation: Option<BTreeMap<String, BTreeMap<String, f64>>>,
+    ablation: Option<AblationTable>,
     compute: Option<Vec<ComputeRow>>,
     /// Which world-model config the compute table measured.
     compute_config: String,
@@ -167,23 +182,21 @@ fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, Str
     Ok((p, dir, name))
 }
 
-/// Controllability, planning, FID and the tokenizer floor are run for the model under
-/// test, not again for each ablation variant (Table 3 is FVD, and their tokenizer is the
-/// same).
-fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, under_test: bool) -> EvalWorldArgs {
+/// `eval world` on the model under test: every path, planning, FID / FVD and their floor.
+fn world_args(a: &EvalAllArgs, plan: &Plan) -> EvalWorldArgs {
     EvalWorldArgs {
-        checkpoint,
+        checkpoint: a.checkpoint.clone(),
         data: a.data.clone(),
         split: "test".into(),
         clips: plan.world_clips,
         context: 10,
         frames: plan.world_frames,
         paths: "recorded,straight,left,right,lane,stop".into(),
-        controllability: under_test,
-        planning: under_test,
+        controllability: true,
+        planning: true,
         distribution: a.distribution,
-        floor: under_test,
-        fid: under_test,
+        floor: true,
+        fid: true,
         motion: a.motion.clone(),
         temperature: 1.0,
         top_k: 0,
@@ -199,44 +212,11 @@ fn world_args(a: &EvalAllArgs, checkpoint: Option<PathBuf>, plan: &Plan, under_t
 /// and follows its path; each window of the rollout is scored against the same window of
 /// the true drive (PSNR, and FID / FVD over all clips).
 fn drift(a: &EvalAllArgs, plan: &Plan) -> Result<DriftReport> {
-    use crate::server::generator::{BranchSpec, CancelToken, Context, Generator, RolloutRequest, Sampling};
-    let context = 10;
+    use crate::server::generator::Generator;
     let model = crate::server::load_model_generator(a.checkpoint.as_deref(), plan.drift_frames)?;
-    let size = model.info().frame_size;
-    let camera = dw_world::Camera { supersample: 2, ..dw_world::Camera::with_size(size.height, size.width) };
-    let ds = dw_data::Dataset::open(&a.data)?;
-    let seeds = ds.manifest().split("test").map(|s| s.world_seeds.clone()).unwrap_or_default();
-    ensure!(!seeds.is_empty(), "{}: the test split names no bundled-world seeds", a.data.display());
-    let bar = Progress::new(plan.drift_clips as u64, "long rollouts");
-    let (mut gen_clips, mut true_clips) = (Vec::new(), Vec::new());
-    for i in 0..plan.drift_clips {
-        let world = Arc::new(dw_world::World::generate(seeds[i % seeds.len()]));
-        // Clip indices far above the dataset's, so the drive is new.
-        let clip = dw_world::record_clip(&world, 100_000 + i as u64, context + plan.drift_frames, &camera)?;
-        let ctx = Arc::new(Context {
-            frames: clip.frames[..context].to_vec(),
-            poses: clip.poses[..context].to_vec(),
-            fps: clip.meta.fps,
-            start_time: clip.meta.start_time,
-            world: Some(world),
-            recorded_future: Some(clip.poses[context..].to_vec()),
-        });
-        let req = RolloutRequest {
-            context: ctx,
-            branches: vec![BranchSpec::Path { name: "policy".into(), poses: clip.poses[context..].to_vec() }],
-            frames: plan.drift_frames,
-            sampling: Sampling { temperature: 1.0, top_k: 0, top_p: 1.0 },
-            seed: a.seed.wrapping_add(i as u64),
-            attention: false,
-            attention_map: None,
-            cancel: CancelToken::new(),
-        };
-        let out = super::eval_world::collect(&model, &req)?;
-        gen_clips.push(out[0].iter().map(|f| f.image.clone()).collect::<Vec<_>>());
-        true_clips.push(clip.frames[context..].to_vec());
-        bar.inc(1);
-    }
-    bar.finish();
+    let drives = record_drives(&a.data, plan.drift_clips, DRIVE_CONTEXT, plan.drift_frames, DRIFT_DRIVES, model.info().frame_size)?;
+    let gen_clips = follow_drives(&model, &drives, a.seed, "long rollouts")?;
+    let true_clips: Vec<Vec<image::RgbImage>> = drives.iter().map(|d| d.future.clone()).collect();
     let mut windows = Vec::new();
     for start in (0..plan.drift_frames).step_by(DRIFT_WINDOW) {
         let end = (start + DRIFT_WINDOW).min(plan.drift_frames);
@@ -253,7 +233,108 @@ fn drift(a: &EvalAllArgs, plan: &Plan) -> Result<DriftReport> {
         };
         windows.push(DriftWindow { first: start + 1, last: end, psnr, fid, fvd });
     }
-    Ok(DriftReport { clips: plan.drift_clips, context_frames: context, frames: plan.drift_frames, windows })
+    Ok(DriftReport { clips: plan.drift_clips, context_frames: DRIVE_CONTEXT, frames: plan.drift_frames, windows })
+}
+
+/// Context frames of the drives that Table 3 and the long rollouts score.
+const DRIVE_CONTEXT: usize = 10;
+/// Clip indices of those drives, far above the dataset's so each drive is new; Table 3
+/// and the long rollouts drive apart.
+const DRIFT_DRIVES: u64 = 100_000;
+const ABLATION_DRIVES: u64 = 200_000;
+
+/// A new drive of the data policy: the context a model gets, the true frames after it, and
+/// the path they follow.
+struct Drive {
+    context: Arc<crate::server::generator::Context>,
+    future: Vec<image::RgbImage>,
+}
+
+/// `n` new drives of the data policy in the test split's worlds (round robin), rendered at
+/// the dataset's supersampling: `context` frames given, `frames` after them.
+fn record_drives(data: &Path, n: usize, context: usize, frames: usize, first_clip: u64, size: dw_data::FrameSize) -> Result<Vec<Drive>> {
+    let camera = dw_world::Camera { supersample: 2, ..dw_world::Camera::with_size(size.height, size.width) };
+    let ds = dw_data::Dataset::open(data)?;
+    let seeds = ds.manifest().split("test").map(|s| s.world_seeds.clone()).unwrap_or_default();
+    ensure!(!seeds.is_empty(), "{}: the test split names no bundled-world seeds", data.display());
+    (0..n)
+        .map(|i| {
+            let world = Arc::new(dw_world::World::generate(seeds[i % seeds.len()]));
+            let clip = dw_world::record_clip(&world, first_clip + i as u64, context + frames, &camera)?;
+            let context = Arc::new(crate::server::generator::Context {
+                frames: clip.frames[..context].to_vec(),
+                poses: clip.poses[..context].to_vec(),
+                fps: clip.meta.fps,
+                start_time: clip.meta.start_time,
+                world: Some(world),
+                recorded_future: Some(clip.poses[context..].to_vec()),
+            });
+            Ok(Drive { context, future: clip.frames[clip.frames.len() - frames..].to_vec() })
+        })
+        .collect()
+}
+
+/// The generator's rollout along each drive's logged path, as many frames as the drive
+/// has (sampling at temperature 1, drive i seeded `seed + i`).
+fn follow_drives(generator: &dyn crate::server::generator::Generator, drives: &[Drive], seed: u64, what: &'static str) -> Result<Vec<Vec<image::RgbImage>>> {
+    use crate::server::generator::{BranchSpec, CancelToken, RolloutRequest, Sampling};
+    let bar = Progress::new(drives.len() as u64, what);
+    let mut out = Vec::with_capacity(drives.len());
+    for (i, d) in drives.iter().enumerate() {
+        let path = d.context.recorded_future.clone().unwrap_or_default();
+        let req = RolloutRequest {
+            context: d.context.clone(),
+            branches: vec![BranchSpec::Path { name: "policy".into(), poses: path }],
+            frames: d.future.len(),
+            sampling: Sampling { temperature: 1.0, top_k: 0, top_p: 1.0 },
+            seed: seed.wrapping_add(i as u64),
+            attention: false,
+            attention_map: None,
+            cancel: CancelToken::new(),
+        };
+        let rollout = super::eval_world::collect(generator, &req)?;
+        out.push(rollout[0].iter().map(|f| f.image.clone()).collect());
+        bar.inc(1);
+    }
+    bar.finish();
+    Ok(out)
+}
+
+/// Table 3 as the paper scores it, on logged (here: new data-policy) drives: the model under
+/// test, the tokenizer's reconstructions of the true drives (the floor), and each variant
+/// follow the same drives from the same contexts and seeds; FVD at 10 / 25 / 40 frames.
+fn ablation_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, PathBuf, Pipeline)]) -> Result<AblationTable> {
+    let frames = plan.ablation_frames;
+    let mut table = AblationTable { clips: plan.ablation_clips, context_frames: DRIVE_CONTEXT, frames, rows: BTreeMap::new() };
+    if !a.distribution {
+        // Table 3 is FVD: without it the rollouts would score nothing.
+        for (name, _, _) in variants {
+            table.rows.insert(name.clone(), BTreeMap::new());
+        }
+        return Ok(table);
+    }
+    let drives = record_drives(&a.data, plan.ablation_clips, DRIVE_CONTEXT, frames, ABLATION_DRIVES, pipe.frame_size())?;
+    let truth: Vec<Vec<image::RgbImage>> = drives.iter().map(|d| d.future.clone()).collect();
+    let mut sets: Vec<(String, Vec<Vec<image::RgbImage>>)> = Vec::new();
+    let model = crate::server::load_model_generator(a.checkpoint.as_deref(), frames)?;
+    sets.push(("model".into(), follow_drives(&model, &drives, a.seed, "model under test")?));
+    let floor = drives.iter().map(|d| {
+        let clip: Vec<image::RgbImage> = d.context.frames.iter().chain(&d.future).cloned().collect();
+        Ok(pipe.reconstruct(&clip)?.split_off(d.context.frames.len()))
+    });
+    sets.push((FLOOR_ROW.into(), floor.collect::<Result<_>>()?));
+    for (name, path, _) in variants {
+        let generator = crate::server::load_model_generator(Some(path), frames).with_context(|| format!("ablation variant {name}"))?;
+        sets.push((name.clone(), {
+            eprintln!("[ablation] variant {name}");
+            follow_drives(&generator, &drives, a.seed, "variant rollouts")?
+        }));
+    }
+    let scores = super::eval_world::distribution_scores(&truth, &sets.iter().map(|(_, s)| s.as_slice()).collect::<Vec<_>>(), &FVD_HORIZONS, false)?;
+    for ((name, _), score) in sets.into_iter().zip(scores) {
+        table.rows.insert(name, score.fvd_at);
+    }
+    Ok(table)
 }
 
 /// Test-split clips as (B, T, S) tokens for the attention measurements.
@@ -334,29 +415,14 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
             eprintln!("[world] controllability, path following, planning");
             let ck = a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()));
             commands.push(format!("drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --distribution {} --json", a.data.display(), plan.world_clips, plan.world_frames, a.seed, a.distribution));
-            Some(evaluate(&world_args(&a, a.checkpoint.clone(), &plan, true))?)
+            Some(evaluate(&world_args(&a, &plan))?)
         }
         false => None,
     };
     let ablation = match on("ablation") {
         true => {
-            eprintln!("[ablation] FVD by horizon per variant");
-            let mut rows = BTreeMap::new();
-            if let Some(w) = &world {
-                rows.insert("model".to_string(), w.fvd_at.clone());
-                if !w.tokenizer_fvd_at.is_empty() {
-                    rows.insert(FLOOR_ROW.to_string(), w.tokenizer_fvd_at.clone());
-                }
-            }
-            for (name, dir, _) in &variants {
-                // Table 3 is FVD: without it a variant's rollouts would score nothing.
-                let fvd_at = match a.distribution {
-                    true => evaluate(&world_args(&a, Some(dir.clone()), &plan, false)).with_context(|| format!("ablation variant {name}"))?.fvd_at,
-                    false => BTreeMap::new(),
-                };
-                rows.insert(name.clone(), fvd_at);
-            }
-            Some(rows)
+            eprintln!("[ablation] FVD by horizon along new drives, per variant");
+            Some(ablation_table(&a, &plan, &pipe, &variants)?)
         }
         false => None,
     };
@@ -620,7 +686,7 @@ fn summary_md(r: &AllReport) -> String {
             row(&format!("Planning (Table 2): L2 {}, collision rate", horizons(&pl.l2_m)), format!("{} m, {:.0}%", join(&pl.l2_m, 2), 100.0 * pl.collision_rate), format!("logged drives collide in {:.0}%", 100.0 * pl.logged_collision_rate));
         }
     }
-    if let Some(ab) = &r.ablation {
+    if let Some(ab) = r.ablation.as_ref().map(|t| &t.rows) {
         for name in PAPER_ORDER.iter().chain(&["model", FLOOR_ROW]) {
             if let Some(at) = ab.get(*name).filter(|at| !at.is_empty()) {
                 let frames: Vec<&str> = at.keys().map(String::as_str).collect();
@@ -811,13 +877,23 @@ fn ordering_verdict(ablation: &BTreeMap<String, BTreeMap<String, f64>>, h: usize
 
 fn ablation_md(s: &mut String, r: &AllReport) {
     let _ = writeln!(s, "## 4. Ablation (paper Table 3): FVD by horizon\n");
-    let Some(ablation) = &r.ablation else {
+    let Some(table) = &r.ablation else {
         let _ = writeln!(s, "{NOT_RUN}");
         return;
     };
+    let ablation = &table.rows;
+    let _ = writeln!(
+        s,
+        "As the paper scores logged drives: {} new drives of the data policy in test-split worlds; each model gets the first {} frames and follows the drive's logged path for {} frames (temperature 1, the same seeds for every row); FVD of the first 10 / 25 / 40 frames against the true drives.\n",
+        table.clips, table.context_frames, table.frames
+    );
     let hs: Vec<String> = FVD_HORIZONS.iter().map(|h| format!("FVD {h}f")).collect();
     let _ = writeln!(s, "| variant | {} |\n|---|{}", hs.join(" | "), "---|".repeat(hs.len()));
-    for (name, at) in ablation {
+    // The variants in the paper's order, then the model under test and the floor.
+    let mut names: Vec<&String> = PAPER_ORDER.iter().filter_map(|n| ablation.get_key_value(*n).map(|(k, _)| k)).collect();
+    names.extend(ablation.keys().filter(|k| !PAPER_ORDER.contains(&k.as_str()) && k.as_str() != FLOOR_ROW));
+    names.extend(ablation.get_key_value(FLOOR_ROW).map(|(k, _)| k));
+    for (name, at) in names.into_iter().map(|n| (n, &ablation[n])) {
         let cells: Vec<String> = FVD_HORIZONS.iter().map(|h| opt(at.get(&h.to_string()).copied(), 1)).collect();
         let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
     }
@@ -829,9 +905,6 @@ fn ablation_md(s: &mut String, r: &AllReport) {
         if let Some(line) = ordering_verdict(ablation, h) {
             let _ = writeln!(s, "- FVD {h}f: {line}");
         }
-    }
-    if !ablation.contains_key("model") {
-        let _ = writeln!(s, "The `world` section was not run, so the model under test has no row.");
     }
     if ablation.values().all(|at| at.is_empty()) {
         let _ = writeln!(s, "No FVD was computed (`--distribution false`, or rollouts shorter than 10 frames).");
