@@ -358,6 +358,10 @@ pub struct EvalAllArgs {
     /// Sampling seed of the first context.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// A Markdown file (the project README) whose block between `<!-- eval all: begin -->`
+    /// and `<!-- eval all: end -->` is replaced with the report's summary table.
+    #[arg(long)]
+    pub readme: Option<PathBuf>,
     /// Also print the whole report as JSON.
     #[arg(long)]
     pub json: bool,

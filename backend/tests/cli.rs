@@ -504,6 +504,20 @@ fn eval_all_quick_writes_every_table() {
     let o = run(&["--variant", "broken"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("--variant `broken`: expected NAME=PATH"), "{}", stderr(&o));
+    // --readme: the block between the markers takes the summary; a README without them
+    // is refused before any work.
+    let readme = dir.path().join("README.md");
+    std::fs::write(&readme, "# x\n").unwrap();
+    let o = run(&["--sections", "compute", "--readme", readme.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("<!-- eval all: begin -->") && !stderr(&o).contains("[compute]"), "{}", stderr(&o));
+    std::fs::write(&readme, "# x\n<!-- eval all: begin -->\nold\n<!-- eval all: end -->\nend\n").unwrap();
+    let o = run(&["--sections", "compute", "--readme", readme.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let quoted = std::fs::read_to_string(&readme).unwrap();
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert_eq!(quoted, format!("# x\n<!-- eval all: begin -->\n{summary}<!-- eval all: end -->\nend\n"));
+    assert!(summary.contains("Compute (Fig. 6)"), "{summary}");
     let o = run(&["--sections", "tokenizer,speed"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("unknown section `speed`"), "{}", stderr(&o));

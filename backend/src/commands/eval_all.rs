@@ -377,6 +377,11 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         ensure!(SECTIONS.contains(&s.as_str()), "--sections: unknown section `{s}` (known: {})", SECTIONS.join(", "));
     }
     let on = |name: &str| sections.iter().any(|s| s == name);
+    // A README without the block fails now, not after the evaluation.
+    if let Some(readme) = &a.readme {
+        let text = std::fs::read_to_string(readme).with_context(|| format!("--readme {}", readme.display()))?;
+        with_summary(&text, "").with_context(|| format!("--readme {}", readme.display()))?;
+    }
     // The command as given, before the shipped defaults fill in.
     let mut commands = vec![reproduce(&a)];
     // Bad variants fail before any work is done.
@@ -471,7 +476,13 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
     write_plots(&report, &a.out)?;
     std::fs::write(a.out.join("README.md"), markdown(&report))?;
-    std::fs::write(a.out.join(SUMMARY_FILE), summary_md(&report))?;
+    let summary = summary_md(&report);
+    std::fs::write(a.out.join(SUMMARY_FILE), &summary)?;
+    if let Some(readme) = &a.readme {
+        let text = std::fs::read_to_string(readme).with_context(|| format!("--readme {}", readme.display()))?;
+        let text = with_summary(&text, &summary).with_context(|| format!("--readme {}", readme.display()))?;
+        std::fs::write(readme, text).with_context(|| format!("--readme {}", readme.display()))?;
+    }
     if a.json {
         super::print_json(&report)?;
     } else {
@@ -523,6 +534,7 @@ fn reproduce(a: &EvalAllArgs) -> String {
     flag("world-clips", a.world_clips.map(|n| n.to_string()));
     flag("drift-clips", a.drift_clips.map(|n| n.to_string()));
     flag("seed", Some(a.seed.to_string()));
+    flag("readme", path(&a.readme));
     if a.quick {
         c.push_str(" --quick");
     }
@@ -653,6 +665,19 @@ fn write_plots(r: &AllReport, out: &Path) -> Result<()> {
 
 /// What a report says of a section it did not run.
 const NOT_RUN: &str = "Not run in this report (see `--sections`).\n";
+
+/// Where the README quotes the summary (`--readme`).
+pub const SUMMARY_BEGIN: &str = "<!-- eval all: begin -->";
+pub const SUMMARY_END: &str = "<!-- eval all: end -->";
+
+/// `text` with its block between the summary markers replaced by `summary`.
+pub fn with_summary(text: &str, summary: &str) -> Result<String> {
+    let (Some(begin), Some(end)) = (text.find(SUMMARY_BEGIN), text.find(SUMMARY_END)) else {
+        anyhow::bail!("no `{SUMMARY_BEGIN}` ... `{SUMMARY_END}` block to put the summary in");
+    };
+    ensure!(begin < end, "`{SUMMARY_END}` comes before `{SUMMARY_BEGIN}`");
+    Ok(format!("{}{SUMMARY_BEGIN}\n{summary}{}", &text[..begin], &text[end..]))
+}
 
 /// The headline numbers, one table for the project README to quote whole.
 pub const SUMMARY_FILE: &str = "summary.md";
@@ -990,6 +1015,16 @@ mod tests {
 
     fn table(rows: &[(&str, f64)]) -> BTreeMap<String, BTreeMap<String, f64>> {
         rows.iter().map(|(n, f)| (n.to_string(), BTreeMap::from([("10".to_string(), *f)]))).collect()
+    }
+
+    #[test]
+    fn the_summary_replaces_the_readme_block() {
+        let readme = format!("# T\n\nbefore\n{SUMMARY_BEGIN}\nold | table\n{SUMMARY_END}\nafter\n");
+        let new = with_summary(&readme, "| a | b |\n").unwrap();
+        assert_eq!(new, format!("# T\n\nbefore\n{SUMMARY_BEGIN}\n| a | b |\n{SUMMARY_END}\nafter\n"));
+        assert_eq!(with_summary(&new, "| a | b |\n").unwrap(), new, "idempotent");
+        assert!(with_summary("no markers", "x").unwrap_err().to_string().contains(SUMMARY_BEGIN));
+        assert!(with_summary(&format!("{SUMMARY_END} {SUMMARY_BEGIN}"), "x").is_err());
     }
 
     #[test]
