@@ -28,7 +28,7 @@ use crate::plot::{line_plot, Series};
 use crate::progress::Progress;
 use anyhow::{ensure, Context, Result};
 use candle_core::Device;
-use dw_motion::{AccuracyMeter, MotionAccuracy, MotionNet};
+use dw_motion::{MotionAccuracy, MotionNet};
 use dw_pipeline::{Pipeline, PipelineSource};
 use dw_worldmodel::dilution::{drivingworld_pose_share, gpt2_pose_share, PoseShare};
 use dw_worldmodel::{cost, Gpt2Baseline};
@@ -500,16 +500,14 @@ fn motion_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline) -> Result<MotionS
     let split = open_split(&a.data, "test")?;
     let clips = plan.motion_clips.min(split.len());
     ensure!(clips > 0, "{}: the test split has no clips", a.data.display());
-    let rendered = super::motion::accuracy(&net, &split, None, clips, &MOTION_HORIZONS)?;
+    let rendered = super::motion::accuracy(&net, &split, clips, &MOTION_HORIZONS, |_, frames| Ok(frames))?;
     let bar = Progress::new(clips as u64, "tokenized clips");
-    let mut meter = AccuracyMeter::new(&MOTION_HORIZONS);
-    for c in 0..clips {
-        let clip = split.read_clip(c)?;
-        meter.add(&clip.poses, &net.estimate(&pipe.reconstruct(&clip.frames)?)?);
+    let tokenized = super::motion::accuracy(&net, &split, clips, &MOTION_HORIZONS, |_, frames| {
         bar.inc(1);
-    }
+        pipe.reconstruct(&frames)
+    })?;
     bar.finish();
-    Ok(MotionSection { clips, rendered, tokenized: meter.finish() })
+    Ok(MotionSection { clips, rendered, tokenized })
 }
 
 /// The command line that regenerates this report.

@@ -84,17 +84,15 @@ fn batch(split: &SplitReader, recon: Option<(&Reconstructions, &TokenSplit, f64)
     Ok((pairs_tensor(&pairs, cfg, device)?, targets_tensor(&steps, cfg, device)?))
 }
 
-/// Step and path errors of `net` on the first `clips` clips of a split: on the rendered
-/// frames, or on the tokenizer's reconstructions of them.
-pub fn accuracy(net: &MotionNet, split: &SplitReader, recon: Option<(&Reconstructions, &TokenSplit)>, clips: usize, horizons: &[usize]) -> Result<MotionAccuracy> {
+/// Step and path errors of `net` on the first `clips` clips of a split, on the frames
+/// `frames(clip index, rendered frames)` gives: the rendered ones themselves, or a
+/// tokenizer's reconstructions of them.
+pub fn accuracy(net: &MotionNet, split: &SplitReader, clips: usize, horizons: &[usize], mut frames: impl FnMut(usize, Vec<RgbImage>) -> Result<Vec<RgbImage>>) -> Result<MotionAccuracy> {
     let mut meter = AccuracyMeter::new(horizons);
     for c in 0..clips.min(split.len()) {
         let clip = split.read_clip(c)?;
-        let frames = match recon {
-            Some((r, tokens)) => r.frames(tokens, c, 0..clip.len())?,
-            None => clip.frames,
-        };
-        meter.add(&clip.poses, &net.estimate(&frames)?);
+        let seen = frames(c, clip.frames)?;
+        meter.add(&clip.poses, &net.estimate(&seen)?);
     }
     Ok(meter.finish())
 }
@@ -154,14 +152,14 @@ pub fn train(a: TrainMotionArgs) -> Result<()> {
         }
         let done = st.step >= tr.total_steps;
         if st.step % a.val_every == 0 || done {
-            let acc = accuracy(tr.net(), &val, None, a.val_clips, &[10, 20, 30])?;
+            let acc = accuracy(tr.net(), &val, a.val_clips, &[10, 20, 30], |_, frames| Ok(frames))?;
             eprintln!(
                 "step {}: val step error dx {:.3} m, dy {:.4} m, yaw {:.3} deg; path error {:?}",
                 st.step, acc.dx_mae_m, acc.dy_mae_m, acc.yaw_mae_deg, acc.path_error_m
             );
             let on_recon = match recon.as_ref().zip(recon_splits.as_ref()) {
                 Some((r, (_, v))) => {
-                    let acc = accuracy(tr.net(), &val, Some((r, v)), a.val_clips, &[10, 20, 30])?;
+                    let acc = accuracy(tr.net(), &val, a.val_clips, &[10, 20, 30], |c, rendered| r.frames(v, c, 0..rendered.len()))?;
                     eprintln!("  on the tokenizer's reconstructions: dx {:.3} m, dy {:.4} m, yaw {:.3} deg; path error {:?}", acc.dx_mae_m, acc.dy_mae_m, acc.yaw_mae_deg, acc.path_error_m);
                     Some(acc)
                 }
@@ -186,7 +184,10 @@ pub fn eval(a: EvalMotionArgs) -> Result<()> {
     let split = open_split(&a.data, &a.split)?;
     let recon = a.tokens.as_deref().map(|t| Reconstructions::open(t, &a.tokenizer)).transpose()?;
     let tokens = recon.as_ref().map(|r| r.split(&a.split, &split)).transpose()?;
-    let acc = accuracy(&net, &split, recon.as_ref().zip(tokens.as_ref()), a.clips, &[10, 20, 30])?;
+    let acc = accuracy(&net, &split, a.clips, &[10, 20, 30], |c, rendered| match recon.as_ref().zip(tokens.as_ref()) {
+        Some((r, tokens)) => r.frames(tokens, c, 0..rendered.len()),
+        None => Ok(rendered),
+    })?;
     if a.json {
         super::print_json(&acc)?;
     } else {
