@@ -316,19 +316,17 @@ fn ablation_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(St
     let drives = record_drives(&a.data, plan.ablation_clips, DRIVE_CONTEXT, frames, ABLATION_DRIVES, pipe.frame_size())?;
     let truth: Vec<Vec<image::RgbImage>> = drives.iter().map(|d| d.future.clone()).collect();
     let mut sets: Vec<(String, Vec<Vec<image::RgbImage>>)> = Vec::new();
-    let model = crate::server::load_model_generator(a.checkpoint.as_deref(), frames)?;
-    sets.push(("model".into(), follow_drives(&model, &drives, a.seed, "model under test")?));
+    // Generators over the pipelines already loaded (cheap clones: the weights are shared).
+    let generator = |p: &Pipeline| crate::server::ModelGenerator::new(crate::server::ModelGenerator::ID, p.clone(), frames);
+    sets.push(("model".into(), follow_drives(&generator(pipe), &drives, a.seed, "model under test")?));
     let floor = drives.iter().map(|d| {
         let clip: Vec<image::RgbImage> = d.context.frames.iter().chain(&d.future).cloned().collect();
         Ok(pipe.reconstruct(&clip)?.split_off(d.context.frames.len()))
     });
     sets.push((FLOOR_ROW.into(), floor.collect::<Result<_>>()?));
-    for (name, path, _) in variants {
-        let generator = crate::server::load_model_generator(Some(path), frames).with_context(|| format!("ablation variant {name}"))?;
-        sets.push((name.clone(), {
-            eprintln!("[ablation] variant {name}");
-            follow_drives(&generator, &drives, a.seed, "variant rollouts")?
-        }));
+    for (name, _, p) in variants {
+        eprintln!("[ablation] variant {name}");
+        sets.push((name.clone(), follow_drives(&generator(p), &drives, a.seed, "variant rollouts")?));
     }
     let scores = super::eval_world::distribution_scores(&truth, &sets.iter().map(|(_, s)| s.as_slice()).collect::<Vec<_>>(), &FVD_HORIZONS, false)?;
     for ((name, _), score) in sets.into_iter().zip(scores) {
