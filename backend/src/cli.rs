@@ -168,7 +168,7 @@ pub struct EvalWorldArgs {
     pub paths: String,
     /// Score each rollout against its true future: PSNR / SSIM beside the tokenizer's
     /// ceiling, path error, pose likelihood (false: roll out only the paths that reach
-    /// --frames, for FID / FVD; about half the time, which is what Table 3's variants need).
+    /// --frames, for FID / FVD alone, in about half the time).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub controllability: bool,
     /// Also let the model drive itself and score its plan (L2, collisions).

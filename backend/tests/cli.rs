@@ -428,15 +428,22 @@ fn serve_offers_model_variants() {
     ]);
 }
 
+/// A 6-clip dataset of 16-frame clips (2 per world, a third held out) under `dir`: the
+/// evaluation tests' test split.
+fn tiny_dataset(dir: &Path) -> String {
+    let ds = dir.join("ds").to_str().unwrap().to_string();
+    let o = dw(&["data", "make", "--out", &ds, "--clips", "6", "--frames", "16", "--clips-per-world", "2", "--holdout", "0.34", "--supersample", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    ds
+}
+
 /// `eval all --quick` writes the whole report: every table, the plots and the JSON, with
 /// the attention-dilution numbers showing what balanced attention does.
 #[test]
 fn eval_all_quick_writes_every_table() {
     let dir = tempfile::tempdir().unwrap();
-    let ds = dir.path().join("ds").to_str().unwrap().to_string();
+    let ds = tiny_dataset(dir.path());
     let out = dir.path().join("report");
-    let o = dw(&["data", "make", "--out", &ds, "--clips", "6", "--frames", "16", "--clips-per-world", "2", "--holdout", "0.34", "--supersample", "1"]);
-    assert!(o.status.success(), "{}", stderr(&o));
     let motion: &'static str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/motion.safetensors");
     let run = |extra: &[&str]| {
         let mut args = vec!["eval", "all", "--data", &ds, "--out", out.to_str().unwrap(), "--quick", "--distribution", "false", "--motion", motion];
@@ -536,10 +543,8 @@ fn eval_all_quick_writes_every_table() {
 #[test]
 fn eval_all_ablation_scores_fvd_along_new_drives() {
     let dir = tempfile::tempdir().unwrap();
-    let ds = dir.path().join("ds").to_str().unwrap().to_string();
+    let ds = tiny_dataset(dir.path());
     let out = dir.path().join("report");
-    let o = dw(&["data", "make", "--out", &ds, "--clips", "6", "--frames", "16", "--clips-per-world", "2", "--holdout", "0.34", "--supersample", "1"]);
-    assert!(o.status.success(), "{}", stderr(&o));
     let o = dw(&["eval", "all", "--data", &ds, "--out", out.to_str().unwrap(), "--quick", "--sections", "ablation"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
@@ -562,9 +567,7 @@ fn eval_all_ablation_scores_fvd_along_new_drives() {
 #[test]
 fn eval_world_reports_controllability_path_following_and_planning() {
     let dir = tempfile::tempdir().unwrap();
-    let ds = dir.path().join("ds").to_str().unwrap().to_string();
-    let o = dw(&["data", "make", "--out", &ds, "--clips", "6", "--frames", "16", "--clips-per-world", "2", "--holdout", "0.34", "--supersample", "1"]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let ds = tiny_dataset(dir.path());
     let motion: &'static str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/motion.safetensors");
     let args = |paths: &'static str, context: &'static str, split: &'static str, motion: &'static str| -> Vec<String> {
         ["eval", "world", "--data", &ds, "--clips", "1", "--context", context, "--frames", "5", "--paths", paths, "--split", split]
