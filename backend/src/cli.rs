@@ -41,7 +41,7 @@ pub struct GenerateArgs {
     /// Which drive of the world gives the context.
     #[arg(long, default_value_t = 0)]
     pub clip: u64,
-    /// The future path: a preset (straight, left, right, lane, stop), `drive` (the model
+    /// The future path: a preset (straight, left, right, wide-left, wide-right, lane, stop), `drive` (the model
     /// picks its own path), or a JSON file of ego-frame points [{"x","y"[,"yaw"]}] (metres
     /// forward / left of the last context pose, one per frame), {"world": [poses]}, or a
     /// sidecar from an earlier run.
@@ -162,9 +162,9 @@ pub struct EvalWorldArgs {
     /// Future frames per rollout.
     #[arg(long, default_value_t = 30)]
     pub frames: usize,
-    /// Paths, comma-separated: presets (straight, left, right, lane, stop) and `recorded`
+    /// Paths, comma-separated: presets (straight, left, right, wide-left, wide-right, lane, stop) and `recorded`
     /// (the clip's own logged drive after the context, as far as the clip goes).
-    #[arg(long, default_value = "recorded,straight,left,right,lane,stop")]
+    #[arg(long, default_value = "recorded,straight,left,right,wide-left,wide-right,lane,stop")]
     pub paths: String,
     /// Score each rollout against its true future: PSNR / SSIM beside the tokenizer's
     /// ceiling, path error, pose likelihood (false: roll out only the paths that reach

@@ -12,7 +12,7 @@ const app = $("app");
 const sceneId = app.dataset.scene;
 // The server assigns the same colours to branches by index (protocol BRANCH_COLOURS).
 const COLOURS = ["#4c9aff", "#ff8b3d", "#36c98e", "#e05cf0", "#f5c542", "#ff5c7a", "#5ce1e6", "#b0b7c3"];
-const PRESET_NAMES = { straight: "Straight", left: "Curve left", right: "Curve right", lane: "Lane change", stop: "Stop", recorded: "Recorded" };
+const PRESET_NAMES = { straight: "Straight", left: "Curve left", right: "Curve right", "wide-left": "Wide left", "wide-right": "Wide right", lane: "Lane change", stop: "Stop", recorded: "Recorded" };
 
 const state = {
   scene: null,

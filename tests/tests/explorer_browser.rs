@@ -83,13 +83,14 @@ async fn run(chromium: &Path) -> Result<()> {
                 return {
                     spacing: r.points[4].x, stopsAt: r.stopsAt, held: r.points[14].x,
                     stopAt: Math.round(stop[59].x * 1000) / 1000, left: P.preset('left', 10, 40)[39].y > 0, right: P.preset('right', 10, 40)[39].y < 0,
-                    lane: P.preset('lane', 10, 40)[39].y, fast: P.maxSpeed([{x: 1, y: 0}, {x: 9, y: 0}]).at,
+                    lane: P.preset('lane', 10, 40)[39].y, wide: Math.round(P.preset('wide-left', 10, 40)[39].y * 1000) / 1000,
+                    wideRight: P.preset('wide-right', 10, 40)[39].y < 0, fast: P.maxSpeed([{x: 1, y: 0}, {x: 9, y: 0}]).at,
                     name: rt && rt.p[0].n, junk: L.decodeReplay('#r=!!!'),
                 };
             })()"#,
         )
         .await?;
-    let expect = serde_json::json!({ "spacing": 5, "stopsAt": 10, "held": 10, "stopAt": 15, "left": true, "right": true, "lane": 3.5, "fast": 1, "name": "Ünïcode ✓", "junk": null });
+    let expect = serde_json::json!({ "spacing": 5, "stopsAt": 10, "held": 10, "stopAt": 15, "left": true, "right": true, "lane": 3.5, "wide": 7.894, "wideRight": true, "fast": 1, "name": "Ünïcode ✓", "junk": null });
     ensure!(checks == expect, "paths.js / permalink.js: {checks} != {expect}");
 
     // Draw a path with the mouse and one with a finger (both pointer events).

@@ -135,6 +135,9 @@ struct MotionSection {
 struct AllReport {
     quick: bool,
     model: String,
+    /// The weights under test, so a committed report can be checked against the shipped files.
+    world_sha256: Option<String>,
+    tokenizer_sha256: Option<String>,
     /// The sections run (`--sections`); the others are None.
     sections: Vec<String>,
     tokenizer: Option<BTreeMap<String, TokenizerQuality>>,
@@ -191,7 +194,7 @@ fn world_args(a: &EvalAllArgs, plan: &Plan) -> EvalWorldArgs {
         clips: plan.world_clips,
         context: 10,
         frames: plan.world_frames,
-        paths: "recorded,straight,left,right,lane,stop".into(),
+        paths: "recorded,straight,left,right,wide-left,wide-right,lane,stop".into(),
         controllability: true,
         planning: true,
         distribution: a.distribution,
@@ -470,7 +473,8 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         false => None,
     };
 
-    let report = AllReport { quick: a.quick, model: model_name, sections, tokenizer, world, ablation, compute, compute_config, stream, dilution, drift, motion, commands };
+    let (world_sha256, tokenizer_sha256) = (pipe.info().world_sha256.clone(), pipe.info().tokenizer_sha256.clone());
+    let report = AllReport { quick: a.quick, model: model_name, world_sha256, tokenizer_sha256, sections, tokenizer, world, ablation, compute, compute_config, stream, dilution, drift, motion, commands };
     std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
     write_plots(&report, &a.out)?;
     std::fs::write(a.out.join("README.md"), markdown(&report))?;
@@ -695,7 +699,7 @@ fn summary_md(r: &AllReport) -> String {
         }
     }
     if let Some(w) = &r.world {
-        for (k, p) in w.paths.iter().filter(|(k, _)| ["recorded", "straight", "left"].contains(&k.as_str())) {
+        for (k, p) in w.paths.iter().filter(|(k, _)| ["recorded", "straight", "wide-left", "left"].contains(&k.as_str())) {
             row(&format!("World model, `{k}` path: PSNR against the true future"), format!("{:.2} dB", p.psnr), format!("tokenizer ceiling {:.2} dB", p.tokenizer_psnr));
             row(&format!("World model, `{k}` path: path error {}", horizons(&p.path_error_m)), format!("{} m", join(&p.path_error_m, 2)), format!("floor on tokenized true frames {} m", join(&p.tokenizer_error_m, 2)));
             row(&format!("World model, `{k}` path: heading error {}", horizons(&p.heading_error_deg)), format!("{} deg", join(&p.heading_error_deg, 1)), format!("floor {} deg", join(&p.tokenizer_heading_error_deg, 1)));
@@ -714,7 +718,7 @@ fn summary_md(r: &AllReport) -> String {
                 row(&format!("Ablation (Table 3) `{name}`: FVD {} frames", frames.join(" / ")), join(at, 0), String::new());
             }
         }
-        let verdicts: Vec<String> = FVD_HORIZONS.iter().filter_map(|&h| Some(format!("{h}f: {}", ordering_verdict(ab, h)?))).collect();
+        let verdicts: Vec<String> = FVD_HORIZONS.iter().filter_map(|&h| Some(format!("{h}f: {}", ranking(ab, h)?.join(" < ")))).collect();
         if !verdicts.is_empty() {
             row("Ablation (Table 3): ordering", verdicts.join("; "), "paper: full < no-rms < no-ba < neither".into());
         }
@@ -753,7 +757,11 @@ fn summary_md(r: &AllReport) -> String {
 fn markdown(r: &AllReport) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# DrivingWorld Explorer: results on the bundled world\n");
-    let _ = writeln!(s, "Model: `{}`{}. Regenerate with:\n\n```\n{}\n```\n", r.model, if r.quick { " (**quick mode: few clips, smoke-test numbers only**)" } else { "" }, r.commands[0]);
+    let hashes = match (&r.world_sha256, &r.tokenizer_sha256) {
+        (Some(w), Some(t)) => format!(" (world model sha256 `{}`, tokenizer `{}`)", &w[..12.min(w.len())], &t[..12.min(t.len())]),
+        _ => String::new(),
+    };
+    let _ = writeln!(s, "Model: `{}`{hashes}{}. Regenerate with:\n\n```\n{}\n```\n", r.model, if r.quick { " (**quick mode: few clips, smoke-test numbers only**)" } else { "" }, r.commands[0]);
     if r.commands.len() > 1 {
         let _ = writeln!(s, "Parts on their own:\n\n```\n{}\n```\n", r.commands[1..].join("\n"));
     }
@@ -883,10 +891,15 @@ const PAPER_ORDER: [&str; 4] = ["full", "no-rms", "no-ba", "neither"];
 
 /// Whether the four variants rank at horizon `h` as in the paper, in words; None unless
 /// all four have an FVD there.
-fn ordering_verdict(ablation: &BTreeMap<String, BTreeMap<String, f64>>, h: usize) -> Option<String> {
-    let mut ranked: Vec<(&str, f64)> = PAPER_ORDER.iter().map(|n| Some((*n, *ablation.get(*n)?.get(&h.to_string())?))).collect::<Option<_>>()?;
+/// The four Table 3 rows from best (lowest FVD at `h` frames) to worst; None unless all have it.
+fn ranking(ablation: &BTreeMap<String, BTreeMap<String, f64>>, h: usize) -> Option<Vec<&'static str>> {
+    let mut ranked: Vec<(&'static str, f64)> = PAPER_ORDER.iter().map(|n| Some((*n, *ablation.get(*n)?.get(&h.to_string())?))).collect::<Option<_>>()?;
     ranked.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let order: Vec<&str> = ranked.iter().map(|r| r.0).collect();
+    Some(ranked.iter().map(|r| r.0).collect())
+}
+
+fn ordering_verdict(ablation: &BTreeMap<String, BTreeMap<String, f64>>, h: usize) -> Option<String> {
+    let order = ranking(ablation, h)?;
     let paper = PAPER_ORDER.join(" < ");
     Some(if order == PAPER_ORDER {
         format!("{} (the paper's order)", order.join(" < "))

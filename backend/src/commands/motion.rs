@@ -2,7 +2,7 @@
 //! path a video drives (used to score path following), and its own accuracy.
 
 use super::batches;
-use super::tokenize::file_sha256;
+use dw_pipeline::file_sha256;
 use super::train::{open_split, resumes, save_atomically_with};
 use crate::cli::{EvalMotionArgs, TrainMotionArgs};
 use crate::progress::Progress;

@@ -10,15 +10,8 @@ use dw_data::{Clip, Dataset, PoseTokenizer, PoseTokenizerConfig};
 use dw_tokenizer::VideoTokenizer;
 use dw_worldmodel::{CacheManifest, CacheWriter, FrameTokens, PoseTokens};
 use serde::Serialize;
-use sha2::{Digest, Sha256};
-use std::path::Path;
+use dw_pipeline::file_sha256;
 use std::time::Instant;
-
-/// Hex SHA-256 of a file's bytes.
-pub fn file_sha256(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
-}
 
 /// The world-model tokens of a clip: image codes from the tokenizer over the whole clip
 /// (causal, so frame t's codes see frames <= t only) and the pose step that led to each

@@ -8,10 +8,12 @@ use dw_data::Pose;
 use dw_world::FPS;
 
 /// The preset names, as the UI's buttons send them.
-pub const PRESETS: [&str; 5] = ["straight", "left", "right", "lane", "stop"];
+pub const PRESETS: [&str; 7] = ["straight", "left", "right", "wide-left", "wide-right", "lane", "stop"];
 
-/// Yaw rate of the curve presets, rad/s (about a 40 m radius at 10 m/s).
+/// Yaw rates of the curve presets, rad/s: about a 40 m radius at 10 m/s for `left` /
+/// `right`, 100 m for the wide ones (closer to the bundled world's road curves).
 const YAW_RATE: f64 = 0.25;
+const WIDE_YAW_RATE: f64 = 0.1;
 /// Lateral offset and duration of the lane change, metres and seconds.
 const LANE_WIDTH_M: f64 = 3.5;
 const LANE_CHANGE_S: f64 = 3.0;
@@ -26,8 +28,8 @@ fn smoothstep(t: f64) -> f64 {
     }
 }
 
-/// `frames` points of preset `kind` at `speed` m/s: straight, left / right (constant yaw
-/// rate), lane (a left lane change over 3 s), stop (brake to a stop within about 3 s).
+/// `frames` points of preset `kind` at `speed` m/s: straight, left / right and their wide
+/// twins (constant yaw rate), lane (a left lane change over 3 s), stop (brake to a stop within about 3 s).
 pub fn preset(kind: &str, speed: f64, frames: usize) -> Result<Vec<EgoPoint>> {
     if !PRESETS.contains(&kind) {
         bail!("unknown path preset `{kind}` (expected one of {})", PRESETS.join(", "));
@@ -38,8 +40,9 @@ pub fn preset(kind: &str, speed: f64, frames: usize) -> Result<Vec<EgoPoint>> {
         .map(|k| {
             let t = k as f64 / FPS;
             let (x, y) = match kind {
-                "left" | "right" => {
-                    let w = if kind == "left" { YAW_RATE } else { -YAW_RATE };
+                "left" | "right" | "wide-left" | "wide-right" => {
+                    let rate = if kind.starts_with("wide") { WIDE_YAW_RATE } else { YAW_RATE };
+                    let w = if kind.ends_with("left") { rate } else { -rate };
                     let r = v / w.abs();
                     (r * (w.abs() * t).sin(), w.signum() * r * (1.0 - (w.abs() * t).cos()))
                 }
@@ -79,6 +82,9 @@ mod tests {
         // The same numbers the browser test checks for paths.js.
         assert!(preset("left", 10.0, 40).unwrap()[39].y > 0.0);
         assert!(preset("right", 10.0, 40).unwrap()[39].y < 0.0);
+        // After 4 s at 10 m/s: 100 m * (1 - cos 0.4) to the side, a quarter of the sharp curve's heading.
+        assert!((preset("wide-left", 10.0, 40).unwrap()[39].y - 100.0 * (1.0 - 0.4f64.cos())).abs() < 1e-9);
+        assert!(preset("wide-right", 10.0, 40).unwrap()[39].y < 0.0);
         assert!((preset("lane", 10.0, 40).unwrap()[39].y - 3.5).abs() < 1e-12);
         assert!((preset("stop", 10.0, 60).unwrap()[59].x - 15.0).abs() < 1e-9);
         let s = preset("straight", 8.0, 5).unwrap();
