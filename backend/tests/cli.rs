@@ -363,7 +363,7 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
         (base(&["--path", &nan]), "NaN and Infinity are not JSON"),
         (base(&["--path", &fast]), "point 2 of path 0 implies 100.0 m/s"),
         (base(&["--path", &short]), "1 points for 3 frames"),
-        (base(&["--path", "zigzag"]), "unknown preset (expected one of straight, left, right, lane, stop"),
+        (base(&["--path", "zigzag"]), "unknown preset (expected one of straight, left, right, wide-left, wide-right, lane, stop"),
         (base(&["--path", "/nonexistent/p.json"]), "no such file"),
         (base(&["--speed", "500"]), "--speed must be in 0..=60"),
         (base(&["--checkpoint", &bad_dir]), "4x8 grid of image tokens per frame, but the world model"),
@@ -472,9 +472,9 @@ fn eval_all_quick_writes_every_table() {
     // Decoding the latents before the codebook skips the quantization error.
     let (p, pu) = (tok["psnr"].as_f64().unwrap(), tok["psnr_unquantized"].as_f64().unwrap());
     assert!(pu > 0.0 && (pu - p).abs() > 1e-6, "{tok}");
-    // The five presets and the clip's recorded drive.
+    // The seven presets and the clip's recorded drive.
     let paths: Vec<&String> = r["world"]["paths"].as_object().unwrap().keys().collect();
-    assert_eq!(paths, ["lane", "left", "recorded", "right", "stop", "straight"], "{paths:?}");
+    assert_eq!(paths, ["lane", "left", "recorded", "right", "stop", "straight", "wide-left", "wide-right"], "{paths:?}");
     let compute = r["compute"].as_array().unwrap();
     assert!(compute.len() >= 2);
     for c in compute {
