@@ -10,6 +10,7 @@
 //! codes its next decode needs.
 
 use std::collections::VecDeque;
+use std::sync::OnceLock;
 
 use anyhow::{ensure, Result};
 use candle_core::{DType, IndexOp, Tensor};
@@ -19,6 +20,25 @@ use image::RgbImage;
 
 use crate::images::tensor_to_frames;
 use crate::pipeline::{PathTokens, Pipeline};
+
+/// Threads for each of the two overlapped stages of a rollout (decode frame k, sample
+/// frame k+1): half the cores. A server that only streams should also set
+/// `RAYON_NUM_THREADS` to this, since candle's matmuls size their work by it: with both
+/// stages asking for every core, 2 cores streamed ~9 frames/s against ~20 this way.
+pub fn stage_threads() -> usize {
+    (std::thread::available_parallelism().map_or(1, |n| n.get()) / 2).max(1)
+}
+
+fn stage_pools() -> &'static (rayon::ThreadPool, rayon::ThreadPool) {
+    static POOLS: OnceLock<(rayon::ThreadPool, rayon::ThreadPool)> = OnceLock::new();
+    POOLS.get_or_init(|| {
+        let half = stage_threads();
+        let pool = |name: &'static str| {
+            rayon::ThreadPoolBuilder::new().num_threads(half).thread_name(move |i| format!("{name}-{i}")).build().expect("a rayon thread pool")
+        };
+        (pool("dw-decode"), pool("dw-sample"))
+    })
+}
 
 /// What one branch does.
 #[derive(Debug, Clone, PartialEq)]
@@ -216,9 +236,10 @@ impl PipelineRollout {
         let pipeline = self.pipeline.clone();
         let decode = move || -> Result<Vec<RgbImage>> { tensor_to_frames(&pipeline.tokenizer().decode_last(&codes)?) };
         let images = if k + 1 < self.frames {
+            let (decode_pool, sample_pool) = stage_pools();
             let (images, next) = std::thread::scope(|scope| {
-                let decoding = scope.spawn(decode);
-                let next = self.sample(k + 1);
+                let decoding = scope.spawn(|| decode_pool.install(decode));
+                let next = sample_pool.install(|| self.sample(k + 1));
                 (decoding.join(), next)
             });
             self.lookahead = Some(next?);
