@@ -84,6 +84,9 @@ export function strokeToPath(stroke, speed, frames) {
 
 const smoothstep = (t) => (t <= 0 ? 0 : t >= 1 ? 1 : t * t * (3 - 2 * t));
 
+/** Signed yaw rates (left positive), rad/s: about a 40 m radius at 10 m/s, 100 m for the wide curves. */
+const CURVE_YAW_RATES = new Map([["left", 0.25], ["right", -0.25], ["wide-left", 0.1], ["wide-right", -0.1]]);
+
 /**
  * Preset paths: straight, left, right and their wide twins (constant yaw rate), lane (left
  * lane change), stop.
@@ -91,22 +94,15 @@ const smoothstep = (t) => (t <= 0 ? 0 : t >= 1 ? 1 : t * t * (3 - 2 * t));
 export function preset(kind, speed, frames) {
   const v = Math.max(0, speed);
   const out = [];
-  // rad/s: about a 40 m radius at 10 m/s, 100 m for the wide curves
-  const yawRate = kind.startsWith("wide") ? 0.1 : 0.25;
+  const w = CURVE_YAW_RATES.get(kind);
   const brake = Math.max(v / 3, 2.0); // m/s^2: stop within about 3 s
   for (let k = 1; k <= frames; k++) {
     const t = k / FPS;
     let x, y;
-    switch (kind) {
-      case "left":
-      case "right":
-      case "wide-left":
-      case "wide-right": {
-        const w = kind.endsWith("left") ? yawRate : -yawRate;
-        x = (v / Math.abs(w)) * Math.sin(Math.abs(w) * t);
-        y = Math.sign(w) * (v / Math.abs(w)) * (1 - Math.cos(Math.abs(w) * t));
-        break;
-      }
+    if (w !== undefined) {
+      x = (v / Math.abs(w)) * Math.sin(Math.abs(w) * t);
+      y = Math.sign(w) * (v / Math.abs(w)) * (1 - Math.cos(Math.abs(w) * t));
+    } else switch (kind) {
       case "lane":
         x = v * t;
         y = 3.5 * smoothstep(t / 3.0);

@@ -889,8 +889,6 @@ fn world_md(s: &mut String, r: &AllReport) {
 /// The paper's Table 3 ordering, best (lowest FVD) first.
 const PAPER_ORDER: [&str; 4] = ["full", "no-rms", "no-ba", "neither"];
 
-/// Whether the four variants rank at horizon `h` as in the paper, in words; None unless
-/// all four have an FVD there.
 /// The four Table 3 rows from best (lowest FVD at `h` frames) to worst; None unless all have it.
 fn ranking(ablation: &BTreeMap<String, BTreeMap<String, f64>>, h: usize) -> Option<Vec<&'static str>> {
     let mut ranked: Vec<(&'static str, f64)> = PAPER_ORDER.iter().map(|n| Some((*n, *ablation.get(*n)?.get(&h.to_string())?))).collect::<Option<_>>()?;
@@ -898,6 +896,8 @@ fn ranking(ablation: &BTreeMap<String, BTreeMap<String, f64>>, h: usize) -> Opti
     Some(ranked.iter().map(|r| r.0).collect())
 }
 
+/// Whether the four variants rank at horizon `h` as in the paper, in words; None unless
+/// all four have an FVD there.
 fn ordering_verdict(ablation: &BTreeMap<String, BTreeMap<String, f64>>, h: usize) -> Option<String> {
     let order = ranking(ablation, h)?;
     let paper = PAPER_ORDER.join(" < ");

@@ -28,8 +28,20 @@ fn smoothstep(t: f64) -> f64 {
     }
 }
 
+/// The signed yaw rate (left positive) of a curve preset; None for the others.
+fn curve_yaw_rate(kind: &str) -> Option<f64> {
+    match kind {
+        "left" => Some(YAW_RATE),
+        "right" => Some(-YAW_RATE),
+        "wide-left" => Some(WIDE_YAW_RATE),
+        "wide-right" => Some(-WIDE_YAW_RATE),
+        _ => None,
+    }
+}
+
 /// `frames` points of preset `kind` at `speed` m/s: straight, left / right and their wide
-/// twins (constant yaw rate), lane (a left lane change over 3 s), stop (brake to a stop within about 3 s).
+/// twins (constant yaw rate), lane (a left lane change over 3 s), stop (brake to a stop
+/// within about 3 s).
 pub fn preset(kind: &str, speed: f64, frames: usize) -> Result<Vec<EgoPoint>> {
     if !PRESETS.contains(&kind) {
         bail!("unknown path preset `{kind}` (expected one of {})", PRESETS.join(", "));
@@ -39,15 +51,13 @@ pub fn preset(kind: &str, speed: f64, frames: usize) -> Result<Vec<EgoPoint>> {
     Ok((1..=frames)
         .map(|k| {
             let t = k as f64 / FPS;
-            let (x, y) = match kind {
-                "left" | "right" | "wide-left" | "wide-right" => {
-                    let rate = if kind.starts_with("wide") { WIDE_YAW_RATE } else { YAW_RATE };
-                    let w = if kind.ends_with("left") { rate } else { -rate };
+            let (x, y) = match (kind, curve_yaw_rate(kind)) {
+                (_, Some(w)) => {
                     let r = v / w.abs();
                     (r * (w.abs() * t).sin(), w.signum() * r * (1.0 - (w.abs() * t).cos()))
                 }
-                "lane" => (v * t, LANE_WIDTH_M * smoothstep(t / LANE_CHANGE_S)),
-                "stop" => {
+                ("lane", _) => (v * t, LANE_WIDTH_M * smoothstep(t / LANE_CHANGE_S)),
+                ("stop", _) => {
                     let tt = t.min(v / brake);
                     (v * tt - 0.5 * brake * tt * tt, 0.0)
                 }
