@@ -74,6 +74,10 @@ pub struct GenerateArgs {
     /// Keep the smallest set of tokens with probability >= p (1: all).
     #[arg(long, default_value_t = 1.0)]
     pub top_p: f64,
+    /// Pose guidance of the path (1: off): push the image logits away from the same speed
+    /// without the turn, so curves are followed more closely (twice the world-model work).
+    #[arg(long, default_value_t = 1.0)]
+    pub guidance: f64,
     /// Seed of the token sampler.
     #[arg(long, default_value_t = 0)]
     pub sampling_seed: u64,
@@ -194,6 +198,9 @@ pub struct EvalWorldArgs {
     pub top_k: u32,
     #[arg(long, default_value_t = 1.0)]
     pub top_p: f64,
+    /// Pose guidance of the paths (1: off; see `generate --guidance`).
+    #[arg(long, default_value_t = 1.0)]
+    pub guidance: f64,
     /// Sampling seed of the first context (context i uses seed + i).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -262,6 +269,10 @@ pub struct TrainWorldArgs {
     /// Stop after this step (with a checkpoint) without changing the schedule.
     #[arg(long)]
     pub until: Option<usize>,
+    /// Draw turning windows more often: a window's weight is 1 + K x its mean |yaw step|
+    /// over the split's mean (0: uniform). With --resume: changes the stored value.
+    #[arg(long)]
+    pub turn_weight: Option<f64>,
     /// Total optimisation steps (the cosine schedule's length).
     #[arg(long, default_value_t = 6_000)]
     pub steps: usize,

@@ -116,7 +116,8 @@ fn bench_stream_reports_what_the_explorer_streams() {
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let s = &v["stream"];
     let rows = s["rollouts"].as_array().unwrap();
-    assert_eq!(rows.iter().map(|r| r["branches"].as_u64().unwrap()).collect::<Vec<_>>(), [1, 2]);
+    // One stream, two branches, and one stream under pose guidance.
+    assert_eq!(rows.iter().map(|r| (r["branches"].as_u64().unwrap(), r["guidance"].as_f64().unwrap())).collect::<Vec<_>>(), [(1, 1.0), (2, 1.0), (1, 2.0)]);
     for r in rows {
         for key in ["ms_to_first_frame", "ms_to_first_frame_cached", "frames_per_s"] {
             assert!(r[key].as_f64().unwrap() > 0.0, "{key}: {r}");
@@ -475,6 +476,14 @@ fn eval_all_quick_writes_every_table() {
     // The seven presets and the clip's recorded drive.
     let paths: Vec<&String> = r["world"]["paths"].as_object().unwrap().keys().collect();
     assert_eq!(paths, ["lane", "left", "recorded", "right", "stop", "straight", "wide-left", "wide-right"], "{paths:?}");
+    // The turning paths again under pose guidance, with the share of the turn steered.
+    let guided: Vec<&String> = r["world_guided"]["paths"].as_object().unwrap().keys().collect();
+    assert_eq!(guided, ["lane", "left", "recorded", "wide-left", "wide-right"], "{guided:?}");
+    assert_eq!(r["world_guided"]["sampling"]["guidance"], 2.0);
+    assert!(r["world"]["paths"]["left"]["turn_ratio"].is_object(), "{}", r["world"]["paths"]["left"]);
+    assert!(md.contains("pose guidance") && summary.contains("with pose guidance 2, `left` path"), "{summary}");
+    let stream = r["stream"]["rollouts"].as_array().unwrap();
+    assert_eq!(stream.iter().map(|b| (b["branches"].as_u64().unwrap(), b["guidance"].as_f64().unwrap())).collect::<Vec<_>>(), [(1, 1.0), (2, 1.0), (1, 2.0)]);
     let compute = r["compute"].as_array().unwrap();
     assert!(compute.len() >= 2);
     for c in compute {
@@ -500,9 +509,8 @@ fn eval_all_quick_writes_every_table() {
     assert_eq!(m["clips"], 2, "{m}");
     assert!(m["rendered"]["steps"].as_u64().unwrap() > 0 && m["rendered"]["steps"] == m["tokenized"]["steps"], "{m}");
     assert!(m["rendered"]["dx_mae_m"].as_f64().unwrap() > 0.0 && m["rendered"]["dx_mae_m"] != m["tokenized"]["dx_mae_m"], "{m}");
-    // The explorer's stream, one stream and two branches, as `bench --what stream`.
+    // The explorer's stream as `bench --what stream`.
     let st = r["stream"]["rollouts"].as_array().unwrap();
-    assert_eq!(st.iter().map(|b| b["branches"].as_u64().unwrap()).collect::<Vec<_>>(), [1, 2], "{st:?}");
     assert!(st.iter().all(|b| b["frames_per_s"].as_f64().unwrap() > 0.0), "{st:?}");
     let series = r["dilution"]["series"].as_object().unwrap();
     let first = |name: &str| series[name][0]["share"].as_f64().unwrap();

@@ -291,7 +291,7 @@ window.addEventListener("resize", updateScaleBar);
 function applyGeneratorUi() {
   const g = gen();
   if (!g) return;
-  const sampling = ["temperature", "top-k", "top-p", "seed"];
+  const sampling = ["temperature", "top-k", "top-p", "guidance", "seed"];
   for (const id of sampling) $(id).disabled = !g.stochastic;
   $("sampling-note").textContent = g.stochastic ? "" : `${g.name} is deterministic: sampling and seed do not change it.`;
   const di = $("drive-itself");
@@ -445,7 +445,7 @@ function buildRequest() {
     frames: state.horizon,
     paths: state.paths.map((p) => ({ name: p.name, points: P.toWire(p.points) })),
     drive_itself: $("drive-itself").checked,
-    sampling: { temperature: +$("temperature").value, top_k: Math.floor(+$("top-k").value), top_p: +$("top-p").value },
+    sampling: { temperature: +$("temperature").value, top_k: Math.floor(+$("top-k").value), top_p: +$("top-p").value, guidance: +$("guidance").value },
     seed: Math.floor(+$("seed").value) || 0,
     attention: $("attention-on").checked,
     ...($("attention-on").checked ? { attention_map: { kind: player.attention.kind, layer: player.attention.layer, head: player.attention.head } } : {}),
@@ -475,7 +475,7 @@ function replayOf(req) {
   const g = gen();
   return {
     v: 1, scene: sceneId, g: req.generator, ck: g.checkpoint || null, c: req.context_frames, f: req.frames, sp: state.speed,
-    s: req.seed, sm: [req.sampling.temperature, req.sampling.top_k, req.sampling.top_p], di: req.drive_itself,
+    s: req.seed, sm: [req.sampling.temperature, req.sampling.top_k, req.sampling.top_p, req.sampling.guidance], di: req.drive_itself,
     p: state.paths.map((p) => ({ n: p.name, k: p.kind === "drawn" ? "d" : p.preset, pts: p.kind === "drawn" ? P.toWire(p.points).map((q) => [q.x, q.y]) : undefined })),
   };
 }
@@ -489,7 +489,7 @@ function applyReplay(r) {
   if (r.f) { state.horizon = r.f; $("horizon").value = String(r.f); }
   if (r.sp !== undefined) { state.speed = r.sp; state.speedTouched = true; $("speed").value = String(r.sp); }
   if (r.s !== undefined) $("seed").value = String(r.s);
-  if (r.sm) { $("temperature").value = String(r.sm[0]); $("top-k").value = String(r.sm[1]); $("top-p").value = String(r.sm[2]); }
+  if (r.sm) { $("temperature").value = String(r.sm[0]); $("top-k").value = String(r.sm[1]); $("top-p").value = String(r.sm[2]); $("guidance").value = String(r.sm[3] ?? 1); }
   $("drive-itself").checked = !!r.di;
   state.paths = [];
   for (const p of r.p || []) {

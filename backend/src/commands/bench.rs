@@ -6,7 +6,7 @@ use anyhow::{bail, ensure, Context as _, Result};
 use dw_world::{policy, Camera, Renderer, World};
 use rand::SeedableRng;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -71,9 +71,11 @@ pub fn run(a: BenchArgs) -> Result<()> {
 }
 
 /// One streamed rollout: decoded frames as the explorer sends them.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 pub(crate) struct StreamBench {
     pub branches: usize,
+    /// Pose guidance scale of the rollout (1: off; a guided branch runs a second row).
+    pub guidance: f64,
     pub frames: usize,
     /// From the request to the first decoded frame of every branch: context encoding,
     /// prefill, the first frame's tokens and its decode (a scene not generated from before).
@@ -86,7 +88,7 @@ pub(crate) struct StreamBench {
 }
 
 /// Streamed rollouts of one stream and of two branches, by [`measure_stream`].
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 pub(crate) struct StreamReport {
     pub generator: String,
     pub checkpoint: Option<String>,
@@ -96,12 +98,39 @@ pub(crate) struct StreamReport {
 /// Frames of each streamed rollout, as the explorer's default request.
 const STREAM_FRAMES: usize = 40;
 
+/// Pose guidance of the guided row of the stream bench.
+const STREAM_GUIDANCE: f64 = 2.0;
+
+/// Sets `RAYON_NUM_THREADS` to one rollout stage's share of the cores while it lives,
+/// unless the user set it: what `serve` does, so the stream is timed as the explorer runs.
+struct StageThreads(bool);
+
+impl StageThreads {
+    fn set() -> Self {
+        let unset = std::env::var_os("RAYON_NUM_THREADS").is_none();
+        if unset {
+            std::env::set_var("RAYON_NUM_THREADS", dw_pipeline::stage_threads().to_string());
+        }
+        Self(unset)
+    }
+}
+
+impl Drop for StageThreads {
+    fn drop(&mut self) {
+        if self.0 {
+            std::env::remove_var("RAYON_NUM_THREADS");
+        }
+    }
+}
+
 /// What a user of the explorer sees: the default world model (`checkpoint`, else the
 /// shipped weights, else the tiny random model) generating and decoding frames through the
-/// explorer's generator, from a bundled-world context along the straight preset (and the
-/// left curve for a second branch). Unlike `world`, which times the world model's tokens
-/// alone, this includes encoding the context and decoding every frame.
-pub(crate) fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
+/// explorer's generator, from a bundled-world context along the straight preset, with the
+/// left curve as a second branch, and the left curve alone under pose guidance. Unlike
+/// `world`, which times the world model's tokens alone, this includes encoding the context
+/// and decoding every frame. Candle's threads are sized as `serve` sizes them.
+fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
+    let _threads = StageThreads::set();
     use crate::server::generator::{BranchSpec, CancelToken, Generator, RolloutRequest, Sampling};
     use crate::server::scenes::{SceneCatalog, SceneId};
     let limits = crate::server::protocol::Limits::default();
@@ -118,12 +147,12 @@ pub(crate) fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> 
         Ok(BranchSpec::Path { name: kind.into(), poses: crate::server::protocol::ego_to_world(&last, &points) })
     };
     let mut rows = Vec::new();
-    for kinds in [&["straight"][..], &["straight", "left"][..]] {
+    for (kinds, guidance) in [(&["straight"][..], 1.0), (&["straight", "left"][..], 1.0), (&["left"][..], STREAM_GUIDANCE)] {
         let req = RolloutRequest {
             context: ctx.clone(),
             branches: kinds.iter().map(|k| branch(k)).collect::<Result<_>>()?,
             frames: STREAM_FRAMES,
-            sampling: Sampling::default(),
+            sampling: Sampling { guidance, ..Sampling::default() },
             seed: 0,
             attention: false,
             attention_map: None,
@@ -148,9 +177,28 @@ pub(crate) fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> 
             first.push((t1 - t0).as_secs_f64() * 1e3);
             rate = rate.max((n - 1) as f64 / t1.elapsed().as_secs_f64());
         }
-        rows.push(StreamBench { branches: kinds.len(), frames: STREAM_FRAMES, ms_to_first_frame: first[0], ms_to_first_frame_cached: first[1], frames_per_s: rate });
+        rows.push(StreamBench { branches: kinds.len(), guidance, frames: STREAM_FRAMES, ms_to_first_frame: first[0], ms_to_first_frame_cached: first[1], frames_per_s: rate });
     }
     Ok(StreamReport { generator: info.name, checkpoint: info.checkpoint, rollouts: rows })
+}
+
+/// [`measure_stream`] in a fresh `drivingworld bench --what stream` process, as `serve`
+/// would run: thread pools sized before anything else ran (a long-running evaluation's
+/// pools slowed the stream by a third).
+pub(crate) fn measure_stream_fresh(checkpoint: Option<&Path>) -> Result<StreamReport> {
+    let exe = std::env::current_exe().context("the path of this program")?;
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args(["bench", "--what", "stream", "--json"]);
+    if let Some(c) = checkpoint {
+        cmd.arg("--checkpoint").arg(c);
+    }
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        cmd.env("RAYON_NUM_THREADS", dw_pipeline::stage_threads().to_string());
+    }
+    let out = cmd.stderr(std::process::Stdio::inherit()).output().context("running `bench --what stream`")?;
+    ensure!(out.status.success(), "`bench --what stream` failed ({})", out.status);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("reading the JSON of `bench --what stream`")?;
+    Ok(serde_json::from_value(v["stream"].clone()).context("the stream report of `bench --what stream`")?)
 }
 
 fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Value> {
@@ -158,14 +206,15 @@ fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Va
     if print {
         println!("stream ({}: decoded frames through the explorer's generator, {STREAM_FRAMES} a rollout):", r.generator);
         for r in &r.rollouts {
+            let guided = if r.guidance != 1.0 { format!(", guidance {}", r.guidance) } else { String::new() };
             println!(
-                "  {} branch(es): first frame {:.0} ms ({:.0} ms once the scene is open: its context encoded), then {:.1} frames/s per branch",
+                "  {} branch(es){guided}: first frame {:.0} ms ({:.0} ms once the scene is open: its context encoded), then {:.1} frames/s per branch",
                 r.branches, r.ms_to_first_frame, r.ms_to_first_frame_cached, r.frames_per_s
             );
         }
     }
     let mut v = serde_json::to_value(&r)?;
-    if let Some(one) = r.rollouts.iter().find(|r| r.branches == 1) {
+    if let Some(one) = r.rollouts.iter().find(|r| r.branches == 1 && r.guidance == 1.0) {
         v["frames_per_s"] = one.frames_per_s.into();
         v["ms_to_first_frame"] = one.ms_to_first_frame.into();
         v["ms_to_first_frame_cached"] = one.ms_to_first_frame_cached.into();

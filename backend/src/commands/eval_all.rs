@@ -20,8 +20,8 @@
 //! report instead of being left out silently.
 
 use super::eval::{quality, TokenizerQuality};
-use super::bench::{measure_stream, StreamReport};
-use super::eval_world::{evaluate, WorldReport, FVD_HORIZONS};
+use super::bench::{measure_stream_fresh, StreamReport};
+use super::eval_world::{evaluate, PathReport, WorldReport, FVD_HORIZONS};
 use super::train::open_split;
 use crate::cli::{EvalAllArgs, EvalWorldArgs};
 use crate::plot::{line_plot, Series};
@@ -142,6 +142,9 @@ struct AllReport {
     sections: Vec<String>,
     tokenizer: Option<BTreeMap<String, TokenizerQuality>>,
     world: Option<WorldReport>,
+    /// The curve-following paths again with pose guidance [`GUIDANCE`] (controllability
+    /// only): how much of the steering the guidance restores.
+    world_guided: Option<WorldReport>,
     ablation: Option<AblationTable>,
     compute: Option<Vec<ComputeRow>>,
     /// Which world-model config the compute table measured.
@@ -185,6 +188,11 @@ fn pipeline(checkpoint: Option<&Path>) -> Result<(Pipeline, Option<PathBuf>, Str
     Ok((p, dir, name))
 }
 
+/// The pose guidance scale the report measures beside the paper's unguided sampling.
+const GUIDANCE: f64 = 2.0;
+/// The paths it measures them on: the logged drive and those that turn or side-step.
+const GUIDED_PATHS: &str = "recorded,wide-left,wide-right,left,lane";
+
 /// `eval world` on the model under test: every path, planning, FID / FVD and their floor.
 fn world_args(a: &EvalAllArgs, plan: &Plan) -> EvalWorldArgs {
     EvalWorldArgs {
@@ -202,6 +210,7 @@ fn world_args(a: &EvalAllArgs, plan: &Plan) -> EvalWorldArgs {
         fid: true,
         motion: a.motion.clone(),
         temperature: 1.0,
+        guidance: 1.0,
         top_k: 0,
         top_p: 1.0,
         seed: a.seed,
@@ -289,7 +298,7 @@ fn follow_drives(generator: &dyn crate::server::generator::Generator, drives: &[
             context: d.context.clone(),
             branches: vec![BranchSpec::Path { name: "policy".into(), poses: path }],
             frames: d.future.len(),
-            sampling: Sampling { temperature: 1.0, top_k: 0, top_p: 1.0 },
+            sampling: Sampling::default(),
             seed: seed.wrapping_add(i as u64),
             attention: false,
             attention_map: None,
@@ -425,6 +434,22 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         }
         false => None,
     };
+    let world_guided = match on("world") {
+        true => {
+            eprintln!("[world] path following with pose guidance {GUIDANCE}");
+            let ck = a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()));
+            commands.push(format!(
+                "drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --paths {GUIDED_PATHS} --guidance {GUIDANCE} --planning false --distribution false --json",
+                a.data.display(),
+                plan.world_clips,
+                plan.world_frames,
+                a.seed
+            ));
+            let args = EvalWorldArgs { paths: GUIDED_PATHS.into(), guidance: GUIDANCE, planning: false, distribution: false, ..world_args(&a, &plan) };
+            Some(evaluate(&args)?)
+        }
+        false => None,
+    };
     let ablation = match on("ablation") {
         true => {
             eprintln!("[ablation] FVD by horizon along new drives, per variant");
@@ -444,7 +469,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         true => {
             eprintln!("[compute] per frame against context length, and the explorer's stream");
             commands.push(format!("drivingworld bench --what stream{} --json", a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()))));
-            (Some(compute_table(&cfg, a.quick, plan.sweep_frames)?), Some(measure_stream(a.checkpoint.as_deref())?))
+            (Some(compute_table(&cfg, a.quick, plan.sweep_frames)?), Some(measure_stream_fresh(a.checkpoint.as_deref())?))
         }
         false => (None, None),
     };
@@ -474,7 +499,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     };
 
     let (world_sha256, tokenizer_sha256) = (pipe.info().world_sha256.clone(), pipe.info().tokenizer_sha256.clone());
-    let report = AllReport { quick: a.quick, model: model_name, world_sha256, tokenizer_sha256, sections, tokenizer, world, ablation, compute, compute_config, stream, dilution, drift, motion, commands };
+    let report = AllReport { quick: a.quick, model: model_name, world_sha256, tokenizer_sha256, sections, tokenizer, world, world_guided, ablation, compute, compute_config, stream, dilution, drift, motion, commands };
     std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
     write_plots(&report, &a.out)?;
     std::fs::write(a.out.join("README.md"), markdown(&report))?;
@@ -682,6 +707,12 @@ pub fn with_summary(text: &str, summary: &str) -> Result<String> {
 /// The headline numbers, one table for the project README to quote whole.
 pub const SUMMARY_FILE: &str = "summary.md";
 
+/// Ratios per horizon as percentages, `13% / 18% / 24%` (`-` when there are none).
+fn join_percent(m: &BTreeMap<String, f64>) -> String {
+    let v: Vec<String> = m.values().map(|x| format!("{:.0}%", 100.0 * x)).collect();
+    if v.is_empty() { "-".into() } else { v.join(" / ") }
+}
+
 fn summary_md(r: &AllReport) -> String {
     let mut rows: Vec<[String; 3]> = Vec::new();
     let mut row = |what: &str, value: String, reference: String| rows.push([what.to_string(), value, reference]);
@@ -703,6 +734,18 @@ fn summary_md(r: &AllReport) -> String {
             row(&format!("World model, `{k}` path: PSNR against the true future"), format!("{:.2} dB", p.psnr), format!("tokenizer ceiling {:.2} dB", p.tokenizer_psnr));
             row(&format!("World model, `{k}` path: path error {}", horizons(&p.path_error_m)), format!("{} m", join(&p.path_error_m, 2)), format!("floor on tokenized true frames {} m", join(&p.tokenizer_error_m, 2)));
             row(&format!("World model, `{k}` path: heading error {}", horizons(&p.heading_error_deg)), format!("{} deg", join(&p.heading_error_deg, 1)), format!("floor {} deg", join(&p.tokenizer_heading_error_deg, 1)));
+        }
+        for (k, g) in r.world_guided.iter().flat_map(|g| &g.paths).filter(|(k, _)| ["recorded", "wide-left", "left"].contains(&k.as_str())) {
+            let plain = w.paths.get(k);
+            let steered = |p: &PathReport| match p.turn_ratio.is_empty() {
+                true => format!("{} deg", join(&p.heading_error_deg, 1)),
+                false => format!("{} deg, {} of the turn", join(&p.heading_error_deg, 1), join_percent(&p.turn_ratio)),
+            };
+            row(
+                &format!("World model with pose guidance {GUIDANCE}, `{k}` path: heading error {}, share of the turn steered", horizons(&g.heading_error_deg)),
+                steered(g),
+                plain.map_or(String::new(), |p| format!("unguided {}", steered(p))),
+            );
         }
         if w.fid.is_some() || w.fvd.is_some() {
             row(&format!("World model: FID / FVD ({} frames, the paths that reach them)", w.frames), format!("{} / {}", opt(w.fid, 1), opt(w.fvd, 0)), format!("tokenizer floor {} / {}", opt(w.tokenizer_fid, 1), opt(w.tokenizer_fvd, 0)));
@@ -726,7 +769,7 @@ fn summary_md(r: &AllReport) -> String {
     if let Some(c) = r.compute.as_ref().and_then(|c| c.last()) {
         row(&format!("Compute (Fig. 6) at {} context frames: GFLOP / ms per frame", c.context), format!("{:.2} / {:.0}", c.ours_gflop, c.ours_ms), format!("GPT-2 {:.2} / {:.0}", c.gpt2_gflop, c.gpt2_ms));
     }
-    if let Some(one) = r.stream.as_ref().and_then(|st| st.rollouts.iter().find(|b| b.branches == 1)) {
+    if let Some(one) = r.stream.as_ref().and_then(|st| st.rollouts.iter().find(|b| b.branches == 1 && b.guidance == 1.0)) {
         let two = r.stream.as_ref().and_then(|st| st.rollouts.iter().find(|b| b.branches == 2));
         row("Explorer stream (decoded frames, this machine): frames/s, first frame new scene / scene open", format!("{:.1} frames/s, {:.0} / {:.0} ms", one.frames_per_s, one.ms_to_first_frame, one.ms_to_first_frame_cached), two.map_or(String::new(), |t| format!("two branches {:.1} frames/s each, {:.0} / {:.0} ms", t.frames_per_s, t.ms_to_first_frame, t.ms_to_first_frame_cached)));
     }
@@ -852,6 +895,26 @@ fn world_md(s: &mut String, r: &AllReport) {
         let _ = writeln!(s, "| {k} | {:.2} | {:.2} | {:.3} | {position} | {heading} |", p.psnr, p.tokenizer_psnr, p.ssim);
     }
     let _ = writeln!(s, "| all | {:.2} | | {} | | |\n", w.psnr, opt(w.ssim, 3));
+    if let Some(g) = &r.world_guided {
+        let _ = writeln!(
+            s,
+            "Steering, and pose guidance (not in the paper): the share of each path's requested turn (heading change since the last context frame) that the estimator reads in the generated video, over the rollouts whose path turns by more than 2 degrees; in brackets the same on the tokenized true frames. Then the same paths with pose guidance {GUIDANCE}: every branch is run again with the same speed but no turn or side step, and image tokens are drawn from the path's logits pushed away from that reference's (`--guidance`, the explorer's \"Steering guidance\").\n"
+        );
+        let _ = writeln!(s, "| path | pose guidance | PSNR (dB) | path error 1 s / 2 s / 3 s (m) | heading error 1 s / 2 s / 3 s (deg) | share of the turn steered [tokenized true frames] |\n|---|---|---|---|---|---|");
+        let turn = |p: &PathReport| -> String {
+            let parts: Vec<String> = p.turn_ratio.iter().map(|(h, t)| format!("{h} {:.0}% [{}]", 100.0 * t, p.tokenizer_turn_ratio.get(h).map_or("-".into(), |v| format!("{:.0}%", 100.0 * v)))).collect();
+            if parts.is_empty() { "-".into() } else { parts.join(", ") }
+        };
+        let values = |m: &BTreeMap<String, f64>, digits: usize| m.values().map(|x| format!("{x:.digits$}")).collect::<Vec<_>>().join(" / ");
+        for (k, gp) in &g.paths {
+            for (scale, p) in [("off".to_string(), w.paths.get(k)), (GUIDANCE.to_string(), Some(gp))] {
+                if let Some(p) = p {
+                    let _ = writeln!(s, "| {k} | {scale} | {:.2} | {} | {} | {} |", p.psnr, values(&p.path_error_m, 2), values(&p.heading_error_deg, 1), turn(p));
+                }
+            }
+        }
+        let _ = writeln!(s);
+    }
     let _ = writeln!(
         s,
         "Does the model read its poses? The teacher-forced NLL of each path's true future frames after the context (nats per image token, the first frames the model's window holds), under the path's own pose tokens and under the other paths'; a model that ignores its poses prefers its own in 50%.\n"
@@ -963,10 +1026,10 @@ fn compute_md(s: &mut String, r: &AllReport) {
     }
     let _ = writeln!(s, "\n![ms per frame](compute_ms.png) ![GFLOP per frame](compute_gflop.png)\n");
     if let Some(st) = &r.stream {
-        let _ = writeln!(s, "What the explorer streams with the model under test ({}): decoded frames through its generator (context encoding, prefill, tokens and decode), {}-frame rollouts from a bundled-world scene along the straight preset, and the left curve as a second branch; the same as `bench --what stream`.\n", st.generator, st.rollouts.first().map_or(0, |r| r.frames));
-        let _ = writeln!(s, "| branches | first frame (ms), new scene | first frame (ms), scene open | frames/s per branch |\n|---|---|---|---|");
+        let _ = writeln!(s, "What the explorer streams with the model under test ({}): decoded frames through its generator (context encoding, prefill, tokens and decode), {}-frame rollouts from a bundled-world scene along the straight preset, with the left curve as a second branch, and the left curve alone under pose guidance (twice the world-model rows); candle's threads sized as `serve` sizes them; the same as `bench --what stream`.\n", st.generator, st.rollouts.first().map_or(0, |r| r.frames));
+        let _ = writeln!(s, "| branches | pose guidance | first frame (ms), new scene | first frame (ms), scene open | frames/s per branch |\n|---|---|---|---|---|");
         for b in &st.rollouts {
-            let _ = writeln!(s, "| {} | {:.0} | {:.0} | {:.1} |", b.branches, b.ms_to_first_frame, b.ms_to_first_frame_cached, b.frames_per_s);
+            let _ = writeln!(s, "| {} | {} | {:.0} | {:.0} | {:.1} |", b.branches, if b.guidance == 1.0 { "off".to_string() } else { b.guidance.to_string() }, b.ms_to_first_frame, b.ms_to_first_frame_cached, b.frames_per_s);
         }
         let _ = writeln!(s);
     }

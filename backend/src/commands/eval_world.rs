@@ -80,6 +80,13 @@ pub struct PathReport {
     /// The same in heading, degrees: how much of the error is steering (a speed error
     /// moves the position, not the heading).
     pub heading_error_deg: BTreeMap<String, f64>,
+    /// How much of the requested turn (heading change since the last context frame) the
+    /// estimator reads in the generated frames, at 1/2/3 s, over the rollouts whose path
+    /// turns by more than 2 degrees by then: 1 follows the curve, below 1 under-steers,
+    /// negative turns the other way. Empty for paths that do not turn.
+    pub turn_ratio: BTreeMap<String, f64>,
+    /// The same read from the tokenized true frames: what a perfect world model reaches.
+    pub tokenizer_turn_ratio: BTreeMap<String, f64>,
     /// Requested vs estimated-from-TRUE-frames path: the estimator's own floor.
     pub estimator_error_m: BTreeMap<String, f64>,
     pub estimator_heading_error_deg: BTreeMap<String, f64>,
@@ -358,6 +365,24 @@ struct Following {
     position: Curve,
     /// Degrees, wrapped to [0, 180].
     heading: Curve,
+    /// Estimated turn in the direction of the requested one, and the requested turn's
+    /// size, radians, for requested turns above `MIN_TURN_RAD`.
+    turned: Curve,
+    requested_turn: Curve,
+}
+
+/// Turns smaller than this (2 degrees) are left out of the turn ratio.
+const MIN_TURN_RAD: f64 = 0.035;
+
+/// `turned / requested_turn` per horizon (see [`PathReport::turn_ratio`]).
+fn turn_ratio(f: &Following) -> BTreeMap<String, f64> {
+    let (turned, requested) = (horizon_map(&f.turned), horizon_map(&f.requested_turn));
+    turned.into_iter().filter_map(|(h, t)| requested.get(&h).filter(|r| **r > 0.0).map(|r| (h, t / r))).collect()
+}
+
+/// An angle wrapped to (-pi, pi].
+fn wrap(a: f64) -> f64 {
+    a.sin().atan2(a.cos())
 }
 
 /// The angle between two headings (radians), in degrees from 0 to 180.
@@ -378,6 +403,11 @@ fn followed_error(motion: &MotionNet, last_frame: &RgbImage, last: Pose, frames:
             let (e, r) = (&est[h - 1], &requested[h - 1]);
             out.position.add(h - 1, distance(e, r));
             out.heading.add(h - 1, heading_error_deg(e.yaw, r.yaw));
+            let want = wrap(r.yaw - last.yaw);
+            if want.abs() > MIN_TURN_RAD {
+                out.turned.add(h - 1, wrap(e.yaw - last.yaw) * want.signum());
+                out.requested_turn.add(h - 1, want.abs());
+            }
         }
     }
     Ok(())
@@ -425,7 +455,8 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         paths::preset(k, 1.0, 1).map_err(|e| anyhow::anyhow!("{e}, or `{RECORDED}`"))?;
     }
     let catalog = SceneCatalog::new(Some(&a.data), camera)?;
-    let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p };
+    ensure!(a.guidance.is_finite() && (0.0..=10.0).contains(&a.guidance), "--guidance must be in 0..=10 (1: off), got {}", a.guidance);
+    let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p, guidance: a.guidance };
     let clips = a.clips.min(super::train::open_split(&a.data, &a.split)?.len());
     if clips == 0 {
         bail!("{}: split `{}` has no clips", a.data.display(), a.split);
@@ -581,6 +612,8 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
                 ssim_per_frame: s.means(),
                 path_error_m: horizon_map(&follow[k].position),
                 heading_error_deg: horizon_map(&follow[k].heading),
+                turn_ratio: turn_ratio(&follow[k]),
+                tokenizer_turn_ratio: turn_ratio(&recon_floor[k]),
                 estimator_error_m: horizon_map(&floor[k].position),
                 estimator_heading_error_deg: horizon_map(&floor[k].heading),
                 tokenizer_psnr: recon_psnr[k].mean(),
@@ -647,6 +680,10 @@ fn print_report(r: &WorldReport) {
         let errs: Vec<String> = p.path_error_m.iter().map(|(h, e)| format!("{h} {e:.2} [{:.2} | {:.2}]", at(&p.estimator_error_m, h), at(&p.tokenizer_error_m, h))).collect();
         let heading: Vec<String> = p.heading_error_deg.iter().map(|(h, e)| format!("{h} {e:.1} [{:.1} | {:.1}]", at(&p.estimator_heading_error_deg, h), at(&p.tokenizer_heading_error_deg, h))).collect();
         println!("  {k:<10} {:>7.2} [{:>5.2}]  {:.3}  {}; heading (deg) {}", p.psnr, p.tokenizer_psnr, p.ssim, errs.join(", "), heading.join(", "));
+        if !p.turn_ratio.is_empty() {
+            let turn: Vec<String> = p.turn_ratio.iter().map(|(h, t)| format!("{h} {t:.2} [{:.2}]", at(&p.tokenizer_turn_ratio, h))).collect();
+            println!("  {:<10} share of the requested turn steered [tokenized true frames]: {}", "", turn.join(", "));
+        }
     }
     if !r.paths.is_empty() {
         println!("  pose likelihood (teacher-forced NLL of the true future, nats/token, first frames after the context):");
@@ -710,6 +747,25 @@ mod tests {
         for (a, b, want) in [(10.0, 30.0, 20.0), (179.0, -179.0, 2.0), (0.0, 360.0, 0.0), (90.0, -90.0, 180.0), (-45.0, 45.0 + 720.0, 90.0)] {
             assert!((heading_error_deg(deg(a), deg(b)) - want).abs() < 1e-9, "{a} vs {b}");
         }
+    }
+
+    #[test]
+    fn turn_ratio_is_the_share_of_the_requested_turn_in_its_direction() {
+        let mut f = Following::default();
+        // Two left turns of 20 and 40 degrees at 1 s, steered 10 and 10: (10 + 10) / 60.
+        // A right turn of 30 steered 15 right and a straight one (left out) at 2 s.
+        let deg = f64::to_radians;
+        for (want, got) in [(20.0, 10.0), (40.0, 10.0)] {
+            f.turned.add(9, deg(got) * deg(want).signum());
+            f.requested_turn.add(9, deg(want));
+        }
+        f.turned.add(19, deg(15.0));
+        f.requested_turn.add(19, deg(30.0));
+        let r = turn_ratio(&f);
+        assert!((r["1s"] - 1.0 / 3.0).abs() < 1e-12 && (r["2s"] - 0.5).abs() < 1e-12, "{r:?}");
+        assert!(!r.contains_key("3s"));
+        assert!(turn_ratio(&Following::default()).is_empty());
+        assert!((wrap(deg(350.0)) - deg(-10.0)).abs() < 1e-12);
     }
 
     #[test]

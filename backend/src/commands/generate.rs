@@ -115,6 +115,7 @@ pub fn run(a: GenerateArgs) -> Result<()> {
     ensure!(a.frames >= 1 && a.frames <= limits.max_frames, "--frames must be in 1..={}, got {}", limits.max_frames, a.frames);
     ensure!(a.temperature.is_finite() && (0.0..=10.0).contains(&a.temperature), "--temperature must be in 0..=10, got {}", a.temperature);
     ensure!(a.top_p.is_finite() && a.top_p > 0.0 && a.top_p <= 1.0, "--top-p must be in (0, 1], got {}", a.top_p);
+    ensure!(a.guidance.is_finite() && (0.0..=10.0).contains(&a.guidance), "--guidance must be in 0..=10 (1: off), got {}", a.guidance);
     if let Some(v) = a.speed {
         ensure!(v.is_finite() && (0.0..=limits.max_speed_mps).contains(&v), "--speed must be in 0..={} m/s, got {v}", limits.max_speed_mps);
     }
@@ -176,7 +177,7 @@ pub fn run(a: GenerateArgs) -> Result<()> {
         );
     }
 
-    let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p };
+    let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p, guidance: a.guidance };
     let req = RolloutRequest {
         context: ctx.clone(),
         branches: vec![branch],
@@ -246,7 +247,7 @@ pub fn run(a: GenerateArgs) -> Result<()> {
         "fps": ctx.fps,
         "generator": info,
         "checkpoint": info.checkpoint,
-        "sampling": { "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p, "seed": a.sampling_seed },
+        "sampling": { "temperature": a.temperature, "top_k": a.top_k, "top_p": a.top_p, "guidance": a.guidance, "seed": a.sampling_seed },
         "path": path_json,
         "ego": world_to_ego(&last, &poses),
         "pose_source": frames.first().map(|f| f.pose_source),

@@ -83,6 +83,10 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
             eprintln!("schedule now ends at step {n} (was {})", tr.train_config().total_steps);
             tr.set_total_steps(n)?;
         }
+        if let Some(k) = a.turn_weight {
+            eprintln!("turn weight now {k} (was {})", tr.train_config().turn_weight);
+            tr.set_turn_weight(k)?;
+        }
         tr
     } else {
         // The preset names the architecture; the token cache decides grid and vocabularies.
@@ -90,7 +94,7 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         let mut cfg = WorldModelConfig { image_h: m.image_h, image_w: m.image_w, codebook_size: m.codebook_size, phi_vocab: m.phi_vocab, v_vocab: m.v_vocab, ..WorldModelConfig::preset(&a.preset)? };
         cfg.balanced_attention = !a.no_balanced_attention;
         cfg.rms.enabled = !a.no_rms;
-        let train = TrainConfig { lr: a.lr, min_lr: a.lr / 10.0, warmup_steps: a.warmup, total_steps: a.steps, seed: a.seed, ..TrainConfig::default() };
+        let train = TrainConfig { lr: a.lr, min_lr: a.lr / 10.0, warmup_steps: a.warmup, total_steps: a.steps, seed: a.seed, turn_weight: a.turn_weight.unwrap_or(0.0), ..TrainConfig::default() };
         match &a.init_from {
             Some(w) => {
                 let named = dw_worldmodel::read_meta(w).with_context(|| format!("--init-from {}", w.display()))?.tokenizer_sha256;
@@ -137,6 +141,11 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         train_split.total_frames()
     );
     let seed = tr.train_config().seed;
+    let turn_weight = tr.train_config().turn_weight;
+    let sampler = train_split.window_sampler(a.frames, turn_weight)?;
+    if let Some((drawn, windows)) = sampler.turning_share() {
+        eprintln!("turn weight {turn_weight}: windows turning more than average are {:.1}% of draws ({:.1}% of windows)", drawn * 100.0, windows * 100.0);
+    }
     let bar = Progress::new(total as u64, "steps");
     bar.set_position(tr.steps_done() as u64);
     let open = |name: &str| std::fs::OpenOptions::new().create(true).append(true).open(a.out.join(name));
@@ -145,7 +154,7 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
     let mut recent = Vec::new();
     let stop = a.until.map_or(total, |u| u.min(total));
     while tr.steps_done() < stop {
-        let x = train_split.batch(seed, tr.steps_done() as u64, a.batch, a.frames, &device)?;
+        let x = train_split.windows_tensor(&sampler.draw(seed, tr.steps_done() as u64, a.batch), a.frames, &device)?;
         let st = tr.step(&x)?;
         recent.push(st.loss);
         bar.set_message(format!(

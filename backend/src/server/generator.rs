@@ -159,11 +159,14 @@ pub struct Sampling {
     pub top_k: u32,
     /// Keep the smallest set of tokens whose probability reaches p; 1 turns it off.
     pub top_p: f64,
+    /// Pose guidance of path-following branches (1 turns it off): image tokens are drawn
+    /// from the path's logits pushed away from those of the same speed without the turn.
+    pub guidance: f64,
 }
 
 impl Default for Sampling {
     fn default() -> Self {
-        Sampling { temperature: 1.0, top_k: 0, top_p: 1.0 }
+        Sampling { temperature: 1.0, top_k: 0, top_p: 1.0, guidance: 1.0 }
     }
 }
 

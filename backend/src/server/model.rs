@@ -260,7 +260,7 @@ impl Generator for ModelGenerator {
             });
         }
         let select = if req.attention { req.attention_map.or_else(|| self.info().attention.map(|a| a.default_select())) } else { None };
-        let settings = RolloutSettings { sampler: sampler_config(&req.sampling, req.seed), capture: select.map(attention_request), ..RolloutSettings::default() };
+        let settings = RolloutSettings { sampler: sampler_config(&req.sampling, req.seed), capture: select.map(attention_request), guidance: req.sampling.guidance, ..RolloutSettings::default() };
         anyhow::ensure!(!req.cancel.is_cancelled(), "cancelled");
         let rollout = self.pipeline.rollout(&context, last, plans, req.frames, settings)?;
         let w = self.pipeline.world_config();

@@ -334,6 +334,9 @@ pub fn validate_rollout(p: RolloutParams, limits: &Limits, generators: &[Generat
     if s.top_k > 1_000_000 {
         return Err(bad("sampling.top_k", format!("top_k must be at most 1000000, got {}", s.top_k)));
     }
+    if !(s.guidance.is_finite() && (0.0..=10.0).contains(&s.guidance)) {
+        return Err(bad("sampling.guidance", format!("guidance must be in 0..=10 (1: off), got {}", s.guidance)));
+    }
     let mut branches = Vec::with_capacity(n_branches);
     for (i, path) in p.paths.iter().enumerate() {
         let name = match &path.name {
@@ -677,6 +680,9 @@ mod tests {
         assert!(e.message.contains("unknown field `bogus`"), "{e}");
         let e = rollout(",\"sampling\":{\"temperature\":1,\"top_q\":2}").unwrap_err();
         assert_eq!(e.at.as_deref(), Some("sampling.top_q"), "{e}");
+        let e = rollout(",\"sampling\":{\"guidance\":11}").unwrap_err();
+        assert_eq!(e.at.as_deref(), Some("sampling.guidance"), "{e}");
+        assert_eq!(rollout(",\"sampling\":{\"guidance\":2.5}").unwrap().sampling.guidance, 2.5);
         let e = parse_client_message("{\"type\":\"rollout\",\"id\":\"r\",\"scene\":\"w0-c0\",\"frames\":1,\"paths\":[{\"points\":[{\"x\":null,\"y\":0}]}]}", &Limits::default()).unwrap_err();
         assert_eq!(e.at.as_deref(), Some("paths[0].points[0].x"), "{e}");
         let e = parse_client_message("{\"type\":\"rollout\",\"x\":NaN}", &Limits::default()).unwrap_err();

@@ -306,6 +306,16 @@ impl PoseTokenizer {
         }
     }
 
+    /// The same forward step without its turn and side step: what pose guidance contrasts
+    /// a path with. Token ids out of range are returned unchanged in their other parts.
+    pub fn without_turn(&self, tokens: PoseTokens) -> PoseTokens {
+        let gamma = self.cfg.dy.count;
+        PoseTokens {
+            phi: self.cfg.dyaw_deg.zero_index,
+            v: tokens.v / gamma * gamma + self.cfg.dy.zero_index,
+        }
+    }
+
     /// Tokens of `step`, reporting which axes were clamped.
     pub fn encode(&self, step: RelPose) -> Result<EncodedStep, TokenizerError> {
         if !step.is_finite() {
@@ -420,6 +430,16 @@ mod tests {
 
     fn tokenizer() -> PoseTokenizer {
         PoseTokenizer::new(PoseTokenizerConfig::default()).unwrap()
+    }
+
+    #[test]
+    fn without_turn_keeps_the_forward_step() {
+        let t = PoseTokenizer::new(PoseTokenizerConfig::default()).unwrap();
+        let turning = t.encode_step(1.2, 0.01, 0.02).unwrap();
+        let reference = t.decode_step(t.without_turn(turning)).unwrap();
+        assert_eq!((reference.dy, reference.dyaw_rad), (0.0, 0.0));
+        assert_eq!(reference.dx, t.decode_step(turning).unwrap().dx);
+        assert_eq!(t.without_turn(t.zero()), t.zero());
     }
 
     #[test]

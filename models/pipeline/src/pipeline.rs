@@ -374,6 +374,12 @@ impl Pipeline {
         Ok(PathTokens { tokens, clamped, quantized })
     }
 
+    /// The reference of pose guidance for a step: the same speed, no turn, no side step.
+    pub fn without_turn(&self, tokens: PoseTokens) -> PoseTokens {
+        let t = self.poses.without_turn(dw_data::PoseTokens { phi: tokens.phi, v: tokens.v });
+        PoseTokens { phi: t.phi, v: t.v }
+    }
+
     /// World poses from composing the decoded steps of `tokens` onto `start` (eq. 8).
     pub fn decode_poses(&self, start: Pose, tokens: &[PoseTokens]) -> Result<Vec<Pose>> {
         let t: Vec<dw_data::PoseTokens> = tokens.iter().map(|p| dw_data::PoseTokens { phi: p.phi, v: p.v }).collect();

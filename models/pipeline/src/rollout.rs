@@ -65,11 +65,15 @@ pub struct RolloutSettings {
     pub window_mode: WindowMode,
     /// The attention to return with every frame (kind, layer, head), if any.
     pub capture: Option<AttentionRequest>,
+    /// Pose guidance of the branches that follow a path (1: off): the world model's
+    /// image logits are pushed away from the same speed without the turn
+    /// ([`dw_worldmodel::RolloutConfig::guidance`]). Drive-itself branches are not guided.
+    pub guidance: f64,
 }
 
 impl Default for RolloutSettings {
     fn default() -> Self {
-        Self { sampler: SamplerConfig::default(), window_mode: WindowMode::Rolling, capture: None }
+        Self { sampler: SamplerConfig::default(), window_mode: WindowMode::Rolling, capture: None, guidance: 1.0 }
     }
 }
 
@@ -159,11 +163,12 @@ impl Pipeline {
             }
         }
         let context_t = self.context_tensor(context)?;
-        let cfg = RolloutConfig { sampler: settings.sampler, window: None, window_mode: settings.window_mode, capture: settings.capture };
+        let cfg = RolloutConfig { sampler: settings.sampler, window: None, window_mode: settings.window_mode, capture: settings.capture, guidance: settings.guidance };
         let mut groups = Vec::new();
         for follows in [true, false] {
             let members: Vec<usize> = plans.iter().enumerate().filter(|(_, p)| matches!(p, BranchPlan::Follow { .. }) == follows).map(|(b, _)| b).collect();
             if !members.is_empty() {
+                let cfg = if follows { cfg } else { RolloutConfig { guidance: 1.0, ..cfg } };
                 let rollout = Rollout::branches(self.world(), &context_t, members.len(), cfg)?;
                 groups.push(Group { rollout, members, follows });
             }
@@ -189,7 +194,13 @@ impl PipelineRollout {
                     })
                     .collect()
             });
-            let out = g.rollout.next_frame(poses.as_deref())?;
+            let out = match poses {
+                Some(p) if g.rollout.config().guided() => {
+                    let reference: Vec<PoseTokens> = p.iter().map(|&t| self.pipeline.without_turn(t)).collect();
+                    g.rollout.next_frame_guided(&p, &reference)?
+                }
+                p => g.rollout.next_frame(p.as_deref())?,
+            };
             for (row, &b) in g.members.iter().enumerate() {
                 let attention = match (&out.attention, self.capture) {
                     (Some(a), Some(request)) => {

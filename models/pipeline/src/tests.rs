@@ -314,3 +314,19 @@ fn reconstruct_decodes_each_frame_from_the_window_of_codes_ending_at_it() {
         assert!(diff <= 1, "frame {i}: reconstruct differs from the window's full decode by {diff} levels");
     }
 }
+
+#[test]
+fn guidance_leaves_straight_paths_and_drive_itself_alone_and_changes_curves() {
+    let p = pipeline();
+    let (_, poses) = context(&p, 6);
+    let last = poses[5];
+    let plans = |kappa| vec![follow(&p, arc(last, 4, 8.0, kappa), last), BranchPlan::DriveItself];
+    let guided = RolloutSettings { guidance: 3.0, ..RolloutSettings::default() };
+    let tokens = |steps: Vec<StepOutput>, b: usize| steps.iter().map(|s| s.branches[b].tokens.clone()).collect::<Vec<_>>();
+    // A straight path is its own reference (same speed, no turn): nothing to amplify.
+    let (straight, straight_guided) = (run(&p, plans(0.0), 4, RolloutSettings::default()), run(&p, plans(0.0), 4, guided));
+    assert_eq!(tokens(straight.clone(), 0), tokens(straight_guided, 0));
+    let (curve, curve_guided) = (run(&p, plans(0.05), 4, RolloutSettings::default()), run(&p, plans(0.05), 4, guided));
+    assert_ne!(tokens(curve.clone(), 0), tokens(curve_guided.clone(), 0));
+    assert_eq!(tokens(curve, 1), tokens(curve_guided, 1), "drive-itself branches are not guided");
+}

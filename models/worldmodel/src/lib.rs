@@ -87,7 +87,7 @@ pub use model::{DrivingWorld, LossParts, Logits};
 pub use dw_optim::{AdamW, AdamWConfig, Rewarm};
 pub use rollout::{CapturedAttention, FrameOut, Rollout, RolloutConfig, WindowMode};
 pub use sampler::{BranchNoise, Sampler, SamplerConfig};
-pub use token_cache::{CacheManifest, CacheWriter, TokenCache, TokenSplit};
+pub use token_cache::{CacheManifest, CacheWriter, TokenCache, TokenSplit, WindowSampler};
 pub use tokens::{tokens_from_frames, FrameTokens, PoseTokens};
 pub use train::{EvalStats, StepStats, TrainConfig, Trainer, WorldModel};
 

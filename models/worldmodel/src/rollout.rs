@@ -46,11 +46,24 @@ pub struct RolloutConfig {
     pub window_mode: WindowMode,
     /// Attention weights to return with every frame (None: nothing is captured).
     pub capture: Option<AttentionRequest>,
+    /// Pose guidance scale w (1: off). Not in the paper: every branch is run a second time
+    /// on the same image tokens but with reference poses (the caller's choice, e.g. the same
+    /// speed without the turn), and image tokens are sampled from
+    /// `l_ref + w * (l_path - l_ref)`, which amplifies what the path changes. Costs a second
+    /// row per branch; see [`Rollout::next_frame_guided`].
+    pub guidance: f64,
 }
 
 impl Default for RolloutConfig {
     fn default() -> Self {
-        Self { sampler: SamplerConfig::default(), window: None, window_mode: WindowMode::Rolling, capture: None }
+        Self { sampler: SamplerConfig::default(), window: None, window_mode: WindowMode::Rolling, capture: None, guidance: 1.0 }
+    }
+}
+
+impl RolloutConfig {
+    /// Whether the rollout runs reference rows for pose guidance.
+    pub fn guided(&self) -> bool {
+        self.guidance != 1.0
     }
 }
 
@@ -101,6 +114,8 @@ pub struct Rollout {
     /// Weights captured while computing `f`.
     f_weights: Option<Tensor>,
     produced: usize,
+    /// Branches B; a guided rollout runs 2B rows, the reference rows after the branches.
+    branches: usize,
 }
 
 impl Rollout {
@@ -121,11 +136,18 @@ impl Rollout {
             };
             r.check(mcfg, layers)?;
         }
+        if !(cfg.guidance.is_finite() && cfg.guidance >= 0.0) {
+            bail!("pose guidance scale {} must be finite and >= 0 (1: off)", cfg.guidance);
+        }
         let sampler = Sampler::new(cfg.sampler, dims.b)?;
-        let mut temporal = TemporalCache::new(mcfg, dims.b, window, model.dtype(), model.device())?;
-        let frame_cache = FrameCache::new(mcfg, dims.b, model.dtype(), model.device())?;
+        let rows = if cfg.guided() { 2 * dims.b } else { dims.b };
+        let mut temporal = TemporalCache::new(mcfg, rows, window, model.dtype(), model.device())?;
+        let frame_cache = FrameCache::new(mcfg, rows, model.dtype(), model.device())?;
         let keep = dims.t.min(window);
-        let context = context.narrow(1, dims.t - keep, keep)?.to_device(model.device())?;
+        let mut context = context.narrow(1, dims.t - keep, keep)?.to_device(model.device())?;
+        if cfg.guided() {
+            context = Tensor::cat(&[&context, &context], 0)?; // the reference rows share the context
+        }
         let recent = (0..keep).map(|i| context.narrow(1, i, 1)).collect::<candle_core::Result<VecDeque<_>>>()?;
         let out = model.prefill(&context, &mut temporal, cfg.capture)?;
         Ok(Self {
@@ -140,6 +162,7 @@ impl Rollout {
             f: out.f,
             f_weights: out.weights,
             produced: 0,
+            branches: dims.b,
         })
     }
 
@@ -161,26 +184,59 @@ impl Rollout {
     /// Generates the next frame of every branch. `poses`: one pose per branch to follow a
     /// given path (only image tokens are sampled), or None to let the model drive itself.
     pub fn next_frame(&mut self, poses: Option<&[PoseTokens]>) -> Result<FrameOut> {
+        if self.cfg.guided() {
+            bail!("a rollout with pose guidance {} needs reference poses: call next_frame_guided", self.cfg.guidance);
+        }
+        self.step(poses.map(<[PoseTokens]>::to_vec))
+    }
+
+    /// Generates the next frame of every branch following `poses`, guided against
+    /// `reference` (one per branch; see [`RolloutConfig::guidance`]).
+    pub fn next_frame_guided(&mut self, poses: &[PoseTokens], reference: &[PoseTokens]) -> Result<FrameOut> {
+        if !self.cfg.guided() {
+            bail!("next_frame_guided needs a rollout with a guidance scale other than 1");
+        }
+        if reference.len() != poses.len() {
+            bail!("{} reference poses for {} branches", reference.len(), poses.len());
+        }
+        self.step(Some([poses, reference].concat()))
+    }
+
+    /// One frame over all rows; `poses` covers every row (branches, then references).
+    fn step(&mut self, poses: Option<Vec<PoseTokens>>) -> Result<FrameOut> {
         if let Some(frame) = self.pending.take() {
             self.feed(frame)?;
         }
         let capture = self.cfg.capture;
+        let (b, w) = (self.branches, self.cfg.guidance);
         let sampler = &mut self.sampler;
-        let mut choose = |_slot: usize, logits: &Tensor| sampler.sample(logits);
-        let decoded = self.model.decode_frame(&self.f, poses, &mut choose, &mut self.frame_cache, capture)?;
+        let mut choose = |_slot: usize, logits: &Tensor| -> Result<Vec<u32>> {
+            if logits.dim(0)? == b {
+                return sampler.sample(logits);
+            }
+            // Guided: one draw per branch from the combined logits, fed to both its rows.
+            let (path, reference) = (logits.narrow(0, 0, b)?, logits.narrow(0, b, b)?);
+            let ids = sampler.sample(&(&reference + ((&path - &reference)? * w)?)?)?;
+            Ok([ids.as_slice(), ids.as_slice()].concat())
+        };
+        let decoded = self.model.decode_frame(&self.f, poses.as_deref(), &mut choose, &mut self.frame_cache, capture)?;
         let rows: Vec<u32> = decoded.frames.iter().flat_map(|f| f.to_row()).collect();
-        let (b, s) = (decoded.frames.len(), self.model.config().frame_tokens());
-        self.pending = Some(Tensor::from_vec(rows, (b, 1, s), self.model.device())?);
+        let (n, s) = (decoded.frames.len(), self.model.config().frame_tokens());
+        self.pending = Some(Tensor::from_vec(rows, (n, 1, s), self.model.device())?);
         let attention = match capture {
             Some(r) if r.kind == AttentionKind::Internal => decoded.internal,
             Some(_) => self.f_weights.clone(),
             None => None,
         }
+        .map(|weights| weights.narrow(0, 0, b))
+        .transpose()?
         .zip(capture)
         .map(|(weights, request)| CapturedAttention { request, weights });
         let index = self.produced;
         self.produced += 1;
-        Ok(FrameOut { index, frames: decoded.frames, attention })
+        let mut frames = decoded.frames;
+        frames.truncate(b);
+        Ok(FrameOut { index, frames, attention })
     }
 
     /// Feeds a finished frame (B, 1, S) to the next-frame module.
@@ -200,6 +256,11 @@ impl Rollout {
         self.f = out.f;
         self.f_weights = out.weights;
         Ok(())
+    }
+
+    /// The rollout's settings.
+    pub fn config(&self) -> &RolloutConfig {
+        &self.cfg
     }
 
     /// Frames generated so far.
@@ -222,8 +283,8 @@ impl Rollout {
         self.temporal.bytes() + self.frame_cache.bytes()
     }
 
-    /// Branches.
+    /// Branches (without the reference rows of pose guidance).
     pub fn branches_len(&self) -> usize {
-        self.temporal.batch()
+        self.branches
     }
 }

@@ -257,28 +257,48 @@ impl TokenSplit {
     /// The (clip, start) windows of batch `step` under `seed`: uniform over all windows of
     /// `frames` frames, and a pure function of (seed, step) so a resumed run replays.
     pub fn batch_windows(&self, seed: u64, step: u64, batch: usize, frames: usize) -> Result<Vec<(usize, usize)>> {
-        let long: Vec<usize> = (0..self.len()).filter(|&c| self.lens[c] >= frames).collect();
-        ensure!(!long.is_empty(), "split {}: no clip has {frames} frames", self.name);
-        // Weight clips by their number of windows.
-        let counts: Vec<usize> = long.iter().map(|&c| self.lens[c] - frames + 1).collect();
-        let total: usize = counts.iter().sum();
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        Ok((0..batch)
-            .map(|_| {
-                let mut k = rng.random_range(0..total);
-                let mut i = 0;
-                while k >= counts[i] {
-                    k -= counts[i];
-                    i += 1;
-                }
-                (long[i], k)
-            })
-            .collect())
+        Ok(self.window_sampler(frames, 0.0)?.draw(seed, step, batch))
     }
 
-    /// Batch `step` as a (B, T, n + 2) u32 tensor.
+    /// Batch `step` as a (B, T, n + 2) u32 tensor, uniform over windows.
     pub fn batch(&self, seed: u64, step: u64, batch: usize, frames: usize, device: &Device) -> Result<Tensor> {
         self.windows_tensor(&self.batch_windows(seed, step, batch, frames)?, frames, device)
+    }
+
+    /// A sampler over the windows of `frames` frames. With `turn_weight` K > 0 a window is
+    /// drawn in proportion to `1 + K * turn / mean_turn`, where `turn` is its mean |yaw step|
+    /// (in yaw bins from the zero step) and `mean_turn` the average over all windows: turns
+    /// are rare in driving logs, and a model that seldom sees one learns to under-steer.
+    pub fn window_sampler(&self, frames: usize, turn_weight: f64) -> Result<WindowSampler> {
+        ensure!(turn_weight.is_finite() && turn_weight >= 0.0, "turn weight {turn_weight} must be finite and >= 0");
+        let long: Vec<usize> = (0..self.len()).filter(|&c| self.lens[c] >= frames).collect();
+        ensure!(!long.is_empty(), "split {}: no clip has {frames} frames", self.name);
+        let counts: Vec<usize> = long.iter().map(|&c| self.lens[c] - frames + 1).collect();
+        let (cumulative, turns) = if turn_weight > 0.0 {
+            let zero = self.first_pose.with_context(|| format!("split {}: a turn weight needs the cache's zero pose step", self.name))?.phi;
+            let mut turns = Vec::with_capacity(counts.iter().sum());
+            for &c in &long {
+                // Yaw steps of the clip; a window's frame 0 carries the zero step, so
+                // window (c, s) moves by the steps of frames s+1 .. s+frames-1.
+                let yaw: Vec<f64> = (0..self.lens[c]).map(|t| (self.ids[(self.starts[c] + t) * self.frame_tokens] as f64 - zero as f64).abs()).collect();
+                for s in 0..=self.lens[c] - frames {
+                    turns.push(yaw[s + 1..s + frames].iter().sum::<f64>() / (frames - 1).max(1) as f64);
+                }
+            }
+            let mean = turns.iter().sum::<f64>() / turns.len() as f64;
+            let mut total = 0.0;
+            let cumulative: Vec<f64> = turns
+                .iter()
+                .map(|t| {
+                    total += 1.0 + if mean > 0.0 { turn_weight * t / mean } else { 0.0 };
+                    total
+                })
+                .collect();
+            (Some(cumulative), Some(turns))
+        } else {
+            (None, None)
+        };
+        Ok(WindowSampler { long, counts, cumulative, turns })
     }
 
     /// A window as a model input: frame 0 carries the zero step when the cache names one.
@@ -311,6 +331,59 @@ impl TokenSplit {
             ids.extend(self.sample(c, s, frames)?);
         }
         Ok(Tensor::from_vec(ids, (windows.len(), frames, self.frame_tokens), device)?)
+    }
+}
+
+/// Draws training windows of one split (see [`TokenSplit::window_sampler`]); every batch
+/// is a pure function of (seed, step), so a resumed run replays it.
+#[derive(Debug, Clone)]
+pub struct WindowSampler {
+    /// Clips long enough for a window, and their numbers of windows.
+    long: Vec<usize>,
+    counts: Vec<usize>,
+    /// Running sum of the window weights, in (clip, start) order (None: uniform).
+    cumulative: Option<Vec<f64>>,
+    /// Mean |yaw step| of each window, in yaw bins (with a turn weight).
+    turns: Option<Vec<f64>>,
+}
+
+impl WindowSampler {
+    /// The (clip, start) windows of batch `step` under `seed`.
+    pub fn draw(&self, seed: u64, step: u64, batch: usize) -> Vec<(usize, usize)> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        (0..batch)
+            .map(|_| {
+                let mut k = match &self.cumulative {
+                    None => rng.random_range(0..self.counts.iter().sum::<usize>()),
+                    Some(cum) => {
+                        let u = rng.random::<f64>() * cum[cum.len() - 1];
+                        cum.partition_point(|&c| c <= u).min(cum.len() - 1)
+                    }
+                };
+                let mut i = 0;
+                while k >= self.counts[i] {
+                    k -= self.counts[i];
+                    i += 1;
+                }
+                (self.long[i], k)
+            })
+            .collect()
+    }
+
+    /// With a turn weight: the share of draws, and the share of windows, that turn more
+    /// than the average window (how much the weighting shifts the data).
+    pub fn turning_share(&self) -> Option<(f64, f64)> {
+        let (cum, turns) = (self.cumulative.as_ref()?, self.turns.as_ref()?);
+        let mean = turns.iter().sum::<f64>() / turns.len() as f64;
+        let (mut drawn, mut windows, mut prev) = (0.0, 0usize, 0.0);
+        for (&c, &t) in cum.iter().zip(turns) {
+            if t > mean {
+                drawn += c - prev;
+                windows += 1;
+            }
+            prev = c;
+        }
+        Some((drawn / prev, windows as f64 / turns.len() as f64))
     }
 }
 
@@ -375,6 +448,34 @@ mod tests {
         assert_eq!(train.tiled_windows(2), vec![(0, 0), (0, 2), (1, 0)]);
         let err = cache.split("test").unwrap_err().to_string();
         assert!(err.contains("no split `test`"), "{err}");
+        Ok(())
+    }
+
+    #[test]
+    fn turn_weight_draws_turning_windows_in_proportion() -> Result<()> {
+        // A straight clip (yaw bin = the zero step's 5) and one turning by 4 bins a step.
+        let dir = tempfile::tempdir()?;
+        let mut w = CacheWriter::create(dir.path(), manifest())?;
+        w.begin_split("train")?;
+        let frames = |phi: u32| -> Vec<FrameTokens> { (0..6).map(|t| FrameTokens { pose: PoseTokens { phi, v: 6 }, image: vec![t; 6] }).collect() };
+        w.write_clip(&frames(5))?;
+        w.write_clip(&frames(9))?;
+        w.finish()?;
+        let train = TokenCache::open(dir.path())?.split("train")?;
+        let share = |k: f64| -> Result<f64> {
+            let sampler = train.window_sampler(3, k)?;
+            let draws: Vec<(usize, usize)> = (0..400).flat_map(|step| sampler.draw(1, step, 10)).collect();
+            assert!(draws.iter().all(|&(c, s)| c < 2 && s + 3 <= 6));
+            Ok(draws.iter().filter(|d| d.0 == 1).count() as f64 / draws.len() as f64)
+        };
+        // Uniform: half the windows turn. K = 3: mean turn 2 bins, so a turning window
+        // weighs 1 + 3 * 4 / 2 = 7 against 1, i.e. 7/8 of the draws.
+        assert!((share(0.0)? - 0.5).abs() < 0.04, "{}", share(0.0)?);
+        assert!((share(3.0)? - 0.875).abs() < 0.03, "{}", share(3.0)?);
+        assert_eq!(train.window_sampler(3, 3.0)?.turning_share(), Some((0.875, 0.5)));
+        assert_eq!(train.window_sampler(3, 0.0)?.draw(4, 2, 8), train.batch_windows(4, 2, 8, 3)?);
+        let err = train.window_sampler(3, -1.0).unwrap_err().to_string();
+        assert!(err.contains("turn weight -1"), "{err}");
         Ok(())
     }
 

@@ -84,11 +84,14 @@ pub struct TrainConfig {
     pub grad_clip: f64,
     /// Seed of the weight init and of the RMS corruption stream.
     pub seed: u64,
+    /// How much more often training draws windows that turn
+    /// ([`crate::TokenSplit::window_sampler`]; 0: uniform over windows).
+    pub turn_weight: f64,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { lr: 1e-3, min_lr: 1e-4, warmup_steps: 200, total_steps: 20_000, adamw: AdamWConfig::default(), grad_clip: 1.0, seed: 1337 }
+        Self { lr: 1e-3, min_lr: 1e-4, warmup_steps: 200, total_steps: 20_000, adamw: AdamWConfig::default(), grad_clip: 1.0, seed: 1337, turn_weight: 0.0 }
     }
 }
 
@@ -113,6 +116,9 @@ impl TrainConfig {
         }
         if !(self.grad_clip.is_finite() && self.grad_clip >= 0.0) {
             bail!("train config: grad_clip {} must be >= 0", self.grad_clip);
+        }
+        if !(self.turn_weight.is_finite() && self.turn_weight >= 0.0) {
+            bail!("train config: turn_weight {} must be finite and >= 0", self.turn_weight);
         }
         Ok(())
     }
@@ -250,6 +256,15 @@ impl<M: WorldModel> Trainer<M> {
             bail!("cannot end the schedule at step {total_steps}: {} steps are already done", self.step);
         }
         self.cfg.total_steps = total_steps;
+        Ok(())
+    }
+
+    /// Changes how often turning windows are drawn from the next step on (see
+    /// [`TrainConfig::turn_weight`]); stored with the next checkpoint.
+    pub fn set_turn_weight(&mut self, turn_weight: f64) -> Result<()> {
+        let cfg = TrainConfig { turn_weight, ..self.cfg };
+        cfg.validate()?;
+        self.cfg = cfg;
         Ok(())
     }
 }

@@ -230,3 +230,52 @@ fn several_layers_from_one_pass_equal_one_layer_at_a_time() {
         assert!(common::max_diff(&w, &gpt2.attention_heads(&gt, l).unwrap()) < 1e-6, "GPT-2 layer {l}");
     }
 }
+
+#[test]
+fn pose_guidance_combines_path_and_reference_logits() {
+    let (cfg, model) = common::tiny();
+    let ctx = common::tokens(&cfg, 1, 3, 4);
+    let path = PoseTokens { phi: 0, v: 7 };
+    let reference = PoseTokens { phi: (cfg.phi_vocab / 2) as u32, v: 3 };
+    let sampler = SamplerConfig { seed: 11, ..Default::default() };
+    let plain = RolloutConfig { sampler, ..Default::default() };
+    let guided = |guidance| RolloutConfig { sampler, guidance, ..Default::default() };
+    let images = |frames: Vec<dw_worldmodel::FrameTokens>| frames.into_iter().map(|f| f.image).collect::<Vec<_>>();
+    // w (l_path - l_ref) vanishes when the reference is the path: the plain rollout.
+    let (mut a, mut g) = (Rollout::new(&model, &ctx, plain).unwrap(), Rollout::new(&model, &ctx, guided(3.0)).unwrap());
+    for _ in 0..3 {
+        assert_eq!(g.next_frame_guided(&[path], &[path]).unwrap().frames, a.next_frame(Some(&[path])).unwrap().frames);
+    }
+    // w = 0 draws from the reference alone: the images of a rollout that follows it,
+    // under the path's pose tokens.
+    let (mut r, mut g0) = (Rollout::new(&model, &ctx, plain).unwrap(), Rollout::new(&model, &ctx, guided(0.0)).unwrap());
+    for _ in 0..3 {
+        let out = g0.next_frame_guided(&[path], &[reference]).unwrap();
+        assert_eq!(out.poses(), vec![path]);
+        assert_eq!(images(out.frames), images(r.next_frame(Some(&[reference])).unwrap().frames));
+    }
+    // w = 3 against another reference: neither the path's nor the reference's rollout.
+    let (mut p, mut g3) = (Rollout::new(&model, &ctx, plain).unwrap(), Rollout::new(&model, &ctx, guided(3.0)).unwrap());
+    let (guided_images, plain_images): (Vec<_>, Vec<_>) =
+        (0..3).map(|_| (images(g3.next_frame_guided(&[path], &[reference]).unwrap().frames), images(p.next_frame(Some(&[path])).unwrap().frames))).unzip();
+    assert_ne!(guided_images, plain_images);
+    assert_eq!(g3.branches_len(), 1);
+}
+
+#[test]
+fn pose_guidance_misuse_is_an_error() {
+    let (cfg, model) = common::tiny();
+    let ctx = common::tokens(&cfg, 1, 2, 4);
+    let pose = [PoseTokens { phi: 1, v: 1 }];
+    let err = |r: anyhow::Result<dw_worldmodel::FrameOut>| r.err().expect("an error").to_string();
+    let mut guided = Rollout::new(&model, &ctx, RolloutConfig { guidance: 2.0, ..Default::default() }).unwrap();
+    assert!(err(guided.next_frame(Some(&pose))).contains("needs reference poses"));
+    assert!(err(guided.next_frame(None)).contains("needs reference poses"));
+    assert!(err(guided.next_frame_guided(&pose, &[])).contains("0 reference poses for 1 branches"));
+    let mut plain = Rollout::new(&model, &ctx, RolloutConfig::default()).unwrap();
+    assert!(err(plain.next_frame_guided(&pose, &pose)).contains("guidance scale other than 1"));
+    for bad in [-1.0, f64::NAN] {
+        let e = Rollout::new(&model, &ctx, RolloutConfig { guidance: bad, ..Default::default() }).err().expect("an error").to_string();
+        assert!(e.contains("guidance scale"), "{e}");
+    }
+}

@@ -234,6 +234,11 @@ impl StudySpec {
             if !(c.noise.is_finite() && (0.0..=128.0).contains(&c.noise)) {
                 return Err(format!("condition {}: noise must be in 0..=128", i + 1));
             }
+            if let Some(sm) = &c.sampling {
+                if !(sm.guidance.is_finite() && (0.0..=10.0).contains(&sm.guidance)) {
+                    return Err(format!("condition {}: guidance must be in 0..=10 (1: off)", i + 1));
+                }
+            }
             if self.context_frames < info.context.min || self.context_frames > info.context.max {
                 return Err(format!("context frames must be in {}..={} for {}", info.context.min, info.context.max, info.id));
             }
@@ -417,7 +422,7 @@ pub fn plan(spec: &StudySpec, index: u64, participant_seed: u64) -> Vec<PlannedT
 }
 
 /// Parse one condition line of the admin form: `Label = generator key=value ...` with
-/// keys `noise`, `temperature`, `top_k`, `top_p`, `seed`; the label part is optional.
+/// keys `noise`, `temperature`, `top_k`, `top_p`, `guidance`, `seed`; the label part is optional.
 pub fn parse_condition_line(line: &str) -> Result<Condition, String> {
     // The label ends at an `=` with a space beside it (`GT + noise = ground-truth`), or at
     // an `=` inside the first word (`GT=ground-truth`); options (`noise=3`) come later.
@@ -437,15 +442,16 @@ pub fn parse_condition_line(line: &str) -> Result<Condition, String> {
     let generator = words.next().ok_or_else(|| format!("`{line}`: name a generator after the label"))?.to_string();
     let mut c = Condition { generator, label, noise: 0.0, sampling: None, seed: None };
     for w in words {
-        let (k, v) = w.split_once('=').ok_or_else(|| format!("`{w}`: options are key=value (noise, temperature, top_k, top_p, seed)"))?;
+        let (k, v) = w.split_once('=').ok_or_else(|| format!("`{w}`: options are key=value (noise, temperature, top_k, top_p, guidance, seed)"))?;
         let num = |v: &str| v.parse::<f64>().map_err(|_| format!("`{w}`: `{v}` is not a number"));
         match k {
             "noise" => c.noise = num(v)?,
             "temperature" => c.sampling.get_or_insert_with(Sampling::default).temperature = num(v)?,
             "top_p" => c.sampling.get_or_insert_with(Sampling::default).top_p = num(v)?,
+            "guidance" => c.sampling.get_or_insert_with(Sampling::default).guidance = num(v)?,
             "top_k" => c.sampling.get_or_insert_with(Sampling::default).top_k = v.parse().map_err(|_| format!("`{w}`: top_k is a whole number"))?,
             "seed" => c.seed = Some(v.parse().map_err(|_| format!("`{w}`: seed is a whole number"))?),
-            _ => return Err(format!("`{w}`: unknown option `{k}` (noise, temperature, top_k, top_p, seed)")),
+            _ => return Err(format!("`{w}`: unknown option `{k}` (noise, temperature, top_k, top_p, guidance, seed)")),
         }
     }
     Ok(c)
@@ -459,6 +465,9 @@ pub fn condition_line(c: &Condition) -> String {
     }
     if let Some(sm) = &c.sampling {
         s.push_str(&format!(" temperature={} top_k={} top_p={}", sm.temperature, sm.top_k, sm.top_p));
+        if sm.guidance != 1.0 {
+            s.push_str(&format!(" guidance={}", sm.guidance));
+        }
     }
     if let Some(seed) = c.seed {
         s.push_str(&format!(" seed={seed}"));
@@ -548,6 +557,10 @@ mod tests {
         assert_eq!((c.label.as_str(), c.generator.as_str(), c.noise), ("", "ground-truth", 4.0));
         let c = parse_condition_line("tiny temperature=0.5").unwrap();
         assert_eq!(c.sampling.unwrap().temperature, 0.5);
+        let guided = parse_condition_line("Guided = drivingworld guidance=3").unwrap();
+        assert_eq!(guided.sampling.unwrap().guidance, 3.0);
+        assert_eq!(parse_condition_line(&condition_line(&guided)).unwrap().sampling, guided.sampling);
+        assert!(!condition_line(&c).contains("guidance"), "guidance 1 (off) is not written");
         assert!(parse_condition_line("x = tiny bogus=1").is_err());
         assert!(parse_condition_line("  ").is_err());
         let back = parse_condition_line(&condition_line(&parse_condition_line("Full = drivingworld noise=2").unwrap())).unwrap();
