@@ -319,6 +319,14 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
         assert_eq!(side2["checkpoint"], side["checkpoint"]);
     }
 
+    // Pose guidance steers the same run differently, and the sidecar says so.
+    let guided = p("guided.gif");
+    let o = dw(&["generate", "--seed", "3", "--path", "left", "--frames", "6", "--context", "4", "--sampling-seed", "2", "--guidance", "2", "--out", &guided]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_ne!(std::fs::read(&guided).unwrap(), bytes);
+    let side_guided: serde_json::Value = serde_json::from_slice(&std::fs::read(p("guided.json")).unwrap()).unwrap();
+    assert_eq!((side["sampling"]["guidance"].as_f64(), side_guided["sampling"]["guidance"].as_f64()), (Some(1.0), Some(2.0)));
+
     // MP4 with ffmpeg on the machine (CI installs it), else a message saying how to get it.
     let mp4 = p("clip.mp4");
     let o = dw(&["generate", "--frames", "3", "--context", "2", "--out", &mp4]);
@@ -373,6 +381,7 @@ fn generate_writes_a_gif_and_a_sidecar_that_reproduces_the_run() {
         (base(&["--checkpoint", &unstamped]), "8x16 grid of image tokens per frame, but the world model"),
         (base(&["--checkpoint", "/nonexistent/w.safetensors"]), "world-model file /nonexistent/w.safetensors does not exist"),
         (base(&["--context", "99"]), "--context must be in 1..=15"),
+        (base(&["--guidance", "11"]), "--guidance must be in 0..=10 (1: off), got 11"),
         (own(&["generate", "--frames", "641", "--out", &o_gif]), "--frames must be in 1..=640"),
     ];
     assert_fails_with(cases.iter().map(|(args, needle)| (args.iter().map(String::as_str).collect(), *needle)).collect());

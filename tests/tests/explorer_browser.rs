@@ -164,7 +164,11 @@ async fn run(chromium: &Path) -> Result<()> {
         ensure!(off == "true", "without ffmpeg the MP4 link is disabled: {off}");
     }
 
-    // Straight vs curve in one click: two branches that differ.
+    // Straight vs curve in one click: two branches that differ (under a steering guidance
+    // other than the default 2, which the permalink must carry).
+    let guidance = page.eval("document.querySelector('#guidance').value").await?;
+    ensure!(guidance == "2", "the explorer's default steering guidance: {guidance}");
+    page.eval("document.querySelector('#guidance').value = '3'; true").await?;
     page.click("#straight-vs-curve").await?;
     page.wait_for("window.__dw.stats.done && window.__dw.stats.started && window.__dw.stats.started.branches[1].name === 'Curve left' && window.__dw.stats.done.id === window.__dw.stats.started.id", Duration::from_secs(120), "straight vs curve").await?;
     let differ = page
@@ -181,6 +185,8 @@ async fn run(chromium: &Path) -> Result<()> {
     replay.wait_for("window.__dw && window.__dw.stats.done && window.__dw.stats.done.status === 'complete'", Duration::from_secs(120), "the replay").await?;
     let names = replay.eval("window.__dw.stats.started.branches.map(b => b.name)").await?;
     ensure!(names == serde_json::json!(["Straight", "Curve left"]), "replayed branches: {names}");
+    let guidance = replay.eval("document.querySelector('#guidance').value").await?;
+    ensure!(guidance == "3", "the replay's steering guidance: {guidance}");
 
     // A phone: the same page in one column, drawn with touch.
     let phone = browser.new_page().await?;

@@ -1,4 +1,5 @@
-//! Token sampling: temperature, top-k (official default 30), top-p, fixed seed. No CFG.
+//! Token sampling: temperature, top-k (official default 30), top-p, fixed seed. Pose guidance,
+//! which combines two rows' logits before sampling, lives in [`crate::Rollout`].
 
 use anyhow::{bail, Result};
 use candle_core::{DType, Tensor};
