@@ -28,6 +28,7 @@ use dw_data::Pose;
 use dw_motion::MotionNet;
 use image::RgbImage;
 use serde::Serialize;
+use dw_data::clip::wrap_angle;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
@@ -380,10 +381,6 @@ fn turn_ratio(f: &Following) -> BTreeMap<String, f64> {
     turned.into_iter().filter_map(|(h, t)| requested.get(&h).filter(|r| **r > 0.0).map(|r| (h, t / r))).collect()
 }
 
-/// An angle wrapped to (-pi, pi].
-fn wrap(a: f64) -> f64 {
-    a.sin().atan2(a.cos())
-}
 
 /// The angle between two headings (radians), in degrees from 0 to 180.
 fn heading_error_deg(a: f64, b: f64) -> f64 {
@@ -403,9 +400,9 @@ fn followed_error(motion: &MotionNet, last_frame: &RgbImage, last: Pose, frames:
             let (e, r) = (&est[h - 1], &requested[h - 1]);
             out.position.add(h - 1, distance(e, r));
             out.heading.add(h - 1, heading_error_deg(e.yaw, r.yaw));
-            let want = wrap(r.yaw - last.yaw);
+            let want = wrap_angle(r.yaw - last.yaw);
             if want.abs() > MIN_TURN_RAD {
-                out.turned.add(h - 1, wrap(e.yaw - last.yaw) * want.signum());
+                out.turned.add(h - 1, wrap_angle(e.yaw - last.yaw) * want.signum());
                 out.requested_turn.add(h - 1, want.abs());
             }
         }
@@ -765,7 +762,6 @@ mod tests {
         assert!((r["1s"] - 1.0 / 3.0).abs() < 1e-12 && (r["2s"] - 0.5).abs() < 1e-12, "{r:?}");
         assert!(!r.contains_key("3s"));
         assert!(turn_ratio(&Following::default()).is_empty());
-        assert!((wrap(deg(350.0)) - deg(-10.0)).abs() < 1e-12);
     }
 
     #[test]
