@@ -452,7 +452,9 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
         paths::preset(k, 1.0, 1).map_err(|e| anyhow::anyhow!("{e}, or `{RECORDED}`"))?;
     }
     let catalog = SceneCatalog::new(Some(&a.data), camera)?;
-    ensure!(a.guidance.is_finite() && (0.0..=10.0).contains(&a.guidance), "--guidance must be in 0..=10 (1: off), got {}", a.guidance);
+    if let Some(e) = dw_worldmodel::guidance_error(a.guidance) {
+        bail!("--{e}");
+    }
     let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p, guidance: a.guidance };
     let clips = a.clips.min(super::train::open_split(&a.data, &a.split)?.len());
     if clips == 0 {

@@ -115,7 +115,9 @@ pub fn run(a: GenerateArgs) -> Result<()> {
     ensure!(a.frames >= 1 && a.frames <= limits.max_frames, "--frames must be in 1..={}, got {}", limits.max_frames, a.frames);
     ensure!(a.temperature.is_finite() && (0.0..=10.0).contains(&a.temperature), "--temperature must be in 0..=10, got {}", a.temperature);
     ensure!(a.top_p.is_finite() && a.top_p > 0.0 && a.top_p <= 1.0, "--top-p must be in (0, 1], got {}", a.top_p);
-    ensure!(a.guidance.is_finite() && (0.0..=10.0).contains(&a.guidance), "--guidance must be in 0..=10 (1: off), got {}", a.guidance);
+    if let Some(e) = dw_worldmodel::guidance_error(a.guidance) {
+        bail!("--{e}");
+    }
     if let Some(v) = a.speed {
         ensure!(v.is_finite() && (0.0..=limits.max_speed_mps).contains(&v), "--speed must be in 0..={} m/s, got {v}", limits.max_speed_mps);
     }

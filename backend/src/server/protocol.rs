@@ -334,8 +334,8 @@ pub fn validate_rollout(p: RolloutParams, limits: &Limits, generators: &[Generat
     if s.top_k > 1_000_000 {
         return Err(bad("sampling.top_k", format!("top_k must be at most 1000000, got {}", s.top_k)));
     }
-    if !(s.guidance.is_finite() && (0.0..=10.0).contains(&s.guidance)) {
-        return Err(bad("sampling.guidance", format!("guidance must be in 0..=10 (1: off), got {}", s.guidance)));
+    if let Some(e) = dw_worldmodel::guidance_error(s.guidance) {
+        return Err(bad("sampling.guidance", e));
     }
     let mut branches = Vec::with_capacity(n_branches);
     for (i, path) in p.paths.iter().enumerate() {

@@ -118,6 +118,16 @@ pub struct Rollout {
     branches: usize,
 }
 
+/// The largest pose-guidance scale the front ends (CLI, protocol, studies) accept: 3 and 5
+/// already over-steer, so beyond 10 only the sampler's numerics would change.
+pub const MAX_GUIDANCE: f64 = 10.0;
+
+/// Why `scale` is not a pose-guidance scale a user may ask for (0..=[`MAX_GUIDANCE`], 1: off).
+pub fn guidance_error(scale: f64) -> Option<String> {
+    let ok = scale.is_finite() && (0.0..=MAX_GUIDANCE).contains(&scale);
+    (!ok).then(|| format!("guidance must be in 0..={MAX_GUIDANCE} (1: off), got {scale}"))
+}
+
 impl Rollout {
     /// Starts a rollout from (B, T, S) u32 context tokens (B = branches, T >= 1). Only the
     /// last `window` context frames are used.

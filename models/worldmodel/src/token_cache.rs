@@ -274,7 +274,7 @@ impl TokenSplit {
         let long: Vec<usize> = (0..self.len()).filter(|&c| self.lens[c] >= frames).collect();
         ensure!(!long.is_empty(), "split {}: no clip has {frames} frames", self.name);
         let counts: Vec<usize> = long.iter().map(|&c| self.lens[c] - frames + 1).collect();
-        let (cumulative, turns) = if turn_weight > 0.0 {
+        let weighted = if turn_weight > 0.0 {
             let zero = self.first_pose.with_context(|| format!("split {}: a turn weight needs the cache's zero pose step", self.name))?.phi;
             let mut turns = Vec::with_capacity(counts.iter().sum());
             for &c in &long {
@@ -294,11 +294,11 @@ impl TokenSplit {
                     total
                 })
                 .collect();
-            (Some(cumulative), Some(turns))
+            Some(TurnWeights { cumulative, turns })
         } else {
-            (None, None)
+            None
         };
-        Ok(WindowSampler { long, counts, cumulative, turns })
+        Ok(WindowSampler { long, counts, weighted })
     }
 
     /// A window as a model input: frame 0 carries the zero step when the cache names one.
@@ -341,10 +341,17 @@ pub struct WindowSampler {
     /// Clips long enough for a window, and their numbers of windows.
     long: Vec<usize>,
     counts: Vec<usize>,
-    /// Running sum of the window weights, in (clip, start) order (None: uniform).
-    cumulative: Option<Vec<f64>>,
-    /// Mean |yaw step| of each window, in yaw bins (with a turn weight).
-    turns: Option<Vec<f64>>,
+    /// The windows' weights with a turn weight (None: uniform).
+    weighted: Option<TurnWeights>,
+}
+
+/// Per window, in (clip, start) order.
+#[derive(Debug, Clone)]
+struct TurnWeights {
+    /// Running sum of the window weights.
+    cumulative: Vec<f64>,
+    /// Mean |yaw step|, in yaw bins.
+    turns: Vec<f64>,
 }
 
 impl WindowSampler {
@@ -353,9 +360,9 @@ impl WindowSampler {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         (0..batch)
             .map(|_| {
-                let mut k = match &self.cumulative {
+                let mut k = match &self.weighted {
                     None => rng.random_range(0..self.counts.iter().sum::<usize>()),
-                    Some(cum) => {
+                    Some(TurnWeights { cumulative: cum, .. }) => {
                         let u = rng.random::<f64>() * cum[cum.len() - 1];
                         cum.partition_point(|&c| c <= u).min(cum.len() - 1)
                     }
@@ -373,7 +380,7 @@ impl WindowSampler {
     /// With a turn weight: the share of draws, and the share of windows, that turn more
     /// than the average window (how much the weighting shifts the data).
     pub fn turning_share(&self) -> Option<(f64, f64)> {
-        let (cum, turns) = (self.cumulative.as_ref()?, self.turns.as_ref()?);
+        let TurnWeights { cumulative: cum, turns } = self.weighted.as_ref()?;
         let mean = turns.iter().sum::<f64>() / turns.len() as f64;
         let (mut drawn, mut windows, mut prev) = (0.0, 0usize, 0.0);
         for (&c, &t) in cum.iter().zip(turns) {

@@ -279,3 +279,14 @@ fn pose_guidance_misuse_is_an_error() {
         assert!(e.contains("guidance scale"), "{e}");
     }
 }
+
+#[test]
+fn guidance_range_for_users() {
+    for ok in [0.0, 1.0, 2.5, dw_worldmodel::MAX_GUIDANCE] {
+        assert_eq!(dw_worldmodel::guidance_error(ok), None, "{ok}");
+    }
+    for bad in [-0.5, 10.5, f64::NAN, f64::INFINITY] {
+        let e = dw_worldmodel::guidance_error(bad).expect("an error");
+        assert!(e.starts_with("guidance must be in 0..=10 (1: off), got "), "{e}");
+    }
+}

@@ -235,8 +235,8 @@ impl StudySpec {
                 return Err(format!("condition {}: noise must be in 0..=128", i + 1));
             }
             if let Some(sm) = &c.sampling {
-                if !(sm.guidance.is_finite() && (0.0..=10.0).contains(&sm.guidance)) {
-                    return Err(format!("condition {}: guidance must be in 0..=10 (1: off)", i + 1));
+                if let Some(e) = dw_worldmodel::guidance_error(sm.guidance) {
+                    return Err(format!("condition {}: {e}", i + 1));
                 }
             }
             if self.context_frames < info.context.min || self.context_frames > info.context.max {
