@@ -14,6 +14,8 @@ DATA=${DATA:-data/world-v1}
 RUNS=${RUNS:-runs}
 TOKENIZER_STEPS=${TOKENIZER_STEPS:-3200}
 WORLD_STEPS=${WORLD_STEPS:-3000}
+# The world model draws windows uniformly until here, then weighted to turns (--turn-weight 2).
+WORLD_TURNS_FROM=${WORLD_TURNS_FROM:-2226}
 MOTION_STEPS=${MOTION_STEPS:-3000}
 MOTION_FINETUNE_STEPS=${MOTION_FINETUNE_STEPS:-800}
 export CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
@@ -63,6 +65,8 @@ wtok=$(json_field "$MANIFEST" "['world.safetensors']['tokenizer_sha256']")
 if [ ! -f "$RUNS/world-small/world-f16.safetensors" ] && ! { [ -n "$wstep" ] && [ "$wstep" -ge "$WORLD_STEPS" ]; }; then
     warm=()
     [ -n "$wstep" ] && [ "$wtok" = "$want" ] && warm=(--init-from models/weights/world.safetensors)
-    "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume "${warm[@]}"
+    # Both calls carry the warm start: the second needs it when the first had nothing to train.
+    "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume --until "$WORLD_TURNS_FROM" "${warm[@]}"
+    "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume --turn-weight 2 "${warm[@]}"
 fi
 echo "all stages done"
