@@ -24,11 +24,11 @@ use crate::server::{load_model_generator, paths, GroundTruth};
 use anyhow::{bail, ensure, Context as _, Result};
 use candle_core::{DType, Device, D};
 use dw_pipeline::{FrameTokens, Pipeline, PoseTokens};
+use dw_data::clip::wrap_angle;
 use dw_data::Pose;
 use dw_motion::MotionNet;
 use image::RgbImage;
 use serde::Serialize;
-use dw_data::clip::wrap_angle;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
@@ -380,7 +380,6 @@ fn turn_ratio(f: &Following) -> BTreeMap<String, f64> {
     let (turned, requested) = (horizon_map(&f.turned), horizon_map(&f.requested_turn));
     turned.into_iter().filter_map(|(h, t)| requested.get(&h).filter(|r| **r > 0.0).map(|r| (h, t / r))).collect()
 }
-
 
 /// The angle between two headings (radians), in degrees from 0 to 180.
 fn heading_error_deg(a: f64, b: f64) -> f64 {
