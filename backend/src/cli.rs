@@ -238,6 +238,11 @@ pub struct TrainWorldArgs {
     /// Token cache folder (from `data tokenize`): trains on `train`, validates on `val`.
     #[arg(long)]
     pub tokens: PathBuf,
+    /// More token caches whose `train` clips join the training windows (repeat), e.g. a
+    /// `data tokenize --mirror` cache of the same data; same tokenizer as --tokens.
+    /// Validation stays on --tokens. Give them again with --resume.
+    #[arg(long = "extra-tokens")]
+    pub extra_tokens: Vec<PathBuf>,
     /// Architecture preset: tiny, small (the shipped default) or paper.
     #[arg(long, default_value = "small")]
     pub preset: String,
@@ -586,6 +591,10 @@ pub struct TokenizeArgs {
     /// Encode only the first N clips of each split (quick runs).
     #[arg(long)]
     pub clips: Option<usize>,
+    /// Encode every clip mirrored left-right (frames flipped, dy and dyaw negated): an
+    /// augmentation cache for `train world --extra-tokens`, with as many left turns as right.
+    #[arg(long)]
+    pub mirror: bool,
     /// Print a JSON summary.
     #[arg(long)]
     pub json: bool,

@@ -90,6 +90,13 @@ fn data_make_then_inspect_reports_splits_by_world() {
     let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(s["clips"], 12);
     assert_eq!(s["frames"], 72);
+    // Turning shares each way, fewer past each higher threshold; the text names them too.
+    let turning = s["pose_stats"]["turning"].as_array().unwrap();
+    let shares: Vec<(f64, f64)> = turning.iter().map(|t| (t["left"].as_f64().unwrap(), t["right"].as_f64().unwrap())).collect();
+    assert_eq!(shares.len(), 3, "{turning:?}");
+    assert!(shares.windows(2).all(|w| w[1].0 <= w[0].0 && w[1].1 <= w[0].1) && shares[0].0 + shares[0].1 <= 1.0, "{shares:?}");
+    let o = dw(&["data", "inspect", out.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("turning steps (|dyaw| > 0.5 / 1.0 / 1.5 deg): left "), "{}", String::from_utf8_lossy(&o.stdout));
     let splits = s["splits"].as_array().unwrap();
     let count = |name: &str| splits.iter().find(|x| x["name"] == name).map(|x| x["clips"].as_u64().unwrap()).unwrap();
     // 6 worlds, 20% held out each for val and test: 1 world (2 clips) each.
@@ -260,6 +267,35 @@ fn tokenize_then_train_world_model_and_resume() {
     let o = dw(&["train", "world", "--tokens", &cache2, "--preset", "tiny", "--out", &p("wm4"), "--steps", "4", "--batch", "2", "--frames", "4", "--init-from", &snap]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("a warm start needs the same tokenizer"), "{}", stderr(&o));
+
+    // Mirror augmentation: the same clips flipped, so every yaw step changes sign about the
+    // zero step and the image codes are other codes; they join the training windows.
+    let mirror = p("cache-mirror");
+    let o = dw(&["data", "tokenize", "--data", &ds, "--tokenizer", &weights, "--out", &mirror, "--splits", "train", "--mirror", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["mirrored"], true);
+    let (plain, flipped) = (dw_worldmodel::TokenCache::open(&cache).unwrap(), dw_worldmodel::TokenCache::open(&mirror).unwrap());
+    assert!(flipped.manifest().mirrored && !plain.manifest().mirrored);
+    let zero = plain.manifest().zero_pose.unwrap().phi as i64;
+    let (plain, flipped) = (plain.split("train").unwrap(), flipped.split("train").unwrap());
+    assert_eq!((flipped.len(), flipped.total_frames()), (plain.len(), plain.total_frames()));
+    let (mut turning, mut codes_differ) = (0, false);
+    for c in 0..plain.len() {
+        for t in 0..plain.clip_len(c) {
+            let (a, b) = (plain.frame(c, t).unwrap(), flipped.frame(c, t).unwrap());
+            assert_eq!(a.pose.phi as i64 - zero, zero - b.pose.phi as i64, "clip {c} frame {t}");
+            turning += usize::from(a.pose.phi as i64 != zero);
+            codes_differ |= a.image != b.image;
+        }
+    }
+    assert!(turning > 0 && codes_differ);
+    let o = early(&p("wm5"), &["--extra-tokens", &mirror]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains(&format!("--extra-tokens {mirror}: {} mirrored train clips", plain.len())), "{}", stderr(&o));
+    assert!(stderr(&o).contains(&format!("{} train clips", 2 * plain.len())), "{}", stderr(&o));
+    let o = early(&p("wm6"), &["--extra-tokens", &cache2]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains(&format!("--extra-tokens {cache2}")) && stderr(&o).contains("made by tokenizer"), "{}", stderr(&o));
 
     // Bad inputs: wrong frame size for the tokenizer, not a cache, bad arch, bad frames.
     let big = p("big");

@@ -131,6 +131,7 @@ fn print_summary(s: &DatasetSummary) {
             let bars: String = ax.histogram.counts.iter().map(|&c| " .:-=+*#%@".chars().nth(((c as f64 / total as f64).sqrt() * 9.0).round() as usize).unwrap_or('@')).collect();
             println!("    {name:<10} min {:>8.3} max {:>8.3} mean {:>8.3} std {:>7.3}  [{bars}]", ax.min, ax.max, ax.mean, ax.std);
         }
+        println!("    {}", dw_data::inspect::turning_line(&p.turning));
         println!("    clamped by the pose tokenizer's bins: {:?}", p.clamped);
     }
 }

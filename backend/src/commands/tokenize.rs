@@ -38,6 +38,7 @@ struct TokenizeReport {
     seconds: f64,
     frames_per_s: f64,
     tokenizer_sha256: String,
+    mirrored: bool,
     splits: Vec<SplitReport>,
 }
 
@@ -80,6 +81,7 @@ pub fn tokenize(a: TokenizeArgs) -> Result<()> {
             let z = poses.zero();
             PoseTokens { phi: z.phi, v: z.v }
         }),
+        mirrored: a.mirror,
         splits: vec![],
     };
     let mut writer = CacheWriter::create(&a.out, manifest)?;
@@ -95,6 +97,7 @@ pub fn tokenize(a: TokenizeArgs) -> Result<()> {
         let mut rep = SplitReport { name: name.clone(), clips: 0, frames: 0, clamped_pose_steps: 0 };
         for c in 0..limit(split.len()) {
             let clip = split.read_clip(c)?;
+            let clip = if a.mirror { clip.mirrored() } else { clip };
             let (tokens, clamped) = clip_tokens(&tokenizer, &poses, &clip, &device)?;
             rep.clamped_pose_steps += clamped;
             writer.write_clip(&tokens).with_context(|| format!("split {name} clip {c}"))?;
@@ -114,6 +117,7 @@ pub fn tokenize(a: TokenizeArgs) -> Result<()> {
         seconds,
         frames_per_s: frames_done as f64 / seconds,
         tokenizer_sha256,
+        mirrored: a.mirror,
         splits: reports,
     };
     if a.json {
@@ -122,7 +126,8 @@ pub fn tokenize(a: TokenizeArgs) -> Result<()> {
         for s in &report.splits {
             println!("{}: {} clips, {} frames ({} pose steps clamped)", s.name, s.clips, s.frames, s.clamped_pose_steps);
         }
-        println!("wrote {} in {:.0} s ({:.1} frames/s)", report.out, seconds, report.frames_per_s);
+        let mirrored = if a.mirror { " (mirrored clips)" } else { "" };
+        println!("wrote {}{mirrored} in {:.0} s ({:.1} frames/s)", report.out, seconds, report.frames_per_s);
     }
     Ok(())
 }

@@ -19,6 +19,9 @@ struct RunInfo {
     arch: String,
     preset: String,
     tokens: String,
+    /// `--extra-tokens` caches, as given (the latest call's).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    extra_tokens: Vec<String>,
     tokenizer_sha256: String,
     batch: usize,
     frames: usize,
@@ -65,6 +68,7 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         arch: M::ARCH.to_string(),
         preset: a.preset.clone(),
         tokens: a.tokens.display().to_string(),
+        extra_tokens: a.extra_tokens.iter().map(|p| p.display().to_string()).collect(),
         tokenizer_sha256: cache.manifest().tokenizer_sha256.clone(),
         batch: a.batch,
         frames: a.frames,
@@ -75,6 +79,9 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
             let old: RunInfo = serde_json::from_str(&text).with_context(|| format!("parsing {}", info_path.display()))?;
             if old.tokenizer_sha256 != info.tokenizer_sha256 || old.arch != info.arch {
                 bail!("{} was trained by arch {} on tokens of tokenizer {}; --tokens has tokenizer {} and --arch {}", a.out.display(), old.arch, old.tokenizer_sha256, info.tokenizer_sha256, info.arch);
+            }
+            if old.extra_tokens != info.extra_tokens {
+                eprintln!("note: the run's last call trained with --extra-tokens {:?}, this one with {:?}", old.extra_tokens, info.extra_tokens);
             }
         }
         let mut tr = Trainer::<M>::resume(&ckpt, &device)?;
@@ -120,7 +127,15 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         bail!("--batch must be >= 1");
     }
     std::fs::write(&info_path, serde_json::to_string_pretty(&info)?)?;
-    let train_split = cache.split("train")?;
+    let mut train_split = cache.split("train")?;
+    for dir in &a.extra_tokens {
+        let extra = TokenCache::open(dir)?;
+        cache.manifest().check_same_codes(extra.manifest()).with_context(|| format!("--extra-tokens {}", dir.display()))?;
+        let split = extra.split("train")?;
+        let mirrored = if extra.manifest().mirrored { "mirrored " } else { "" };
+        eprintln!("--extra-tokens {}: {} {mirrored}train clips, {} frames", dir.display(), split.len(), split.total_frames());
+        train_split.extend(&split)?;
+    }
     let val_split = cache.split("val")?;
     let val_windows: Vec<(usize, usize)> = val_split.tiled_windows(a.frames).into_iter().take(a.val_windows).collect();
     if val_windows.is_empty() {

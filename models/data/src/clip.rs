@@ -190,6 +190,20 @@ impl Clip {
     pub fn steps(&self) -> Vec<RelPose> {
         steps_of(&self.poses)
     }
+
+    /// The clip seen in a mirror along the ego car's axis: frames flipped left-right and
+    /// the world reflected in y, so every step keeps its dx and negates dy and dyaw (a
+    /// left curve becomes a right one). The front camera sits on that axis, so the flip
+    /// is the same camera driving the mirrored world. Tagged `mirrored`.
+    pub fn mirrored(&self) -> Clip {
+        let mut meta = self.meta.clone();
+        meta.tags.push("mirrored".into());
+        Clip {
+            meta,
+            frames: self.frames.iter().map(image::imageops::flip_horizontal).collect(),
+            poses: self.poses.iter().map(|p| Pose::new(p.x, -p.y, wrap_angle(-p.yaw))).collect(),
+        }
+    }
 }
 
 /// Relative steps of a pose sequence; the first is [`RelPose::ZERO`], as in the paper.
@@ -217,6 +231,30 @@ mod tests {
         let c = a.compose(dx, dy, dyaw);
         assert!((c.x - b.x).abs() < 1e-12 && (c.y - b.y).abs() < 1e-12);
         assert!(wrap_angle(c.yaw - b.yaw).abs() < 1e-12);
+    }
+
+    #[test]
+    fn mirroring_flips_frames_and_turns() {
+        let mut frame = image::RgbImage::new(4, 2);
+        frame.put_pixel(0, 1, image::Rgb([200, 10, 10]));
+        let mut poses: Vec<Pose> = (0..5).map(|i| Pose::new(0.0, 0.0, 0.3).compose(i as f64, 0.1 * i as f64, 0.0)).collect();
+        // A left turn at the end.
+        poses[4] = poses[3].compose(0.8, 0.05, 0.2);
+        let meta = ClipMeta { name: "c".into(), fps: 10.0, world_seed: Some(1), start_time: 0.0, tags: vec![] };
+        let clip = Clip { meta, frames: vec![frame; 5], poses };
+        let m = clip.mirrored();
+        assert_eq!(m.frames[2].get_pixel(3, 1), &image::Rgb([200, 10, 10]));
+        assert_eq!(m.frames[2].get_pixel(0, 1), &image::Rgb([0, 0, 0]));
+        assert!(m.meta.tags.contains(&"mirrored".to_string()));
+        for (a, b) in clip.steps().iter().zip(m.steps()) {
+            assert!((a.dx - b.dx).abs() < 1e-12 && (a.dy + b.dy).abs() < 1e-12 && (a.dyaw_rad + b.dyaw_rad).abs() < 1e-12, "{a:?} vs {b:?}");
+        }
+        assert!(clip.steps()[4].dyaw_rad > 0.1 && m.steps()[4].dyaw_rad < -0.1);
+        let back = m.mirrored();
+        assert_eq!(back.frames, clip.frames);
+        for (a, b) in back.poses.iter().zip(&clip.poses) {
+            assert!((a.x - b.x).abs() < 1e-12 && (a.y - b.y).abs() < 1e-12 && wrap_angle(a.yaw - b.yaw).abs() < 1e-12);
+        }
     }
 
     #[test]

@@ -90,10 +90,29 @@ pub struct PoseStats {
     pub dy_m: AxisStats,
     /// Heading change, degrees.
     pub dyaw_deg: AxisStats,
+    /// Shares of the steps turning left and right faster than [`TURN_THRESHOLDS_DEG`]:
+    /// driving logs are seldom symmetric (a right-hand-traffic world has its tight curves
+    /// on the right), and a model learns the turns it sees.
+    pub turning: Vec<TurnShare>,
     /// Steps outside the bins of [`PoseStats::tokenizer`].
     pub clamped: ClampCounts,
     /// The bins the clamped steps were counted against.
     pub tokenizer: PoseTokenizerConfig,
+}
+
+/// Thresholds on |dyaw| per step, degrees, of [`PoseStats::turning`]. At 10 fps and 10 m/s
+/// 1.5 degrees a step is a curve of about 38 m radius.
+pub const TURN_THRESHOLDS_DEG: [f64; 3] = [0.5, 1.0, 1.5];
+
+/// The share of steps turning each way faster than a threshold.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TurnShare {
+    /// Threshold on |dyaw|, degrees per step.
+    pub above_deg: f64,
+    /// Share of steps with dyaw > threshold (counter-clockwise: left).
+    pub left: f64,
+    /// Share of steps with dyaw < -threshold (right).
+    pub right: f64,
 }
 
 /// One split's share of a summary.
@@ -314,6 +333,7 @@ impl Accumulator {
                 dx_m: axis_stats(&self.dx, bins),
                 dy_m: axis_stats(&self.dy, bins),
                 dyaw_deg: axis_stats(&self.dyaw_deg, bins),
+                turning: turn_shares(&self.dyaw_deg),
                 clamped,
                 tokenizer: *tokenizer.config(),
             })
@@ -334,6 +354,16 @@ impl Accumulator {
             pose_stats,
         })
     }
+}
+
+/// [`TurnShare`]s of non-empty yaw steps (degrees) at [`TURN_THRESHOLDS_DEG`].
+fn turn_shares(dyaw_deg: &[f64]) -> Vec<TurnShare> {
+    let n = dyaw_deg.len() as f64;
+    let share = |keep: &dyn Fn(f64) -> bool| dyaw_deg.iter().filter(|&&d| keep(d)).count() as f64 / n;
+    TURN_THRESHOLDS_DEG
+        .iter()
+        .map(|&t| TurnShare { above_deg: t, left: share(&|d| d > t), right: share(&|d| d < -t) })
+        .collect()
 }
 
 /// Min, max, mean, std and histogram of a non-empty slice.
@@ -419,9 +449,22 @@ impl fmt::Display for DatasetSummary {
                     a.min, a.max, a.mean, a.std, a.histogram.counts
                 )?;
             }
+            writeln!(f, "    {}", turning_line(&p.turning))?;
         }
         Ok(())
     }
+}
+
+/// One line naming the left and right turning shares, e.g. `turning steps (|dyaw| > 0.5 /
+/// 1.0 / 1.5 deg): left 4.5% / 2.0% / 1.2%, right 4.8% / 2.5% / 1.8%`.
+pub fn turning_line(turning: &[TurnShare]) -> String {
+    let join = |f: &dyn Fn(&TurnShare) -> String| turning.iter().map(f).collect::<Vec<_>>().join(" / ");
+    format!(
+        "turning steps (|dyaw| > {} deg): left {}, right {}",
+        join(&|t| format!("{:.1}", t.above_deg)),
+        join(&|t| format!("{:.1}%", t.left * 100.0)),
+        join(&|t| format!("{:.1}%", t.right * 100.0))
+    )
 }
 
 #[cfg(test)]
@@ -494,6 +537,15 @@ mod tests {
             assert_eq!(a.histogram.counts.iter().sum::<u64>(), 22);
         }
         assert_eq!(p.clamped.clamped_steps, 0);
+        let yaw: Vec<f64> = clips
+            .iter()
+            .flat_map(|c| c.steps().into_iter().skip(1).map(|r| r.dyaw_rad.to_degrees()))
+            .collect();
+        for t in &p.turning {
+            let left = yaw.iter().filter(|&&d| d > t.above_deg).count() as f64 / 22.0;
+            let right = yaw.iter().filter(|&&d| d < -t.above_deg).count() as f64 / 22.0;
+            assert_eq!((t.left, t.right), (left, right), "{t:?}");
+        }
         let json = serde_json::to_value(&s).unwrap();
         assert_eq!(json["pose_stats"]["steps"], 22);
         assert!(s
@@ -559,6 +611,9 @@ mod tests {
         let p = s.pose_stats.unwrap();
         assert!((p.dyaw_deg.min - 2.0).abs() < 1e-9 && (p.dyaw_deg.max - 12.0).abs() < 1e-9);
         assert!((p.dx_m.mean - 1.0).abs() < 1e-12);
+        // Both steps turn left, faster than every threshold.
+        let turning: Vec<(f64, f64, f64)> = p.turning.iter().map(|t| (t.above_deg, t.left, t.right)).collect();
+        assert_eq!(turning, [(0.5, 1.0, 0.0), (1.0, 1.0, 0.0), (1.5, 1.0, 0.0)]);
         assert_eq!(
             (p.clamped.steps, p.clamped.clamped_steps, p.clamped.dyaw),
             (2, 1, 1)

@@ -46,6 +46,9 @@ pub struct CacheManifest {
     /// context does (its first frame has no known predecessor).
     #[serde(default)]
     pub zero_pose: Option<PoseTokens>,
+    /// The clips were mirrored left-right before encoding (`data tokenize --mirror`).
+    #[serde(default)]
+    pub mirrored: bool,
     pub splits: Vec<CacheSplit>,
 }
 
@@ -79,6 +82,27 @@ impl CacheManifest {
         for (what, cache, model) in pairs {
             ensure!(cache == model, "the token cache has {what} {cache} but the world model config expects {model}");
         }
+        Ok(())
+    }
+
+    /// Checks that `other`'s ids mean what this cache's do (same tokenizer, grid,
+    /// vocabularies and zero step), so their clips can be trained on together.
+    pub fn check_same_codes(&self, other: &CacheManifest) -> Result<()> {
+        ensure!(
+            self.tokenizer_sha256 == other.tokenizer_sha256,
+            "made by tokenizer {}, but the main cache by tokenizer {}",
+            other.tokenizer_sha256,
+            self.tokenizer_sha256
+        );
+        let pairs = [
+            ("image grid", (self.image_h, self.image_w), (other.image_h, other.image_w)),
+            ("codebook size", (self.codebook_size, 0), (other.codebook_size, 0)),
+            ("vocabularies (phi, v)", (self.phi_vocab, self.v_vocab), (other.phi_vocab, other.v_vocab)),
+        ];
+        for (what, mine, theirs) in pairs {
+            ensure!(mine == theirs, "{what} {theirs:?} differs from the main cache's {mine:?}");
+        }
+        ensure!(self.zero_pose == other.zero_pose, "zero pose step {:?} differs from the main cache's {:?}", other.zero_pose, self.zero_pose);
         Ok(())
     }
 }
@@ -238,6 +262,19 @@ impl TokenSplit {
 
     pub fn total_frames(&self) -> usize {
         self.lens.iter().sum()
+    }
+
+    /// Appends the clips of `other` after this split's (e.g. the mirrored clips of an
+    /// augmentation cache, checked with [`CacheManifest::check_same_codes`]), so windows
+    /// are drawn from both; clip `len() + i` is `other`'s clip `i`.
+    pub fn extend(&mut self, other: &TokenSplit) -> Result<()> {
+        ensure!(other.frame_tokens == self.frame_tokens, "split {}: {} ids per frame, split {} has {}", other.name, other.frame_tokens, self.name, self.frame_tokens);
+        ensure!(other.first_pose == self.first_pose, "split {}: zero pose step {:?}, split {} has {:?}", other.name, other.first_pose, self.name, self.first_pose);
+        let base = self.total_frames();
+        self.ids.extend_from_slice(&other.ids);
+        self.starts.extend(other.starts.iter().map(|s| s + base));
+        self.lens.extend_from_slice(&other.lens);
+        Ok(())
     }
 
     /// Frames `start..start + len` of `clip` as rows of n + 2 ids.
@@ -409,6 +446,7 @@ mod tests {
             tokenizer_sha256: "00".into(),
             source: "test".into(),
             zero_pose: Some(PoseTokens { phi: 5, v: 6 }),
+            mirrored: false,
             splits: vec![],
         }
     }
@@ -483,6 +521,36 @@ mod tests {
         assert_eq!(train.window_sampler(3, 0.0)?.draw(4, 2, 8), train.batch_windows(4, 2, 8, 3)?);
         let err = train.window_sampler(3, -1.0).unwrap_err().to_string();
         assert!(err.contains("turn weight -1"), "{err}");
+        Ok(())
+    }
+
+    #[test]
+    fn extending_a_split_appends_the_other_caches_clips() -> Result<()> {
+        let (a, b) = (tempfile::tempdir()?, tempfile::tempdir()?);
+        write(a.path())?;
+        let mut w = CacheWriter::create(b.path(), CacheManifest { mirrored: true, ..manifest() })?;
+        w.begin_split("train")?;
+        w.write_clip(&clip(4, 3))?;
+        w.finish()?;
+        let (main, extra) = (TokenCache::open(a.path())?, TokenCache::open(b.path())?);
+        main.manifest().check_same_codes(extra.manifest())?;
+        let mut train = main.split("train")?;
+        train.extend(&extra.split("train")?)?;
+        assert_eq!((train.len(), train.total_frames()), (3, 12));
+        assert_eq!(train.window(2, 1, 3)?, [1, 2, 3].map(|t| clip(4, 3)[t].to_row()).concat());
+        assert_eq!(train.window(1, 0, 3)?, [0, 1, 2].map(|t| clip(3, 1)[t].to_row()).concat());
+        // Windows of 4 exist in clips 0 (2 starts) and 2 (1 start).
+        let ws = train.batch_windows(3, 0, 200, 4)?;
+        assert!(ws.contains(&(2, 0)) && ws.iter().all(|&(c, s)| c != 1 && s + 4 <= train.clip_len(c)));
+
+        let other = CacheManifest { tokenizer_sha256: "11".into(), ..manifest() };
+        let err = main.manifest().check_same_codes(&other).unwrap_err().to_string();
+        assert!(err.contains("tokenizer 11"), "{err}");
+        let other = CacheManifest { zero_pose: Some(PoseTokens { phi: 4, v: 6 }), ..manifest() };
+        let err = main.manifest().check_same_codes(&other).unwrap_err().to_string();
+        assert!(err.contains("zero pose step"), "{err}");
+        let other = CacheManifest { image_w: 4, ..manifest() };
+        assert!(main.manifest().check_same_codes(&other).unwrap_err().to_string().contains("image grid (2, 4)"));
         Ok(())
     }
 
