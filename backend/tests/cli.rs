@@ -296,6 +296,7 @@ fn tokenize_then_train_world_model_and_resume() {
     let o = early(&p("wm6"), &["--extra-tokens", &cache2]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains(&format!("--extra-tokens {cache2}")) && stderr(&o).contains("made by tokenizer"), "{}", stderr(&o));
+    assert!(!Path::new(&p("wm6")).join("run.json").exists(), "a refused run records nothing");
 
     // Bad inputs: wrong frame size for the tokenizer, not a cache, bad arch, bad frames.
     let big = p("big");

@@ -126,7 +126,6 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
     if a.batch == 0 {
         bail!("--batch must be >= 1");
     }
-    std::fs::write(&info_path, serde_json::to_string_pretty(&info)?)?;
     let mut train_split = cache.split("train")?;
     for dir in &a.extra_tokens {
         let extra = TokenCache::open(dir)?;
@@ -136,6 +135,8 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         eprintln!("--extra-tokens {}: {} {mirrored}train clips, {} frames", dir.display(), split.len(), split.total_frames());
         train_split.extend(&split)?;
     }
+    // Written once the data is known good, so a refused --extra-tokens leaves no trace.
+    std::fs::write(&info_path, serde_json::to_string_pretty(&info)?)?;
     let val_split = cache.split("val")?;
     let val_windows: Vec<(usize, usize)> = val_split.tiled_windows(a.frames).into_iter().take(a.val_windows).collect();
     if val_windows.is_empty() {
