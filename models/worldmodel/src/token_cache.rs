@@ -70,16 +70,21 @@ impl CacheManifest {
         self.image_h * self.image_w + 2
     }
 
+    /// The grid and vocabularies that give the ids their meaning, by name.
+    fn id_layout(&self) -> [(&'static str, usize); 5] {
+        [
+            ("image grid height", self.image_h),
+            ("image grid width", self.image_w),
+            ("codebook size", self.codebook_size),
+            ("phi vocabulary", self.phi_vocab),
+            ("v vocabulary", self.v_vocab),
+        ]
+    }
+
     /// Checks that `cfg` can train on these tokens: same grid and vocabularies.
     pub fn check_model(&self, cfg: &WorldModelConfig) -> Result<()> {
-        let pairs = [
-            ("image grid height", self.image_h, cfg.image_h),
-            ("image grid width", self.image_w, cfg.image_w),
-            ("codebook size", self.codebook_size, cfg.codebook_size),
-            ("phi vocabulary", self.phi_vocab, cfg.phi_vocab),
-            ("v vocabulary", self.v_vocab, cfg.v_vocab),
-        ];
-        for (what, cache, model) in pairs {
+        let model = [cfg.image_h, cfg.image_w, cfg.codebook_size, cfg.phi_vocab, cfg.v_vocab];
+        for ((what, cache), model) in self.id_layout().into_iter().zip(model) {
             ensure!(cache == model, "the token cache has {what} {cache} but the world model config expects {model}");
         }
         Ok(())
@@ -94,13 +99,8 @@ impl CacheManifest {
             other.tokenizer_sha256,
             self.tokenizer_sha256
         );
-        let pairs = [
-            ("image grid", (self.image_h, self.image_w), (other.image_h, other.image_w)),
-            ("codebook size", (self.codebook_size, 0), (other.codebook_size, 0)),
-            ("vocabularies (phi, v)", (self.phi_vocab, self.v_vocab), (other.phi_vocab, other.v_vocab)),
-        ];
-        for (what, mine, theirs) in pairs {
-            ensure!(mine == theirs, "{what} {theirs:?} differs from the main cache's {mine:?}");
+        for ((what, mine), (_, theirs)) in self.id_layout().into_iter().zip(other.id_layout()) {
+            ensure!(mine == theirs, "{what} {theirs} differs from the main cache's {mine}");
         }
         ensure!(self.zero_pose == other.zero_pose, "zero pose step {:?} differs from the main cache's {:?}", other.zero_pose, self.zero_pose);
         Ok(())
@@ -550,7 +550,11 @@ mod tests {
         let err = main.manifest().check_same_codes(&other).unwrap_err().to_string();
         assert!(err.contains("zero pose step"), "{err}");
         let other = CacheManifest { image_w: 4, ..manifest() };
-        assert!(main.manifest().check_same_codes(&other).unwrap_err().to_string().contains("image grid (2, 4)"));
+        let err = main.manifest().check_same_codes(&other).unwrap_err().to_string();
+        assert!(err.contains("image grid width 4 differs from the main cache's 3"), "{err}");
+        let other = CacheManifest { codebook_size: 16, ..manifest() };
+        let err = main.manifest().check_same_codes(&other).unwrap_err().to_string();
+        assert!(err.contains("codebook size 16 differs from the main cache's 17"), "{err}");
         Ok(())
     }
 
