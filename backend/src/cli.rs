@@ -441,6 +441,13 @@ pub struct TrainTokenizerArgs {
     /// Steps over which the learning rate ramps back up after --init-from.
     #[arg(long, default_value_t = 100)]
     pub rewarm: usize,
+    /// With --init-from: fine-tune only the decoding path (post-quant conv, post temporal
+    /// layer, decoder) while the encoder and codebook stay frozen, so every frame keeps its
+    /// codes and world models trained on the --init-from tokenizer's codes read the result
+    /// (its export names that tokenizer). Use --init-step 0 for a schedule of its own; a
+    /// --resume continues as the checkpoint was started.
+    #[arg(long)]
+    pub decoder_only: bool,
     /// Total optimisation steps (the cosine schedule's length).
     #[arg(long, default_value_t = 20_000)]
     pub steps: usize,

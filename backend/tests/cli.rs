@@ -193,6 +193,28 @@ fn tokenize_then_train_world_model_and_resume() {
     let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(format!("{cache}/tokens.json")).unwrap()).unwrap();
     assert_eq!((manifest["image_h"].as_u64(), manifest["image_w"].as_u64(), manifest["codebook_size"].as_u64()), (Some(8), Some(16), Some(64)));
 
+    // A decoder-only fine-tune keeps the encoder and codebook: its cache holds the same
+    // codes under the same owner, so world models and caches of the parent stay paired.
+    let dec = p("tok-dec");
+    let o = dw(&["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &dec, "--steps", "2", "--batch", "1", "--frames", "2", "--val-every", "2", "--val-windows", "1", "--init-from", &weights, "--init-step", "0", "--decoder-only"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("decoder only"), "{}", stderr(&o));
+    let dec_weights = format!("{dec}/tokenizer-f16.safetensors");
+    assert_ne!(std::fs::read(&dec_weights).unwrap(), std::fs::read(&weights).unwrap(), "the decoder trained");
+    let o = dw(&["data", "tokenize", "--data", &ds, "--tokenizer", &dec_weights, "--out", &p("cache-dec")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let dec_manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(format!("{}/tokens.json", p("cache-dec"))).unwrap()).unwrap();
+    assert_eq!(dec_manifest["tokenizer_sha256"], manifest["tokenizer_sha256"]);
+    let splits: Vec<_> = std::fs::read_dir(&cache).unwrap().map(|e| e.unwrap().file_name()).filter(|n| n.to_string_lossy().ends_with(".tok")).collect();
+    assert!(splits.len() >= 2, "{splits:?}");
+    for split in splits {
+        let read = |c: &str| std::fs::read(Path::new(c).join(&split)).unwrap();
+        assert!(read(&cache) == read(&p("cache-dec")), "{split:?}: the fine-tune's codes differ from its parent's");
+    }
+    let o = dw(&["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &p("tok-dec2"), "--steps", "2", "--decoder-only"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--decoder-only fine-tunes a trained tokenizer"), "{}", stderr(&o));
+
     // The motion estimator trains on a mix of rendered frames and the tokenizer's
     // reconstructions, reports both, fine-tunes from its export and evaluates on either.
     let motion = p("motion");
@@ -222,6 +244,8 @@ fn tokenize_then_train_world_model_and_resume() {
     let o = eval_motion(&["--tokens", &cache, "--tokenizer", &other]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("was made by tokenizer"), "{}", stderr(&o));
+    let o = eval_motion(&["--tokens", &cache, "--tokenizer", &dec_weights]);
+    assert!(o.status.success(), "a decoder fine-tune decodes its parent's cache: {}", stderr(&o));
 
     let train = |steps: &str, extra: &[&str]| {
         let mut args = vec!["train", "world", "--tokens", &cache, "--preset", "tiny", "--out", &wm, "--steps", steps, "--batch", "2", "--frames", "4", "--val-every", "2", "--val-windows", "2"];

@@ -58,7 +58,7 @@ fn every_shipped_world_model_runs_with_the_tokenizer_it_names() {
         let p = drivingworld::load_checkpoint(&root.join(f)).unwrap_or_else(|e| panic!("{f}: {e:#}"));
         // The file names its tokenizer (the one it was paired with), so no other can be.
         let meta = dw_worldmodel::read_meta(root.join(f)).unwrap();
-        assert!(meta.tokenizer_sha256.is_some() && meta.tokenizer_sha256 == p.info().tokenizer_sha256, "{f} does not name the tokenizer it was trained on");
+        assert!(meta.tokenizer_sha256.is_some() && meta.tokenizer_sha256 == p.info().codes_sha256, "{f} does not name the tokenizer it was trained on");
     }
     // The shipped folder's world model alone is the same pipeline as the folder.
     assert_eq!(drivingworld::load_checkpoint(&root.join(dw_pipeline::WORLD_FILE)).unwrap().hash(), folder.hash());

@@ -167,7 +167,7 @@ const SHIPPED_GPT2: &str = "gpt2.safetensors";
 fn reads_codes_of(path: &Path, pipe: &Pipeline) -> bool {
     let Ok(meta) = dw_worldmodel::read_meta(path) else { return false };
     let (m, w) = (&meta.model, pipe.world_config());
-    let same_tokenizer = meta.tokenizer_sha256.is_none() || meta.tokenizer_sha256 == pipe.info().tokenizer_sha256;
+    let same_tokenizer = meta.tokenizer_sha256.is_none() || meta.tokenizer_sha256 == pipe.info().codes_sha256;
     (m.image_h, m.image_w, m.codebook_size) == (w.image_h, w.image_w, w.codebook_size) && same_tokenizer
 }
 
@@ -644,7 +644,7 @@ fn dilution_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(St
     series.insert(label(!trained_ba, "switched at inference"), drivingworld_pose_share(&model.with_balanced_attention(!trained_ba)?, &tokens)?);
     for (name, _, p) in variants {
         // Its attention on this model's test tokens means something only if it reads them.
-        let same_codes = p.info().tokenizer_sha256 == pipe.info().tokenizer_sha256;
+        let same_codes = p.info().codes_sha256 == pipe.info().codes_sha256;
         if p.world_config().balanced_attention != trained_ba && p.world_config().frame_tokens() == cfg.frame_tokens() && same_codes {
             series.insert(format!("{} (variant {name})", label(!trained_ba, "trained")), drivingworld_pose_share(p.world(), &tokens)?);
         }

@@ -2,7 +2,7 @@
 //! path a video drives (used to score path following), and its own accuracy.
 
 use super::batches;
-use dw_pipeline::file_sha256;
+use dw_pipeline::codes_sha256;
 use super::train::{open_split, resumes, save_atomically_with};
 use crate::cli::{EvalMotionArgs, TrainMotionArgs};
 use crate::progress::Progress;
@@ -29,10 +29,10 @@ impl Reconstructions {
     /// Opens `tokens` and the `tokenizer` that made it (checked by SHA-256).
     pub fn open(tokens: &Path, tokenizer: &Path) -> Result<Self> {
         let cache = TokenCache::open(tokens)?;
-        let sha = file_sha256(tokenizer)?;
+        let sha = codes_sha256(tokenizer)?;
         ensure!(
             sha == cache.manifest().tokenizer_sha256,
-            "{} was made by tokenizer {}, but --tokenizer {} is {sha}",
+            "{} was made by tokenizer {}, but --tokenizer {} makes the codes of {sha}",
             tokens.display(),
             cache.manifest().tokenizer_sha256,
             tokenizer.display()

@@ -10,7 +10,7 @@ use dw_data::{Clip, Dataset, PoseTokenizer, PoseTokenizerConfig};
 use dw_tokenizer::VideoTokenizer;
 use dw_worldmodel::{CacheManifest, CacheWriter, FrameTokens, PoseTokens};
 use serde::Serialize;
-use dw_pipeline::file_sha256;
+use dw_pipeline::codes_sha256;
 use std::time::Instant;
 
 /// The world-model tokens of a clip: image codes from the tokenizer over the whole clip
@@ -67,7 +67,8 @@ pub fn tokenize(a: TokenizeArgs) -> Result<()> {
         }
     }
     let (h, w) = cfg.latent_hw();
-    let tokenizer_sha256 = file_sha256(&a.tokenizer)?;
+    // The codes' owner, so a decoder fine-tune's cache is its parent's.
+    let tokenizer_sha256 = codes_sha256(&a.tokenizer)?;
     let manifest = CacheManifest {
         format: 1,
         image_h: h,

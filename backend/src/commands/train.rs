@@ -74,6 +74,9 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
     let mut tr = if resumes(&ckpt, &a.out, a.resume)? {
         let mut tr = Trainer::resume(&ckpt, &device)?;
         eprintln!("resumed {} at step {}", ckpt.display(), tr.steps_done());
+        if a.decoder_only && !tr.train_config().decoder_only {
+            bail!("{} trains the whole tokenizer, not only its decoder: resume it without --decoder-only", ckpt.display());
+        }
         if let Some(n) = a.schedule_steps {
             eprintln!("schedule now ends at step {n} (was {})", tr.train_config().total_steps);
             tr.set_total_steps(n)?;
@@ -87,15 +90,22 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         let train = TrainConfig { lr: a.lr, total_steps: a.steps, seed: a.seed, ..TrainConfig::default() };
         match (&a.init_from, a.init_step) {
             (Some(w), Some(step)) => {
-                let tr = Trainer::warm_start(w, &train, step, a.rewarm, &device)
+                let mut tr = Trainer::warm_start(w, &train, step, a.rewarm, &device)
                     .with_context(|| format!("--init-from {}", w.display()))?;
                 let diff = tr.config().differences(&cfg);
                 if !diff.is_empty() {
                     bail!("--init-from {}: not a {} tokenizer{}: {}", w.display(), a.preset, if a.no_temporal { " (--no-temporal)" } else { "" }, diff.join(", "));
                 }
                 eprintln!("warm start from {} at step {step} (fresh optimizer moments)", w.display());
+                if a.decoder_only {
+                    // A fine-tune of a fine-tune still makes the first tokenizer's codes.
+                    let parent = dw_pipeline::codes_sha256(w)?;
+                    tr.freeze_codes(&parent)?;
+                    eprintln!("decoder only: the encoder and codebook stay those of tokenizer {}", &parent[..12]);
+                }
                 tr
             }
+            _ if a.decoder_only => bail!("--decoder-only fine-tunes a trained tokenizer: pass it with --init-from FILE --init-step 0"),
             _ => Trainer::new(&cfg, &train, &device)?,
         }
     };
@@ -110,8 +120,15 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
     }
     std::fs::write(a.out.join("tokenizer.json"), serde_json::to_string_pretty(&cfg)?)?;
     eprintln!(
-        "tokenizer {} ({} params, temporal {}): {} -> {} steps, batch {}x{} frames",
-        a.preset, tr.parameter_count(), cfg.temporal, tr.steps_done(), total, a.batch, a.frames
+        "tokenizer {} ({} params, temporal {}{}): {} -> {} steps, batch {}x{} frames",
+        a.preset,
+        tr.parameter_count(),
+        cfg.temporal,
+        if tr.train_config().decoder_only { ", decoder only" } else { "" },
+        tr.steps_done(),
+        total,
+        a.batch,
+        a.frames
     );
 
     let seed = tr.train_config().seed;

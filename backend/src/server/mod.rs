@@ -250,7 +250,7 @@ pub fn load_checkpoint(path: &Path) -> Result<dw_pipeline::Pipeline> {
     let shipped = shipped_tokenizers();
     let named = match &meta.tokenizer_sha256 {
         Some(want) => {
-            let found = shipped.iter().find(|t| dw_pipeline::file_sha256(t).is_ok_and(|h| &h == want)).cloned();
+            let found = shipped.iter().find(|t| dw_pipeline::codes_sha256(t).is_ok_and(|h| &h == want)).cloned();
             let hint = || format!("{} was trained on the codes of tokenizer {}, which is not shipped: pass a checkpoint folder holding that tokenizer.safetensors and the world model as world.safetensors", path.display(), &want[..want.len().min(12)]);
             Some(found.with_context(hint)?)
         }

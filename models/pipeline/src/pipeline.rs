@@ -48,6 +48,9 @@ pub struct PipelineInfo {
     pub hash: String,
     /// Hex SHA-256 of the tokenizer weights (loaded pipelines only).
     pub tokenizer_sha256: Option<String>,
+    /// Whose codes the tokenizer makes ([`codes_sha256`]): its own hash, or for a decoder
+    /// fine-tune its parent's. World models and token caches are paired by this.
+    pub codes_sha256: Option<String>,
     /// Hex SHA-256 of the world-model weights (loaded pipelines only).
     pub world_sha256: Option<String>,
     /// Training steps behind the world model (from its metadata).
@@ -123,7 +126,7 @@ pub fn write_random_checkpoint(dir: &Path, tokenizer: &TokenizerConfig, world: &
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let varmap = VarMap::new();
     VideoTokenizer::new(tokenizer, dw_tokenizer::seeded_var_builder(&varmap, seed, DType::F32, &Device::Cpu))?;
-    dw_tokenizer::save_varmap(&dir.join(TOKENIZER_FILE), &varmap, tokenizer, DType::F32)?;
+    dw_tokenizer::save_varmap(&dir.join(TOKENIZER_FILE), &varmap, tokenizer, DType::F32, None)?;
     let trainer = Trainer::<DrivingWorld>::new(world, TrainConfig { seed, ..TrainConfig::default() }, &Device::Cpu)?;
     trainer.export_f16(dir.join(WORLD_FILE), Some(&file_sha256(&dir.join(TOKENIZER_FILE))?))?;
     Ok(())
@@ -141,6 +144,16 @@ fn sha256_hex(bytes: &[u8]) -> String {
 /// Hex SHA-256 of a file's bytes (how weights are named in manifests and metadata).
 pub fn file_sha256(path: &Path) -> Result<String> {
     Ok(sha256_hex(&std::fs::read(path).with_context(|| format!("reading {}", path.display()))?))
+}
+
+/// Whose codes a tokenizer file makes: the parent a decoder fine-tune names
+/// ([`dw_tokenizer::read_codes_of`]), else the file's own SHA-256. Two tokenizers with the
+/// same value encode every frame to the same codes.
+pub fn codes_sha256(tokenizer: &Path) -> Result<String> {
+    match dw_tokenizer::read_codes_of(tokenizer)? {
+        Some(parent) => Ok(parent),
+        None => file_sha256(tokenizer),
+    }
 }
 
 /// Checks that the three parts agree; messages name both sides and both numbers.
@@ -197,9 +210,14 @@ impl Pipeline {
         let poses = PoseTokenizer::new(PoseTokenizerConfig::default())?;
         check_compatible(tokenizer.config(), world.config(), &poses, Some((tok_path, world_path)))?;
         let (tok_sha, world_sha) = (file_sha256(tok_path)?, file_sha256(world_path)?);
-        if let Some(want) = meta.tokenizer_sha256.as_deref().filter(|w| *w != tok_sha) {
+        let codes_sha = codes_sha256(tok_path)?;
+        if let Some(want) = meta.tokenizer_sha256.as_deref().filter(|w| *w != codes_sha) {
+            let fine_tune = match codes_sha != tok_sha {
+                true => format!(", a decoder fine-tune of {}", short(&codes_sha)),
+                false => String::new(),
+            };
             bail!(
-                "the world model ({}) was trained on the codes of tokenizer {}, but the tokenizer ({}) is {}: a world model reads only its own tokenizer's codes",
+                "the world model ({}) was trained on the codes of tokenizer {}, but the tokenizer ({}) is {}{fine_tune}: a world model reads only its own tokenizer's codes",
                 world_path.display(), short(want), tok_path.display(), short(&tok_sha)
             );
         }
@@ -207,6 +225,7 @@ impl Pipeline {
             source: PipelineSource::Files { tokenizer: tok_path.to_path_buf(), world: world_path.to_path_buf() },
             hash: sha256_hex(format!("dw-pipeline/1\n{tok_sha}\n{world_sha}\n").as_bytes()),
             tokenizer_sha256: Some(tok_sha),
+            codes_sha256: Some(codes_sha),
             world_sha256: Some(world_sha),
             world_step: Some(meta.step),
             manifest: None,
@@ -235,6 +254,7 @@ impl Pipeline {
             source: PipelineSource::TinyRandom { seed },
             hash: sha256_hex(described.as_bytes()),
             tokenizer_sha256: None,
+            codes_sha256: None,
             world_sha256: None,
             world_step: None,
             manifest: None,

@@ -3,7 +3,7 @@
 
 use std::f64::consts::PI;
 
-use candle_core::Device;
+use candle_core::{DType, Device};
 use dw_data::{Pose, PoseTokenizer, PoseTokenizerConfig};
 use image::RgbImage;
 
@@ -247,6 +247,21 @@ fn loading_checks_every_part_against_the_others_and_names_both_numbers() {
     // codes would mean nothing to it.
     let e = format!("{:#}", Pipeline::load_files(&t, &other.join(crate::WORLD_FILE), &Device::Cpu).unwrap_err());
     assert!(e.contains("was trained on the codes of tokenizer") && e.contains("other/world.safetensors"), "{e}");
+    // A decoder fine-tune of the tokenizer (its metadata names the parent whose encoder and
+    // codebook it kept) makes the same codes, so the world model reads them; one that
+    // names another parent is refused, saying whose fine-tune it is.
+    let tensors = candle_core::safetensors::load(&t, &Device::Cpu).unwrap();
+    let parent = crate::file_sha256(&t).unwrap();
+    let fine_tune = elsewhere.join("fine-tune.safetensors");
+    dw_tokenizer::save_tensors(&fine_tune, &tensors, &tok, DType::F16, Some(&parent)).unwrap();
+    let tuned = Pipeline::load_files(&fine_tune, &w, &Device::Cpu).unwrap();
+    assert_eq!(tuned.info().codes_sha256.as_deref(), Some(parent.as_str()));
+    assert_ne!(tuned.info().tokenizer_sha256, tuned.info().codes_sha256);
+    assert_eq!(a.info().codes_sha256, a.info().tokenizer_sha256, "a tokenizer trained whole makes its own codes");
+    let stranger = elsewhere.join("stranger.safetensors");
+    dw_tokenizer::save_tensors(&stranger, &tensors, &tok, DType::F16, Some(&"0".repeat(64))).unwrap();
+    let e = format!("{:#}", Pipeline::load_files(&stranger, &w, &Device::Cpu).unwrap_err());
+    assert!(e.contains("a decoder fine-tune of 000000000000"), "{e}");
     let e = format!("{:#}", Pipeline::load_files(&t, &dir.path().join("nowhere.safetensors"), &Device::Cpu).unwrap_err());
     assert!(e.contains("nowhere.safetensors (dw-worldmodel weights) does not exist"), "{e}");
     // A loaded pipeline generates.

@@ -12,6 +12,9 @@ use std::path::Path;
 
 /// Metadata key of the config JSON.
 const CONFIG_KEY: &str = "dw_tokenizer_config";
+/// Metadata key of a decoder fine-tune's parent: the hex SHA-256 of the tokenizer whose
+/// encoder and codebook it kept, so whose codes it reads and writes.
+const CODES_OF_KEY: &str = "dw_tokenizer_codes_of";
 
 /// Names and shapes of every tensor of a model with this config, sorted by name,
 /// without allocating any weights.
@@ -27,31 +30,42 @@ pub fn parameter_count(cfg: &TokenizerConfig) -> Result<usize> {
 }
 
 /// Saves `tensors` with the config in the metadata, converted to `dtype` (F16 halves the
-/// size of a shipped model; training checkpoints stay F32).
-pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>, cfg: &TokenizerConfig, dtype: DType) -> Result<()> {
+/// size of a shipped model; training checkpoints stay F32). `codes_of` names the tokenizer
+/// whose codes these weights share (a decoder fine-tune's parent), see [`read_codes_of`].
+pub fn save_tensors(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+    cfg: &TokenizerConfig,
+    dtype: DType,
+    codes_of: Option<&str>,
+) -> Result<()> {
     let mut converted = Vec::with_capacity(tensors.len());
     for (name, t) in tensors {
         converted.push((name.clone(), t.to_dtype(dtype)?));
     }
     converted.sort_by(|a, b| a.0.cmp(&b.0));
-    let meta = HashMap::from([(CONFIG_KEY.to_string(), serde_json::to_string(cfg)?)]);
+    let mut meta = HashMap::from([(CONFIG_KEY.to_string(), serde_json::to_string(cfg)?)]);
+    if let Some(parent) = codes_of {
+        meta.insert(CODES_OF_KEY.to_string(), parent.to_string());
+    }
     safetensors::serialize_to_file(converted, Some(meta), path)
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 
 /// Saves the variables of a `VarMap` (what a trainer holds), see `save_tensors`.
-pub fn save_varmap(path: &Path, varmap: &VarMap, cfg: &TokenizerConfig, dtype: DType) -> Result<()> {
+pub fn save_varmap(path: &Path, varmap: &VarMap, cfg: &TokenizerConfig, dtype: DType, codes_of: Option<&str>) -> Result<()> {
     let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
     let tensors: HashMap<String, Tensor> = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
     drop(data);
-    save_tensors(path, &tensors, cfg, dtype)
+    save_tensors(path, &tensors, cfg, dtype, codes_of)
 }
 
 /// A checkpoint's bytes, parsed: the tensors and the stored config (if any).
 struct Checkpoint {
     tensors: HashMap<String, Tensor>,
     config: Option<TokenizerConfig>,
+    codes_of: Option<String>,
 }
 
 fn read_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint> {
@@ -66,6 +80,10 @@ fn read_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint> {
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
         .map_err(|e| anyhow::anyhow!("{}: unreadable safetensors header: {e}", path.display()))?;
     drop(st);
+    let codes_of = meta.metadata().as_ref().and_then(|m| m.get(CODES_OF_KEY)).cloned();
+    if let Some(c) = codes_of.as_deref().filter(|c| c.len() != 64 || !c.bytes().all(|b| b.is_ascii_hexdigit())) {
+        bail!("{}: {CODES_OF_KEY} should be a hex SHA-256, got {c:?}", path.display());
+    }
     let config = match meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY)) {
         Some(json) => Some(
             serde_json::from_str(json).with_context(|| format!("{}: the stored tokenizer config is invalid", path.display()))?,
@@ -74,12 +92,19 @@ fn read_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint> {
     };
     let tensors = candle_core::safetensors::load_buffer(&bytes, device)
         .with_context(|| format!("{}: could not read the tensors", path.display()))?;
-    Ok(Checkpoint { tensors, config })
+    Ok(Checkpoint { tensors, config, codes_of })
 }
 
 /// The config stored in a checkpoint, if it has one.
 pub fn read_config(path: &Path) -> Result<Option<TokenizerConfig>> {
     Ok(read_checkpoint(path, &Device::Cpu)?.config)
+}
+
+/// The tokenizer whose codes a checkpoint shares, when it is a decoder fine-tune (its
+/// encoder and codebook are that tokenizer's, bit for bit): a world model trained on the
+/// parent's codes reads this one's. `None` for a tokenizer trained whole.
+pub fn read_codes_of(path: &Path) -> Result<Option<String>> {
+    Ok(read_checkpoint(path, &Device::Cpu)?.codes_of)
 }
 
 /// Lists every way `tensors` fails to fit `cfg`: missing, unexpected, wrong shape.
@@ -215,6 +240,12 @@ mod tests {
         let e = err_of(load(&bare, &cfg, &Device::Cpu));
         assert!(e.contains("missing tensor decoder.conv_out.weight [3, 8, 3, 3]"), "{e}");
         assert!(err_of(load_with_stored_config(&bare, &Device::Cpu)).contains("no stored tokenizer config"));
+
+        // A parent named by anything but a SHA-256 is refused, not trusted.
+        let odd = dir.join("odd-parent.safetensors");
+        save_tensors(&odd, &tensors, &cfg, DType::F32, Some("my-tokenizer"))?;
+        let e = err_of(load(&odd, &cfg, &Device::Cpu));
+        assert!(e.contains("dw_tokenizer_codes_of should be a hex SHA-256") && e.contains("my-tokenizer"), "{e}");
 
         let bytes = std::fs::read(&path)?;
         let cut = dir.join("truncated.safetensors");

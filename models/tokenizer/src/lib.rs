@@ -42,7 +42,8 @@ mod train;
 mod usage;
 
 pub use checkpoint::{
-    expected_tensors, load, load_with_stored_config, parameter_count, read_config, save_tensors, save_varmap,
+    expected_tensors, load, load_with_stored_config, parameter_count, read_codes_of, read_config, save_tensors,
+    save_varmap,
 };
 pub use config::TokenizerConfig;
 pub use loss::{charbonnier, psnr, ssim, LossConfig, LossValues, TokenizerLoss};

@@ -669,6 +669,29 @@ impl VideoTokenizer {
         })
     }
 
+    /// [`forward_train`](Self::forward_train) with gradients through the decoding path
+    /// only: the encoder, the quantizer's codebook and the codes are constants, so a
+    /// decoder fine-tune learns to draw the codes it is given, never to change them.
+    pub fn forward_train_decoder(&self, frames: &Tensor) -> Result<TrainOutput> {
+        let (b, t) = self.check_frames(frames)?;
+        let q = self.quantizer.forward(&self.encode_latents(frames, b, t)?.detach())?;
+        let recon = self.decoder.forward(&self.pre_decoder(&q.z_q.detach(), b, t)?)?;
+        let (lh, lw) = self.cfg.latent_hw();
+        Ok(TrainOutput {
+            recon: recon.reshape((b, t, 3, self.cfg.image_height, self.cfg.image_width))?,
+            codes: q.codes.reshape((b, t, lh, lw))?,
+            codebook_loss: q.codebook_loss.detach(),
+            commit_loss: q.commit_loss.detach(),
+            latents: q.latents,
+        })
+    }
+
+    /// Whether a variable belongs to the decoding path (what turns code vectors into
+    /// frames) rather than to the encoder or the codebook, which decide the codes.
+    pub fn is_decoding_path(name: &str) -> bool {
+        ["post_quant_conv.", "post_temporal.", "decoder."].iter().any(|p| name.starts_with(p))
+    }
+
     /// Code usage of a batch of codes (any shape) from this tokenizer.
     pub fn codebook_usage(&self, codes: &Tensor) -> Result<crate::usage::CodeUsage> {
         crate::usage::CodeUsage::from_codes(codes, self.cfg.codebook_size)

@@ -54,6 +54,11 @@ pub struct TrainConfig {
     pub dead_fraction: f64,
     /// Seed of the initial weights and of the restart sampling.
     pub seed: u64,
+    /// Train the decoding path only ([`VideoTokenizer::is_decoding_path`]) on the codes
+    /// of a frozen encoder and codebook, without restarts: every frame keeps its codes, so
+    /// world models trained on them still read the result. Set by [`Trainer::freeze_codes`].
+    #[serde(default)]
+    pub decoder_only: bool,
 }
 
 impl Default for TrainConfig {
@@ -74,6 +79,7 @@ impl Default for TrainConfig {
             usage_decay: 0.98,
             dead_fraction: 0.03,
             seed: 0,
+            decoder_only: false,
         }
     }
 }
@@ -155,6 +161,17 @@ struct TrainerState {
     usage_ema: Vec<f64>,
     #[serde(default)]
     rewarm: Option<Rewarm>,
+    #[serde(default)]
+    frozen: Option<FrozenCodes>,
+}
+
+/// What a decoder fine-tune keeps: whose codes, and a digest of the weights that make them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct FrozenCodes {
+    /// Hex SHA-256 of the tokenizer whose encoder and codebook these are.
+    codes_of: String,
+    /// SHA-256 of the frozen variables' f32 values, checked before every export.
+    digest: String,
 }
 
 /// `m/NAME` -> `m.NAME` (likewise `v/`): the moment names of checkpoints before dw-optim.
@@ -180,6 +197,7 @@ pub struct Trainer {
     /// Running average of how often each code is used per step.
     usage_ema: Vec<f64>,
     rewarm: Option<Rewarm>,
+    frozen: Option<FrozenCodes>,
 }
 
 impl Trainer {
@@ -197,6 +215,7 @@ impl Trainer {
             step: 0,
             usage_ema: Vec::new(),
             rewarm: None,
+            frozen: None,
         })
     }
 
@@ -217,6 +236,49 @@ impl Trainer {
         tr.usage_ema = vec![1.0; cfg.codebook_size];
         tr.rewarm = Some(Rewarm { from: step, steps: rewarm_steps });
         Ok(tr)
+    }
+
+    /// Turns this into a decoder fine-tune of the tokenizer whose file hash is `codes_of`
+    /// (the weights loaded by [`warm_start`](Self::warm_start)): from now on only the
+    /// decoding path trains, no code restarts, and exports name `codes_of` as the tokenizer
+    /// whose codes they share, after checking that the encoder and codebook did not move.
+    pub fn freeze_codes(&mut self, codes_of: &str) -> Result<()> {
+        if self.frozen.is_some() {
+            bail!("the codes are frozen already (those of tokenizer {})", self.frozen.as_ref().map_or("", |f| &f.codes_of));
+        }
+        self.train.decoder_only = true;
+        self.frozen = Some(FrozenCodes { codes_of: codes_of.to_string(), digest: self.frozen_digest()? });
+        Ok(())
+    }
+
+    /// The tokenizer whose codes this one shares (a decoder fine-tune), if any.
+    pub fn codes_of(&self) -> Option<&str> {
+        self.frozen.as_ref().map(|f| f.codes_of.as_str())
+    }
+
+    /// SHA-256 (hex) of every variable outside the decoding path, in name order.
+    fn frozen_digest(&self) -> Result<String> {
+        use sha2::{Digest, Sha256};
+        let data = self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
+        let mut names: Vec<&String> = data.keys().filter(|n| !VideoTokenizer::is_decoding_path(n)).collect();
+        names.sort();
+        let mut h = Sha256::new();
+        for name in names {
+            h.update(name.as_bytes());
+            for v in data[name].as_tensor().flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()? {
+                h.update(v.to_le_bytes());
+            }
+        }
+        Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+    }
+
+    /// The parent's hash for an export, once the frozen weights are checked unchanged.
+    fn checked_codes_of(&self) -> Result<Option<&str>> {
+        let Some(f) = &self.frozen else { return Ok(None) };
+        if self.frozen_digest()? != f.digest {
+            bail!("the encoder or codebook changed during a decoder fine-tune: these weights no longer make the codes of tokenizer {}", f.codes_of);
+        }
+        Ok(Some(&f.codes_of))
     }
 
     fn load_weights(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
@@ -275,7 +337,10 @@ impl Trainer {
     /// One optimisation step on frames (B, T, 3, H, W) in [-1, 1].
     pub fn step(&mut self, frames: &Tensor) -> Result<StepStats> {
         let start = Instant::now();
-        let out = self.model.forward_train(frames)?;
+        let out = match self.train.decoder_only {
+            true => self.model.forward_train_decoder(frames)?,
+            false => self.model.forward_train(frames)?,
+        };
         let loss = TokenizerLoss::compute(&out, frames, &self.train.loss)?;
         let t_fwd = start.elapsed().as_secs_f64() * 1e3;
         let grads = loss.total.backward()?;
@@ -297,6 +362,7 @@ impl Trainer {
         self.track_usage(&usage, frames.dims()[0] * frames.dims()[1]);
         let restart_window = (self.train.total_steps as f64 * self.train.restart_until) as usize;
         let restarted = match self.train.restart_every > 0
+            && !self.train.decoder_only
             && self.step % self.train.restart_every == 0
             && self.step <= restart_window
         {
@@ -379,7 +445,7 @@ impl Trainer {
     /// moments) and `trainer.json` (step, configs, code usage) into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        checkpoint::save_varmap(&dir.join("model.safetensors"), &self.varmap, &self.cfg, DType::F32)?;
+        checkpoint::save_varmap(&dir.join("model.safetensors"), &self.varmap, &self.cfg, DType::F32, None)?;
         candle_core::safetensors::save(&self.opt.state(), dir.join("optimizer.safetensors"))?;
         let state = TrainerState {
             config: self.cfg.clone(),
@@ -388,6 +454,7 @@ impl Trainer {
             adam_t: self.opt.steps(),
             usage_ema: self.usage_ema.clone(),
             rewarm: self.rewarm,
+            frozen: self.frozen.clone(),
         };
         std::fs::write(dir.join("trainer.json"), serde_json::to_string_pretty(&state)?)?;
         Ok(())
@@ -410,12 +477,14 @@ impl Trainer {
         tr.step = state.step;
         tr.usage_ema = state.usage_ema;
         tr.rewarm = state.rewarm;
+        tr.frozen = state.frozen;
         Ok(tr)
     }
 
     /// Writes the weights for shipping (e.g. `DType::F16`), loadable with `checkpoint::load`.
+    /// A decoder fine-tune's export names its parent ([`checkpoint::read_codes_of`]).
     pub fn export(&self, path: &Path, dtype: DType) -> Result<()> {
-        checkpoint::save_varmap(path, &self.varmap, &self.cfg, dtype)
+        checkpoint::save_varmap(path, &self.varmap, &self.cfg, dtype, self.checked_codes_of()?)
     }
 }
 
@@ -516,6 +585,62 @@ mod tests {
         assert_eq!(b.step(&x)?.lr, tc.lr_at(7), "after the ramp the schedule's own rate");
         assert!(Trainer::warm_start(&path, &tc, 100, 4, &Device::Cpu).is_err(), "past the schedule's end");
         std::fs::remove_file(&path)?;
+        Ok(())
+    }
+
+    #[test]
+    fn decoder_fine_tune_keeps_every_code() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let tc = TrainConfig { lr: 2e-3, ..tiny_train() };
+        let mut a = Trainer::new(&cfg, &tc, &Device::Cpu)?;
+        for i in 0..3 {
+            a.step(&clip(40 + i)?)?;
+        }
+        let dir = std::env::temp_dir().join(format!("dw-tokenizer-test-{}-decoder", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        let parent = dir.join("parent.safetensors");
+        a.export(&parent, DType::F32)?;
+        let parent_sha = "ab".repeat(32);
+
+        // Aggressive restart settings: a decoder fine-tune must ignore them.
+        let tc = TrainConfig { restart_every: 1, dead_fraction: 0.9, ..tc };
+        let mut b = Trainer::warm_start(&parent, &tc, 0, 1, &Device::Cpu)?;
+        b.freeze_codes(&parent_sha)?;
+        assert!(b.freeze_codes(&parent_sha).is_err(), "freezing twice");
+        let x = clip(50)?;
+        let codes_now = |t: &Trainer| -> Result<Vec<u32>> { Ok(t.model().encode(&x)?.codes.flatten_all()?.to_vec1::<u32>()?) };
+        let codes = codes_now(&a)?;
+        let before = b.model().forward_train(&x)?.recon;
+        let first = b.step(&x)?;
+        let mut last = first.clone();
+        for _ in 0..30 {
+            last = b.step(&x)?;
+        }
+        assert_eq!(last.restarted, 0);
+        assert!(last.psnr > first.psnr + 1.0, "the decoder learns: psnr {} -> {}", first.psnr, last.psnr);
+        let after = b.model().forward_train(&x)?.recon;
+        assert!((after - before)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()? > 1e-3, "the decoding changed");
+        assert_eq!(codes, codes_now(&b)?, "every code is the parent's");
+        let (va, vb) = (crate::testutil::vars_of(&a.varmap), crate::testutil::vars_of(&b.varmap));
+        for ((name, x), (_, y)) in va.iter().zip(&vb) {
+            let d = (x.as_tensor() - y.as_tensor())?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+            assert_eq!(d == 0.0, !VideoTokenizer::is_decoding_path(name), "{name}: moved by {d}");
+        }
+
+        // The export names the parent, also after a resume; a moved encoder is refused.
+        let ckpt = dir.join("ckpt");
+        b.save(&ckpt)?;
+        let c = Trainer::resume(&ckpt, &Device::Cpu)?;
+        assert_eq!((c.codes_of(), c.train_config().decoder_only), (Some(parent_sha.as_str()), true));
+        let child = dir.join("child.safetensors");
+        c.export(&child, DType::F16)?;
+        assert_eq!(checkpoint::read_codes_of(&child)?, Some(parent_sha.clone()));
+        assert_eq!(checkpoint::read_codes_of(&parent)?, None);
+        let var = c.varmap.data().lock().unwrap()["encoder.conv_in.weight"].clone();
+        var.set(&(var.as_tensor() * 1.01)?)?;
+        let e = format!("{:#}", c.export(&child, DType::F16).unwrap_err());
+        assert!(e.contains("encoder or codebook changed") && e.contains(&parent_sha), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }
 
