@@ -87,3 +87,35 @@ fn a_world_model_file_finds_the_tokenizer_it_names() {
     let e = format!("{:#}", drivingworld::load_checkpoint(&on_unknown).unwrap_err());
     assert!(e.contains("was trained on the codes of tokenizer 000000000000, which is not shipped"), "{e}");
 }
+
+/// Candidates (`models/candidates/`, weights measured but not yet shipped) are what their
+/// manifest says, and a tokenizer candidate that names a parent makes the codes the
+/// shipped world model was trained on, so it can replace the shipped tokenizer alone.
+#[test]
+fn every_candidate_is_described_and_pairs_with_the_shipped_world_model() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/candidates");
+    let Ok(text) = std::fs::read(dir.join("manifest.json")) else {
+        eprintln!("no candidates: nothing to check");
+        return;
+    };
+    let manifest: serde_json::Value = serde_json::from_slice(&text).unwrap();
+    let mut files = Vec::new();
+    safetensors(&dir, &dir, &mut files);
+    let shipped_world = weights().join(dw_pipeline::WORLD_FILE);
+    for f in &files {
+        let entry = &manifest[f.as_str()];
+        assert!(entry["what"].is_string() && entry["command"].is_string(), "{f} has no manifest entry saying what it is and how it was made");
+        let got = format!("{:x}", Sha256::digest(std::fs::read(dir.join(f)).unwrap()));
+        assert_eq!(entry["sha256"].as_str(), Some(got.as_str()), "{f}: the file is not the one the manifest describes");
+        let Some(parent) = dw_tokenizer::read_codes_of(&dir.join(f)).unwrap() else { continue };
+        assert_eq!(entry["codes_of"].as_str(), Some(parent.as_str()), "{f}: the manifest names another parent");
+        let world_tok = dw_worldmodel::read_meta(&shipped_world).unwrap().tokenizer_sha256;
+        if world_tok.as_deref() == Some(parent.as_str()) {
+            let p = dw_pipeline::Pipeline::load_files(&dir.join(f), &shipped_world, &candle_core::Device::Cpu).unwrap_or_else(|e| panic!("{f}: {e:#}"));
+            assert_eq!(p.info().codes_sha256.as_deref(), Some(parent.as_str()));
+        }
+    }
+    for name in manifest.as_object().unwrap().keys() {
+        assert!(files.contains(name), "models/candidates/manifest.json describes {name}, which is not there");
+    }
+}
