@@ -102,6 +102,7 @@ fn every_candidate_is_described_and_pairs_with_the_shipped_world_model() {
     let mut files = Vec::new();
     safetensors(&dir, &dir, &mut files);
     let shipped_world = weights().join(dw_pipeline::WORLD_FILE);
+    let world_tok = dw_worldmodel::read_meta(&shipped_world).unwrap().tokenizer_sha256;
     for f in &files {
         let entry = &manifest[f.as_str()];
         assert!(entry["what"].is_string() && entry["command"].is_string(), "{f} has no manifest entry saying what it is and how it was made");
@@ -109,7 +110,6 @@ fn every_candidate_is_described_and_pairs_with_the_shipped_world_model() {
         assert_eq!(entry["sha256"].as_str(), Some(got.as_str()), "{f}: the file is not the one the manifest describes");
         let Some(parent) = dw_tokenizer::read_codes_of(&dir.join(f)).unwrap() else { continue };
         assert_eq!(entry["codes_of"].as_str(), Some(parent.as_str()), "{f}: the manifest names another parent");
-        let world_tok = dw_worldmodel::read_meta(&shipped_world).unwrap().tokenizer_sha256;
         if world_tok.as_deref() == Some(parent.as_str()) {
             let p = dw_pipeline::Pipeline::load_files(&dir.join(f), &shipped_world, &candle_core::Device::Cpu).unwrap_or_else(|e| panic!("{f}: {e:#}"));
             assert_eq!(p.info().codes_sha256.as_deref(), Some(parent.as_str()));

@@ -74,7 +74,7 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
     let mut tr = if resumes(&ckpt, &a.out, a.resume)? {
         let mut tr = Trainer::resume(&ckpt, &device)?;
         eprintln!("resumed {} at step {}", ckpt.display(), tr.steps_done());
-        if a.decoder_only && !tr.train_config().decoder_only {
+        if a.decoder_only && !tr.decoder_only() {
             bail!("{} trains the whole tokenizer, not only its decoder: resume it without --decoder-only", ckpt.display());
         }
         if let Some(n) = a.schedule_steps {
@@ -124,7 +124,7 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         a.preset,
         tr.parameter_count(),
         cfg.temporal,
-        if tr.train_config().decoder_only { ", decoder only" } else { "" },
+        if tr.decoder_only() { ", decoder only" } else { "" },
         tr.steps_done(),
         total,
         a.batch,

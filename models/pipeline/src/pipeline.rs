@@ -210,7 +210,8 @@ impl Pipeline {
         let poses = PoseTokenizer::new(PoseTokenizerConfig::default())?;
         check_compatible(tokenizer.config(), world.config(), &poses, Some((tok_path, world_path)))?;
         let (tok_sha, world_sha) = (file_sha256(tok_path)?, file_sha256(world_path)?);
-        let codes_sha = codes_sha256(tok_path)?;
+        // As `codes_sha256`, without hashing the file a second time.
+        let codes_sha = dw_tokenizer::read_codes_of(tok_path)?.unwrap_or_else(|| tok_sha.clone());
         if let Some(want) = meta.tokenizer_sha256.as_deref().filter(|w| *w != codes_sha) {
             let fine_tune = match codes_sha != tok_sha {
                 true => format!(", a decoder fine-tune of {}", short(&codes_sha)),

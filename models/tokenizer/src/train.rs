@@ -54,11 +54,6 @@ pub struct TrainConfig {
     pub dead_fraction: f64,
     /// Seed of the initial weights and of the restart sampling.
     pub seed: u64,
-    /// Train the decoding path only ([`VideoTokenizer::is_decoding_path`]) on the codes
-    /// of a frozen encoder and codebook, without restarts: every frame keeps its codes, so
-    /// world models trained on them still read the result. Set by [`Trainer::freeze_codes`].
-    #[serde(default)]
-    pub decoder_only: bool,
 }
 
 impl Default for TrainConfig {
@@ -79,7 +74,6 @@ impl Default for TrainConfig {
             usage_decay: 0.98,
             dead_fraction: 0.03,
             seed: 0,
-            decoder_only: false,
         }
     }
 }
@@ -240,15 +234,20 @@ impl Trainer {
 
     /// Turns this into a decoder fine-tune of the tokenizer whose file hash is `codes_of`
     /// (the weights loaded by [`warm_start`](Self::warm_start)): from now on only the
-    /// decoding path trains, no code restarts, and exports name `codes_of` as the tokenizer
-    /// whose codes they share, after checking that the encoder and codebook did not move.
+    /// decoding path ([`VideoTokenizer::is_decoding_path`]) trains, with no code restarts,
+    /// so every frame keeps its codes; exports name `codes_of` as the tokenizer whose codes
+    /// they share, after checking that the encoder and codebook did not move.
     pub fn freeze_codes(&mut self, codes_of: &str) -> Result<()> {
-        if self.frozen.is_some() {
-            bail!("the codes are frozen already (those of tokenizer {})", self.frozen.as_ref().map_or("", |f| &f.codes_of));
+        if let Some(f) = &self.frozen {
+            bail!("the codes are frozen already (those of tokenizer {})", f.codes_of);
         }
-        self.train.decoder_only = true;
         self.frozen = Some(FrozenCodes { codes_of: codes_of.to_string(), digest: self.frozen_digest()? });
         Ok(())
+    }
+
+    /// Whether only the decoding path trains ([`freeze_codes`](Self::freeze_codes)).
+    pub fn decoder_only(&self) -> bool {
+        self.frozen.is_some()
     }
 
     /// The tokenizer whose codes this one shares (a decoder fine-tune), if any.
@@ -269,7 +268,7 @@ impl Trainer {
                 h.update(v.to_le_bytes());
             }
         }
-        Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+        Ok(format!("{:x}", h.finalize()))
     }
 
     /// The parent's hash for an export, once the frozen weights are checked unchanged.
@@ -337,7 +336,7 @@ impl Trainer {
     /// One optimisation step on frames (B, T, 3, H, W) in [-1, 1].
     pub fn step(&mut self, frames: &Tensor) -> Result<StepStats> {
         let start = Instant::now();
-        let out = match self.train.decoder_only {
+        let out = match self.decoder_only() {
             true => self.model.forward_train_decoder(frames)?,
             false => self.model.forward_train(frames)?,
         };
@@ -362,7 +361,7 @@ impl Trainer {
         self.track_usage(&usage, frames.dims()[0] * frames.dims()[1]);
         let restart_window = (self.train.total_steps as f64 * self.train.restart_until) as usize;
         let restarted = match self.train.restart_every > 0
-            && !self.train.decoder_only
+            && !self.decoder_only()
             && self.step % self.train.restart_every == 0
             && self.step <= restart_window
         {
@@ -631,7 +630,7 @@ mod tests {
         let ckpt = dir.join("ckpt");
         b.save(&ckpt)?;
         let c = Trainer::resume(&ckpt, &Device::Cpu)?;
-        assert_eq!((c.codes_of(), c.train_config().decoder_only), (Some(parent_sha.as_str()), true));
+        assert_eq!((c.codes_of(), c.decoder_only()), (Some(parent_sha.as_str()), true));
         let child = dir.join("child.safetensors");
         c.export(&child, DType::F16)?;
         assert_eq!(checkpoint::read_codes_of(&child)?, Some(parent_sha.clone()));
