@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Trains every shipped model on the bundled world, or resumes each stage where it stopped:
-# dataset -> tokenizer -> token cache -> motion estimator -> world model. Run it
-# again after an interruption; finished stages are skipped. On a 2-core machine:
+# dataset -> tokenizer (then its decoder fine-tune) -> token cache -> motion estimator ->
+# world model. Run it again after an interruption; finished stages are skipped. On a
+# 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
 # Then ship the f16 exports into models/weights/ with their manifest.json entries
-# (`scripts/ship.py world` for the world model).
+# (`scripts/ship.py world` for the world model; runs/tok-dec's export is the decoder
+# fine-tune of runs/tok-small's, see models/candidates/README.md).
 # On a fresh machine (no runs/ folder) each stage warm-starts from the shipped weights at
 # the step the manifest records, so a run split across machines still adds up.
 set -euo pipefail
@@ -13,6 +15,7 @@ BIN=${BIN:-target/release/drivingworld}
 DATA=${DATA:-data/world-v1}
 RUNS=${RUNS:-runs}
 TOKENIZER_STEPS=${TOKENIZER_STEPS:-3200}
+DECODER_STEPS=${DECODER_STEPS:-3000}
 WORLD_STEPS=${WORLD_STEPS:-3000}
 # The world model draws windows uniformly until here, then weighted to turns (--turn-weight 2).
 WORLD_TURNS_FROM=${WORLD_TURNS_FROM:-2226}
@@ -52,6 +55,14 @@ elif [ ! -f "$TOK" ]; then
     warm=()
     [ -n "$step" ] && warm=(--init-from models/weights/tokenizer.safetensors --init-step "$step")
     "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-small" --steps "$TOKENIZER_STEPS" --resume "${warm[@]}"
+fi
+
+# Then its decoder is fine-tuned on the frozen codes (models/candidates/tokenizer-decoder):
+# the codes, and so everything below, stay the same, so nothing downstream waits for it.
+DEC="$RUNS/tok-dec/tokenizer-f16.safetensors"
+if [ "$TOK" != models/weights/tokenizer.safetensors ] && [ ! -f "$DEC" ]; then
+    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps "$DECODER_STEPS" --lr 3e-4 \
+        --init-from "$TOK" --init-step 0 --decoder-only --resume
 fi
 
 # Re-encode when the cache is missing or was made by another tokenizer.

@@ -78,11 +78,13 @@ fn a_world_model_file_finds_the_tokenizer_it_names() {
     let trainer = dw_worldmodel::Trainer::<dw_worldmodel::DrivingWorld>::new(&cfg, Default::default(), &candle_core::Device::Cpu).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let (on_per_frame, on_unknown) = (dir.path().join("a.safetensors"), dir.path().join("b.safetensors"));
-    let sha = dw_pipeline::file_sha256(&per_frame).unwrap();
-    trainer.export_f16(&on_per_frame, Some(&sha)).unwrap();
+    // A world model names the codes it learned: a decoder fine-tune's are its parent's.
+    let codes = dw_pipeline::codes_sha256(&per_frame).unwrap();
+    trainer.export_f16(&on_per_frame, Some(&codes)).unwrap();
     trainer.export_f16(&on_unknown, Some(&"0".repeat(64))).unwrap();
     let p = drivingworld::load_checkpoint(&on_per_frame).unwrap();
-    assert_eq!(p.info().tokenizer_sha256.as_deref(), Some(sha.as_str()));
+    assert_eq!(p.info().codes_sha256.as_deref(), Some(codes.as_str()));
+    assert_eq!(p.info().tokenizer_sha256, Some(dw_pipeline::file_sha256(&per_frame).unwrap()), "the shipped per-frame file itself");
     assert!(!p.tokenizer().config().temporal, "the per-frame tokenizer");
     let e = format!("{:#}", drivingworld::load_checkpoint(&on_unknown).unwrap_err());
     assert!(e.contains("was trained on the codes of tokenizer 000000000000, which is not shipped"), "{e}");
