@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Trains every shipped model on the bundled world, or resumes each stage where it stopped:
-# dataset -> tokenizer (then its decoder fine-tune) -> token cache -> motion estimator ->
-# world model. Run it again after an interruption; finished stages are skipped. On a
-# 2-core machine:
+# dataset -> tokenizer -> token cache -> motion estimator -> world model -> the
+# tokenizer's decoder fine-tune. Run it again after an interruption; finished stages are
+# skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
 # Then ship the f16 exports into models/weights/ with their manifest.json entries
 # (`scripts/ship.py world` for the world model; runs/tok-dec's export is the decoder
@@ -57,14 +57,6 @@ elif [ ! -f "$TOK" ]; then
     "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-small" --steps "$TOKENIZER_STEPS" --resume "${warm[@]}"
 fi
 
-# Then its decoder is fine-tuned on the frozen codes (models/candidates/tokenizer-decoder):
-# the codes, and so everything below, stay the same, so nothing downstream waits for it.
-DEC="$RUNS/tok-dec/tokenizer-f16.safetensors"
-if [ "$TOK" != models/weights/tokenizer.safetensors ] && [ ! -f "$DEC" ]; then
-    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps "$DECODER_STEPS" --lr 3e-4 \
-        --init-from "$TOK" --init-step 0 --decoder-only --resume
-fi
-
 # Re-encode when the cache is missing or was made by another tokenizer.
 TOKENS="$DATA-tokens"
 want=$(codes_sha256 "$TOK")
@@ -91,5 +83,14 @@ if [ ! -f "$RUNS/world-small/world-f16.safetensors" ] && ! { [ -n "$wstep" ] && 
     # Both calls carry the warm start: the second needs it when the first had nothing to train.
     "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume --until "$WORLD_TURNS_FROM" "${warm[@]}"
     "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume --turn-weight 2 "${warm[@]}"
+fi
+
+# Last, the tokenizer's decoder is fine-tuned on its frozen codes
+# (models/candidates/tokenizer-decoder): the codes stay the same, so the stages above,
+# which read only codes, did not wait for it.
+DEC="$RUNS/tok-dec/tokenizer-f16.safetensors"
+if [ "$TOK" != models/weights/tokenizer.safetensors ] && [ ! -f "$DEC" ]; then
+    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps "$DECODER_STEPS" --lr 3e-4 \
+        --init-from "$TOK" --init-step 0 --decoder-only --resume
 fi
 echo "all stages done"

@@ -150,9 +150,15 @@ pub fn file_sha256(path: &Path) -> Result<String> {
 /// ([`dw_tokenizer::read_codes_of`]), else the file's own SHA-256. Two tokenizers with the
 /// same value encode every frame to the same codes.
 pub fn codes_sha256(tokenizer: &Path) -> Result<String> {
+    codes_owner(tokenizer, || file_sha256(tokenizer))
+}
+
+/// [`codes_sha256`] with the file's own hash supplied by the caller (asked for only when
+/// the file names no parent), for callers that have hashed the file already.
+fn codes_owner(tokenizer: &Path, own_sha256: impl FnOnce() -> Result<String>) -> Result<String> {
     match dw_tokenizer::read_codes_of(tokenizer)? {
         Some(parent) => Ok(parent),
-        None => file_sha256(tokenizer),
+        None => own_sha256(),
     }
 }
 
@@ -210,8 +216,7 @@ impl Pipeline {
         let poses = PoseTokenizer::new(PoseTokenizerConfig::default())?;
         check_compatible(tokenizer.config(), world.config(), &poses, Some((tok_path, world_path)))?;
         let (tok_sha, world_sha) = (file_sha256(tok_path)?, file_sha256(world_path)?);
-        // As `codes_sha256`, without hashing the file a second time.
-        let codes_sha = dw_tokenizer::read_codes_of(tok_path)?.unwrap_or_else(|| tok_sha.clone());
+        let codes_sha = codes_owner(tok_path, || Ok(tok_sha.clone()))?;
         if let Some(want) = meta.tokenizer_sha256.as_deref().filter(|w| *w != codes_sha) {
             let fine_tune = match codes_sha != tok_sha {
                 true => format!(", a decoder fine-tune of {}", short(&codes_sha)),
