@@ -378,6 +378,11 @@ pub struct EvalAllArgs {
     /// and `<!-- eval all: end -->` is replaced with the report's summary table.
     #[arg(long)]
     pub readme: Option<PathBuf>,
+    /// Measure every section again. By default a section kept in OUT/sections by an earlier
+    /// run of the same build on the same weights, data and arguments is read back, so a
+    /// stopped report resumes where it stopped.
+    #[arg(long)]
+    pub fresh: bool,
     /// Also print the whole report as JSON.
     #[arg(long)]
     pub json: bool,

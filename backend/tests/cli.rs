@@ -586,6 +586,23 @@ fn eval_all_quick_writes_every_table() {
     let first = |name: &str| series[name][0]["share"].as_f64().unwrap();
     assert!(first("with BA (as trained)") > first("without BA (switched at inference)"), "{series:?}");
 
+    // A rerun reads back the sections kept by this one (a full report may span several
+    // sittings), with the same numbers and commands; other arguments measure them again.
+    let first = r;
+    let o = run(&["--sections", "tokenizer,motion"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("[tokenizer] kept from an earlier run") && stderr(&o).contains("[motion] kept from an earlier run"), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!((&r["tokenizer"], &r["motion"]), (&first["tokenizer"], &first["motion"]));
+    assert_eq!(r["kept_sections"], serde_json::json!(["tokenizer", "motion"]));
+    assert!(r["commands"].as_array().unwrap().iter().any(|c| c.as_str().unwrap().starts_with("drivingworld eval tokenizer")), "{r}");
+    assert!(std::fs::read_to_string(out.join("README.md")).unwrap().contains("Finished over several runs: tokenizer, motion"));
+    let o = run(&["--sections", "motion", "--seed", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("measured with other arguments") && stderr(&o).contains("[motion] the estimator's own accuracy"), "{}", stderr(&o));
+    let o = run(&["--sections", "motion", "--seed", "1", "--fresh"]);
+    assert!(o.status.success() && stderr(&o).contains("[motion] the estimator's own accuracy"), "{}", stderr(&o));
+
     let o = run(&["--variant", "broken"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("--variant `broken`: expected NAME=PATH"), "{}", stderr(&o));

@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor, D};
 use image::{Rgb, RgbImage};
 use dw_tokenizer::{load_with_stored_config, psnr, ssim, CodeUsage, VideoTokenizer};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -32,7 +32,7 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
 }
 
 /// The quality of one tokenizer on the evaluated windows.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 pub struct TokenizerQuality {
     pub checkpoint: PathBuf,
     pub temporal: bool,

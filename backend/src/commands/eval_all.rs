@@ -19,6 +19,8 @@
 //! Sections whose inputs are missing (no per-frame tokenizer, no variants) say so in the
 //! report instead of being left out silently.
 
+mod kept;
+
 use super::eval::{quality, TokenizerQuality};
 use super::bench::{measure_stream_fresh, StreamReport};
 use super::eval_world::{evaluate, PathReport, WorldReport, FVD_HORIZONS};
@@ -32,13 +34,14 @@ use dw_motion::{MotionAccuracy, MotionNet};
 use dw_pipeline::{Pipeline, PipelineSource};
 use dw_worldmodel::dilution::{drivingworld_pose_share, gpt2_pose_share, PoseShare};
 use dw_worldmodel::{cost, Gpt2Baseline};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// Sizes of the quick (CI smoke) and full runs.
+#[derive(Debug)]
 struct Plan {
     tokenizer_clips: usize,
     tokenizer_frames: usize,
@@ -68,7 +71,7 @@ impl Plan {
     }
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct ComputeRow {
     context: usize,
     ours_gflop: f64,
@@ -81,7 +84,7 @@ struct ComputeRow {
     gpt2_measured_cache_mb: f64,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct DilutionTable {
     /// Series name -> one share per layer.
     series: BTreeMap<String, Vec<PoseShare>>,
@@ -90,7 +93,7 @@ struct DilutionTable {
 }
 
 /// One window of the long rollouts against the true drive.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct DriftWindow {
     /// First and last future frame of the window (1-based).
     first: usize,
@@ -102,7 +105,7 @@ struct DriftWindow {
 
 /// Table 3: FVD by horizon of each world model's rollouts along new drives of the data
 /// policy, against the true drives.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct AblationTable {
     clips: usize,
     context_frames: usize,
@@ -111,7 +114,7 @@ struct AblationTable {
     rows: BTreeMap<String, BTreeMap<String, f64>>,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct DriftReport {
     clips: usize,
     context_frames: usize,
@@ -121,7 +124,7 @@ struct DriftReport {
 
 /// The estimator that reads path following from video, scored on test clips against
 /// their logged poses.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct MotionSection {
     clips: usize,
     /// On the rendered frames.
@@ -138,8 +141,13 @@ struct AllReport {
     /// The weights under test, so a committed report can be checked against the shipped files.
     world_sha256: Option<String>,
     tokenizer_sha256: Option<String>,
+    /// SHA-256 of the drivingworld executable that measured it.
+    build_sha256: String,
     /// The sections run (`--sections`); the others are None.
     sections: Vec<String>,
+    /// Those read back from OUT/sections, measured by an earlier run of the same build on
+    /// the same inputs (a report finished over several runs).
+    kept_sections: Vec<String>,
     tokenizer: Option<BTreeMap<String, TokenizerQuality>>,
     world: Option<WorldReport>,
     /// The curve-following paths again with pose guidance [`GUIDANCE`] (controllability
@@ -368,6 +376,34 @@ fn test_tokens(p: &Pipeline, data: &Path, clips: usize) -> Result<candle_core::T
     dw_worldmodel::tokens::tokens_from_frames(p.world_config(), &rows, &Device::Cpu)
 }
 
+/// The weights and data this run reads, by name: what a kept section is checked against
+/// besides the build and the arguments. The dataset is named by its manifest, from which
+/// its clips are generated.
+fn inputs(a: &EvalAllArgs, pipe: &Pipeline, variants: &[(String, PathBuf, Pipeline)]) -> Result<BTreeMap<String, String>> {
+    let mut inputs = BTreeMap::new();
+    inputs.insert(WORLD.to_string(), pipe.info().hash.clone());
+    let files = [(TABLE1, table1_tokenizer(a, pipe)), (PER_FRAME, a.per_frame_tokenizer.clone()), (GPT2, a.gpt2.clone()), (MOTION, Some(a.motion.clone()))];
+    for (name, file) in files {
+        if let Some(f) = file.filter(|f| f.is_file()) {
+            inputs.insert(name.to_string(), kept::file_sha256(&f)?);
+        }
+    }
+    for (name, _, p) in variants {
+        inputs.insert(format!("{VARIANT} {name}"), p.info().hash.clone());
+    }
+    inputs.insert(DATASET.to_string(), kept::file_sha256(&a.data.join(dw_data::format::MANIFEST_FILE))?);
+    Ok(inputs)
+}
+
+/// Names of the inputs, for the sections to say which they read.
+const WORLD: &str = "world model";
+const TABLE1: &str = "Table 1 tokenizer";
+const PER_FRAME: &str = "per-frame tokenizer";
+const GPT2: &str = "GPT-2 baseline";
+const MOTION: &str = "motion estimator";
+const VARIANT: &str = "variant";
+const DATASET: &str = "dataset";
+
 /// The report's sections, in order (`--sections` picks some).
 pub const SECTIONS: [&str; 7] = ["tokenizer", "world", "ablation", "compute", "dilution", "drift", "motion"];
 
@@ -417,28 +453,29 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         ..a
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let args = format!("{plan:?}, quick {}, seed {}, distribution {}", a.quick, a.seed, a.distribution);
+    let mut kept = kept::Kept::new(&a.out, kept::build_sha256()?, args, inputs(&a, &pipe, &variants)?, a.fresh)?;
 
     let tokenizer = match on("tokenizer") {
-        true => {
+        true => Some(kept.section("tokenizer", &[TABLE1, PER_FRAME, DATASET], &mut commands, |c| {
             eprintln!("[tokenizer] reconstruction quality");
-            Some(tokenizer_table(&a, &plan, &pipe, &mut commands)?)
-        }
+            tokenizer_table(&a, &plan, &pipe, c)
+        })?),
         false => None,
     };
+    let ck = a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()));
     let world = match on("world") {
-        true => {
+        true => Some(kept.section("world", &[WORLD, MOTION, DATASET], &mut commands, |c| {
             eprintln!("[world] controllability, path following, planning");
-            let ck = a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()));
-            commands.push(format!("drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --distribution {} --json", a.data.display(), plan.world_clips, plan.world_frames, a.seed, a.distribution));
-            Some(evaluate(&world_args(&a, &plan))?)
-        }
+            c.push(format!("drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --distribution {} --json", a.data.display(), plan.world_clips, plan.world_frames, a.seed, a.distribution));
+            evaluate(&world_args(&a, &plan))
+        })?),
         false => None,
     };
     let world_guided = match on("world") {
-        true => {
+        true => Some(kept.section("world_guided", &[WORLD, MOTION, DATASET], &mut commands, |c| {
             eprintln!("[world] path following with pose guidance {GUIDANCE}");
-            let ck = a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()));
-            commands.push(format!(
+            c.push(format!(
                 "drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --paths {GUIDED_PATHS} --guidance {GUIDANCE} --planning false --distribution false --json",
                 a.data.display(),
                 plan.world_clips,
@@ -446,15 +483,15 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
                 a.seed
             ));
             let args = EvalWorldArgs { paths: GUIDED_PATHS.into(), guidance: GUIDANCE, planning: false, distribution: false, ..world_args(&a, &plan) };
-            Some(evaluate(&args)?)
-        }
+            evaluate(&args)
+        })?),
         false => None,
     };
     let ablation = match on("ablation") {
-        true => {
+        true => Some(kept.section("ablation", &[WORLD, VARIANT, DATASET], &mut commands, |_| {
             eprintln!("[ablation] FVD by horizon along new drives, per variant");
-            Some(ablation_table(&a, &plan, &pipe, &variants)?)
-        }
+            ablation_table(&a, &plan, &pipe, &variants)
+        })?),
         false => None,
     };
     // Speed depends on the architecture, not the weights: without a trained model (the tiny
@@ -467,39 +504,41 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     };
     let (compute, stream) = match on("compute") {
         true => {
-            eprintln!("[compute] per frame against context length, and the explorer's stream");
-            commands.push(format!("drivingworld bench --what stream{} --json", a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()))));
-            (Some(compute_table(&cfg, a.quick, plan.sweep_frames)?), Some(measure_stream_fresh(a.checkpoint.as_deref())?))
+            let (compute, stream) = kept.section("compute", &[WORLD], &mut commands, |c| {
+                eprintln!("[compute] per frame against context length, and the explorer's stream");
+                c.push(format!("drivingworld bench --what stream{ck} --json"));
+                Ok((compute_table(&cfg, a.quick, plan.sweep_frames)?, measure_stream_fresh(a.checkpoint.as_deref())?))
+            })?;
+            (Some(compute), Some(stream))
         }
         false => (None, None),
     };
     let dilution = match on("dilution") {
-        true => {
+        true => Some(kept.section("dilution", &[WORLD, VARIANT, GPT2, DATASET], &mut commands, |_| {
             eprintln!("[dilution] pose-token share of attention");
-            Some(dilution_table(&a, &plan, &pipe, &variants)?)
-        }
+            dilution_table(&a, &plan, &pipe, &variants)
+        })?),
         false => None,
     };
     let drift = match on("drift") {
-        true => {
+        true => Some(kept.section("drift", &[WORLD, DATASET], &mut commands, |_| {
             eprintln!("[drift] long rollouts");
-            Some(drift(&a, &plan)?)
-        }
+            drift(&a, &plan)
+        })?),
         false => None,
     };
-
     let motion = match on("motion") {
-        true => {
+        true => Some(kept.section("motion", &[WORLD, MOTION, DATASET], &mut commands, |c| {
             eprintln!("[motion] the estimator's own accuracy");
             // The tokenized row is `eval motion --tokens` on a token cache of this tokenizer.
-            commands.push(format!("drivingworld eval motion --weights {} --data {} --clips {} --json  # add --tokens CACHE --tokenizer FILE for the tokenized row", a.motion.display(), a.data.display(), plan.motion_clips));
-            Some(motion_table(&a, &plan, &pipe)?)
-        }
+            c.push(format!("drivingworld eval motion --weights {} --data {} --clips {} --json  # add --tokens CACHE --tokenizer FILE for the tokenized row", a.motion.display(), a.data.display(), plan.motion_clips));
+            motion_table(&a, &plan, &pipe)
+        })?),
         false => None,
     };
-
     let (world_sha256, tokenizer_sha256) = (pipe.info().world_sha256.clone(), pipe.info().tokenizer_sha256.clone());
-    let report = AllReport { quick: a.quick, model: model_name, world_sha256, tokenizer_sha256, sections, tokenizer, world, world_guided, ablation, compute, compute_config, stream, dilution, drift, motion, commands };
+    let (build_sha256, kept_sections) = (kept.build().to_string(), kept.reused.clone());
+    let report = AllReport { quick: a.quick, model: model_name, world_sha256, tokenizer_sha256, build_sha256, sections, kept_sections, tokenizer, world, world_guided, ablation, compute, compute_config, stream, dilution, drift, motion, commands };
     std::fs::write(a.out.join("results.json"), serde_json::to_string_pretty(&report)?)?;
     write_plots(&report, &a.out)?;
     std::fs::write(a.out.join("README.md"), markdown(&report))?;
@@ -566,6 +605,18 @@ fn reproduce(a: &EvalAllArgs) -> String {
     c
 }
 
+/// Table 1's temporal tokenizer file: `--tokenizer`, else the checkpoint's, else the
+/// shipped one (None: the tiny pipeline's random one).
+fn table1_tokenizer(a: &EvalAllArgs, pipe: &Pipeline) -> Option<PathBuf> {
+    let shipped = crate::server::default_weights_dir().join(dw_pipeline::TOKENIZER_FILE);
+    let own = match &pipe.info().source {
+        PipelineSource::Folder { dir } => Some(dir.join(dw_pipeline::TOKENIZER_FILE)),
+        PipelineSource::Files { tokenizer, .. } => Some(tokenizer.clone()),
+        PipelineSource::TinyRandom { .. } => None,
+    };
+    a.tokenizer.clone().or(own).or_else(|| shipped.is_file().then_some(shipped))
+}
+
 /// Table 1: the temporal tokenizer (`--tokenizer`, else the checkpoint's, else the shipped
 /// one, else the pipeline's) and the per-frame baseline when given.
 fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, commands: &mut Vec<String>) -> Result<BTreeMap<String, TokenizerQuality>> {
@@ -574,13 +625,7 @@ fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, commands: &mut
     let clips = plan.tokenizer_clips.min(split.len());
     let frames = (0..clips).map(|c| split.clip_len(c)).collect::<Result<Vec<_>, _>>()?.into_iter().min().unwrap_or(0).min(plan.tokenizer_frames);
     ensure!(frames >= 2, "{}: test clips are too short for the tokenizer table", a.data.display());
-    let shipped = crate::server::default_weights_dir().join(dw_pipeline::TOKENIZER_FILE);
-    let own = match &pipe.info().source {
-        PipelineSource::Folder { dir } => Some(dir.join(dw_pipeline::TOKENIZER_FILE)),
-        PipelineSource::Files { tokenizer, .. } => Some(tokenizer.clone()),
-        PipelineSource::TinyRandom { .. } => None,
-    };
-    let file = a.tokenizer.clone().or(own).or_else(|| shipped.is_file().then_some(shipped));
+    let file = table1_tokenizer(a, pipe);
     let loaded = match &file {
         Some(f) => Some(dw_tokenizer::load_with_stored_config(f, &Device::Cpu).with_context(|| format!("tokenizer {}", f.display()))?),
         None => None,
@@ -805,6 +850,9 @@ fn markdown(r: &AllReport) -> String {
         _ => String::new(),
     };
     let _ = writeln!(s, "Model: `{}`{hashes}{}. Regenerate with:\n\n```\n{}\n```\n", r.model, if r.quick { " (**quick mode: few clips, smoke-test numbers only**)" } else { "" }, r.commands[0]);
+    if !r.kept_sections.is_empty() {
+        let _ = writeln!(s, "Finished over several runs: {} measured by an earlier run of the same build (sha256 `{}`) on the same weights, data and arguments, kept in `{}/`.\n", r.kept_sections.join(", "), &r.build_sha256[..12.min(r.build_sha256.len())], kept::KEPT_DIR);
+    }
     if r.commands.len() > 1 {
         let _ = writeln!(s, "Parts on their own:\n\n```\n{}\n```\n", r.commands[1..].join("\n"));
     }

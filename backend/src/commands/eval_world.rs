@@ -28,7 +28,7 @@ use dw_data::clip::wrap_angle;
 use dw_data::Pose;
 use dw_motion::MotionNet;
 use image::RgbImage;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
@@ -67,7 +67,7 @@ impl Curve {
 }
 
 /// Controllability and path following of one path kind.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 pub struct PathReport {
     pub rollouts: usize,
     /// Mean PSNR (dB) of generated vs true frames over all horizons.
@@ -104,7 +104,7 @@ pub struct PathReport {
 
 /// Teacher-forced NLL of this path's true future frames after the context, in nats per
 /// image token, with this path's pose tokens and with each other path's.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 pub struct PoseLikelihood {
     /// Future frames scored per context (what the model's window leaves after it, and at
     /// most the shortest path's future): the fewest in any context.
@@ -117,7 +117,7 @@ pub struct PoseLikelihood {
     pub own_preferred: Option<f64>,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 pub struct PlanningReport {
     pub rollouts: usize,
     /// L2 of predicted to logged poses, metres, at 1/2/3 s.
@@ -128,7 +128,7 @@ pub struct PlanningReport {
     pub logged_collision_rate: f64,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 pub struct WorldReport {
     pub generator: String,
     pub checkpoint: Option<String>,
