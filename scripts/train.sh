@@ -33,18 +33,6 @@ json_field() {
 }
 MANIFEST=models/weights/manifest.json
 
-# Whose codes a tokenizer makes: the parent a decoder fine-tune names in its metadata,
-# else the file's own hash (what token caches and world models are paired by).
-codes_sha256() {
-    python3 - "$1" <<'PY'
-import hashlib, json, struct, sys
-raw = open(sys.argv[1], "rb").read()
-n = struct.unpack("<Q", raw[:8])[0]
-meta = json.loads(raw[8:8 + n]).get("__metadata__", {})
-print(meta.get("dw_tokenizer_codes_of") or hashlib.sha256(raw).hexdigest())
-PY
-}
-
 # Without its checkpoint (a fresh machine), the tokenizer continues from the shipped
 # weights at the step they reached.
 TOK="$RUNS/tok-small/tokenizer-f16.safetensors"
@@ -59,7 +47,9 @@ fi
 
 # Re-encode when the cache is missing or was made by another tokenizer.
 TOKENS="$DATA-tokens"
-want=$(codes_sha256 "$TOK")
+# Whose codes a tokenizer makes (a decoder fine-tune makes its parent's): what token caches
+# and world models are paired by.
+want=$("$BIN" weights --field codes_sha256 "$TOK")
 have=$(json_field "$TOKENS/tokens.json" "['tokenizer_sha256']")
 [ "$want" = "$have" ] || "$BIN" data tokenize --data "$DATA" --tokenizer "$TOK" --out "$TOKENS"
 

@@ -31,6 +31,23 @@ pub enum Command {
     Serve(crate::server::ServeArgs),
     /// Generate a video with the world model from a bundled-world context along a path.
     Generate(GenerateArgs),
+    /// What weights files are: kind, the hashes that pair them (tokenizer codes, the codes a
+    /// world model learned), training steps, parameters.
+    Weights(WeightsArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct WeightsArgs {
+    /// Safetensors files (tokenizer, world model, GPT-2 baseline, motion estimator).
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// Print only this field of each file, one per line (for scripts): kind, sha256,
+    /// codes_sha256, temporal, tokenizer_sha256, step, parameters.
+    #[arg(long)]
+    pub field: Option<String>,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

@@ -27,7 +27,7 @@ fn every_subcommand_has_help() {
     for args in [&["--help"][..], &["sim", "render", "--help"], &["sim", "bev", "--help"], &["data", "make", "--help"], &["data", "inspect", "--help"], &["bench", "--help"],
         &["data", "tokenize", "--help"], &["train", "tokenizer", "--help"], &["train", "world", "--help"], &["train", "motion", "--help"],
         &["eval", "tokenizer", "--help"], &["eval", "world", "--help"], &["eval", "motion", "--help"], &["eval", "setup", "--help"], &["eval", "all", "--help"],
-        &["generate", "--help"], &["serve", "--help"]] {
+        &["generate", "--help"], &["serve", "--help"], &["weights", "--help"]] {
         let o = dw(args);
         assert!(o.status.success(), "{args:?}: {}", stderr(&o));
         assert!(String::from_utf8_lossy(&o.stdout).contains("Usage"), "{args:?}");
@@ -589,6 +589,7 @@ fn eval_all_quick_writes_every_table() {
     // A rerun reads back the sections kept by this one (a full report may span several
     // sittings), with the same numbers and commands; other arguments measure them again.
     let first = r;
+    std::fs::remove_file(out.join("tokenizer_temporal.png")).unwrap();
     let o = run(&["--sections", "tokenizer,motion"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("[tokenizer] kept from an earlier run") && stderr(&o).contains("[motion] kept from an earlier run"), "{}", stderr(&o));
@@ -597,9 +598,12 @@ fn eval_all_quick_writes_every_table() {
     assert_eq!(r["kept_sections"], serde_json::json!(["tokenizer", "motion"]));
     assert!(r["commands"].as_array().unwrap().iter().any(|c| c.as_str().unwrap().starts_with("drivingworld eval tokenizer")), "{r}");
     assert!(std::fs::read_to_string(out.join("README.md")).unwrap().contains("Finished over several runs: tokenizer, motion"));
-    let o = run(&["--sections", "motion", "--seed", "1"]);
+    assert!(image::open(out.join("tokenizer_temporal.png")).is_ok(), "a kept section brings back the files it wrote");
+    // Another seed: the long rollouts sample again; the estimator's accuracy reads no seed.
+    let o = run(&["--sections", "motion,drift", "--seed", "1"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stderr(&o).contains("measured with other arguments") && stderr(&o).contains("[motion] the estimator's own accuracy"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("measured with another seed") && stderr(&o).contains("[drift] long rollouts"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("[motion] kept from an earlier run"), "{}", stderr(&o));
     let o = run(&["--sections", "motion", "--seed", "1", "--fresh"]);
     assert!(o.status.success() && stderr(&o).contains("[motion] the estimator's own accuracy"), "{}", stderr(&o));
 
@@ -763,4 +767,42 @@ fn eval_world_reports_controllability_path_following_and_planning() {
         (args("straight", "4", "test", "/nonexistent/m.safetensors"), "/nonexistent/m.safetensors"),
     ];
     assert_fails_with(bad.iter().map(|(a, n)| (a.iter().map(String::as_str).collect(), *n)).collect());
+}
+
+/// `weights` names what a file is and the hashes that pair files: the shipped world model
+/// learned the codes the shipped tokenizer makes, and each hash is the manifest's.
+#[test]
+fn weights_names_each_file_and_the_hashes_that_pair_them() {
+    let w = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights");
+    let (tok, world, motion) = (format!("{w}/tokenizer.safetensors"), format!("{w}/world.safetensors"), format!("{w}/motion.safetensors"));
+    let o = dw(&["weights", &tok, &world, &motion, "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let kinds: Vec<&str> = v.as_array().unwrap().iter().map(|i| i["kind"].as_str().unwrap()).collect();
+    assert_eq!(kinds, ["tokenizer", "world", "motion"]);
+    assert_eq!(v[0]["temporal"], true);
+    assert_eq!(v[0]["codes_sha256"], v[1]["tokenizer_sha256"], "the world model reads the tokenizer's codes: {v}");
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(format!("{w}/manifest.json")).unwrap()).unwrap();
+    for (i, name) in ["tokenizer.safetensors", "world.safetensors", "motion.safetensors"].iter().enumerate() {
+        assert_eq!(v[i]["sha256"], manifest[name]["sha256"], "{name}");
+        assert!(v[i]["parameters"].as_u64().unwrap() > 1000, "{name}");
+    }
+    // One field per line, for scripts.
+    let o = dw(&["weights", "--field", "codes_sha256", &tok]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(String::from_utf8_lossy(&o.stdout).trim(), v[0]["codes_sha256"].as_str().unwrap());
+    let o = dw(&["weights", &world]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("trained on  the codes of tokenizer"), "{}", String::from_utf8_lossy(&o.stdout));
+
+    let dir = tempfile::tempdir().unwrap();
+    let cut = dir.path().join("cut.safetensors");
+    std::fs::write(&cut, &std::fs::read(&tok).unwrap()[..4000]).unwrap();
+    let readme = concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md");
+    assert_fails_with(vec![
+        (vec!["weights", cut.to_str().unwrap()], "is not a valid safetensors file"),
+        (vec!["weights", readme], "is not a valid safetensors file"),
+        (vec!["weights", "no/such.safetensors"], "cannot read no/such.safetensors"),
+        (vec!["weights", "--field", "colour", &tok], "unknown field `colour`"),
+        (vec!["weights", "--field", "step", &tok], "a tokenizer file has no step"),
+    ]);
 }

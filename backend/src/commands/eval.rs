@@ -162,17 +162,20 @@ fn montage(originals: &[RgbImage], recons: &[RgbImage]) -> RgbImage {
     out
 }
 
-/// Writes `DIR/PREFIXNAME.png`, the first clip's [`montage`] per variant.
-pub fn save_montages(dir: &Path, prefix: &str, variants: &BTreeMap<String, TokenizerQuality>) -> Result<()> {
+/// Writes `DIR/PREFIXNAME.png`, the first clip's [`montage`] per variant; returns the file names.
+pub fn save_montages(dir: &Path, prefix: &str, variants: &BTreeMap<String, TokenizerQuality>) -> Result<Vec<String>> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut written = Vec::new();
     for (name, q) in variants {
         if let Some((o, r)) = &q.first_clip {
-            let path = dir.join(format!("{prefix}{name}.png"));
+            let file = format!("{prefix}{name}.png");
+            let path = dir.join(&file);
             montage(o, r).save(&path).with_context(|| format!("cannot write {}", path.display()))?;
             eprintln!("wrote {} (originals, reconstructions, error x 4)", path.display());
+            written.push(file);
         }
     }
-    Ok(())
+    Ok(written)
 }
 
 fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {

@@ -41,7 +41,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// Sizes of the quick (CI smoke) and full runs.
-#[derive(Debug)]
 struct Plan {
     tokenizer_clips: usize,
     tokenizer_frames: usize,
@@ -146,7 +145,8 @@ struct AllReport {
     /// The sections run (`--sections`); the others are None.
     sections: Vec<String>,
     /// Those read back from OUT/sections, measured by an earlier run of the same build on
-    /// the same inputs (a report finished over several runs).
+    /// the same inputs (a report finished over several runs); `world_guided` is the guided
+    /// half of `world`.
     kept_sections: Vec<String>,
     tokenizer: Option<BTreeMap<String, TokenizerQuality>>,
     world: Option<WorldReport>,
@@ -376,33 +376,70 @@ fn test_tokens(p: &Pipeline, data: &Path, clips: usize) -> Result<candle_core::T
     dw_worldmodel::tokens::tokens_from_frames(p.world_config(), &rows, &Device::Cpu)
 }
 
-/// The weights and data this run reads, by name: what a kept section is checked against
-/// besides the build and the arguments. The dataset is named by its manifest, from which
-/// its clips are generated.
-fn inputs(a: &EvalAllArgs, pipe: &Pipeline, variants: &[(String, PathBuf, Pipeline)]) -> Result<BTreeMap<String, String>> {
-    let mut inputs = BTreeMap::new();
-    inputs.insert(WORLD.to_string(), pipe.info().hash.clone());
-    let files = [(TABLE1, table1_tokenizer(a, pipe)), (PER_FRAME, a.per_frame_tokenizer.clone()), (GPT2, a.gpt2.clone()), (MOTION, Some(a.motion.clone()))];
-    for (name, file) in files {
-        if let Some(f) = file.filter(|f| f.is_file()) {
-            inputs.insert(name.to_string(), kept::file_sha256(&f)?);
-        }
-    }
-    for (name, _, p) in variants {
-        inputs.insert(format!("{VARIANT} {name}"), p.info().hash.clone());
-    }
-    inputs.insert(DATASET.to_string(), kept::file_sha256(&a.data.join(dw_data::format::MANIFEST_FILE))?);
-    Ok(inputs)
-}
-
-/// Names of the inputs, for the sections to say which they read.
+/// Names of the inputs a kept section is checked against (see [`inputs`]).
 const WORLD: &str = "world model";
 const TABLE1: &str = "Table 1 tokenizer";
 const PER_FRAME: &str = "per-frame tokenizer";
 const GPT2: &str = "GPT-2 baseline";
 const MOTION: &str = "motion estimator";
+/// A group: `variant/NAME` per ablation variant.
 const VARIANT: &str = "variant";
 const DATASET: &str = "dataset";
+/// Cores and threads, which the timings depend on.
+const MACHINE: &str = "machine";
+
+/// SHA-256 and path of the files a pipeline was loaded from, read now.
+fn source_now(p: &Pipeline) -> Result<String> {
+    let files = match &p.info().source {
+        PipelineSource::Folder { dir } => [dir.join(dw_pipeline::WORLD_FILE), dir.join(dw_pipeline::TOKENIZER_FILE)],
+        PipelineSource::Files { tokenizer, world } => [world.clone(), tokenizer.clone()],
+        PipelineSource::TinyRandom { seed } => return Ok(format!("tiny random, seed {seed}")),
+    };
+    let [w, t] = files.map(|f| kept::file_sha256(&f).map(|h| format!("{h} ({})", f.display())));
+    Ok(format!("world {}, tokenizer {}", w?, t?))
+}
+
+/// Every input of this run by name, as read now: the weights and data (SHA-256 and path),
+/// the sizes, seed and switches, and the machine. The dataset is its manifest and the test
+/// split it reads. The metric networks are not here: their hashes are fixed in the build.
+fn inputs(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, PathBuf, Pipeline)]) -> Result<BTreeMap<String, String>> {
+    let mut m = BTreeMap::new();
+    m.insert(WORLD.to_string(), source_now(pipe)?);
+    for (name, file) in [(TABLE1, table1_tokenizer(a, pipe)), (PER_FRAME, a.per_frame_tokenizer.clone()), (GPT2, a.gpt2.clone()), (MOTION, Some(a.motion.clone()))] {
+        if let Some(f) = file.filter(|f| f.is_file()) {
+            m.insert(name.to_string(), format!("{} ({})", kept::file_sha256(&f)?, f.display()));
+        }
+    }
+    for (name, _, p) in variants {
+        m.insert(format!("{VARIANT}/{name}"), source_now(p)?);
+    }
+    let ds = dw_data::Dataset::open(&a.data)?;
+    let test = ds.manifest().split("test").map(|s| a.data.join(&s.file));
+    let test_sha = test.as_deref().map(kept::file_sha256).transpose()?.unwrap_or_else(|| "none".into());
+    let manifest_sha = kept::file_sha256(&a.data.join(dw_data::format::MANIFEST_FILE))?;
+    m.insert(DATASET.to_string(), format!("manifest {manifest_sha}, test split {test_sha} ({})", a.data.display()));
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let rayon = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset".into());
+    m.insert(MACHINE.to_string(), format!("{cores} cores, RAYON_NUM_THREADS {rayon}, {} matmul thread(s)", dw_worldmodel::bench::matmul_threads()));
+    let args = [
+        ("tokenizer clips", plan.tokenizer_clips.to_string()),
+        ("tokenizer frames", plan.tokenizer_frames.to_string()),
+        ("world clips", plan.world_clips.to_string()),
+        ("world frames", plan.world_frames.to_string()),
+        ("dilution clips", plan.dilution_clips.to_string()),
+        ("sweep frames", plan.sweep_frames.to_string()),
+        ("drift clips", plan.drift_clips.to_string()),
+        ("drift frames", plan.drift_frames.to_string()),
+        ("motion clips", plan.motion_clips.to_string()),
+        ("ablation clips", plan.ablation_clips.to_string()),
+        ("ablation frames", plan.ablation_frames.to_string()),
+        ("quick", a.quick.to_string()),
+        ("seed", a.seed.to_string()),
+        ("distribution", a.distribution.to_string()),
+    ];
+    m.extend(args.into_iter().map(|(k, v)| (k.to_string(), v)));
+    Ok(m)
+}
 
 /// The report's sections, in order (`--sections` picks some).
 pub const SECTIONS: [&str; 7] = ["tokenizer", "world", "ablation", "compute", "dilution", "drift", "motion"];
@@ -453,29 +490,28 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         ..a
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
-    let args = format!("{plan:?}, quick {}, seed {}, distribution {}", a.quick, a.seed, a.distribution);
-    let mut kept = kept::Kept::new(&a.out, kept::build_sha256()?, args, inputs(&a, &pipe, &variants)?, a.fresh)?;
+    let mut kept = kept::Kept::new(&a.out, kept::build_sha256()?, Box::new(|| inputs(&a, &plan, &pipe, &variants)), a.fresh)?;
 
     let tokenizer = match on("tokenizer") {
-        true => Some(kept.section("tokenizer", &[TABLE1, PER_FRAME, DATASET], &mut commands, |c| {
+        true => Some(kept.section("tokenizer", &[TABLE1, PER_FRAME, DATASET, "tokenizer clips", "tokenizer frames", "distribution"], &mut commands, |x| {
             eprintln!("[tokenizer] reconstruction quality");
-            tokenizer_table(&a, &plan, &pipe, c)
+            tokenizer_table(&a, &plan, &pipe, x)
         })?),
         false => None,
     };
     let ck = a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()));
     let world = match on("world") {
-        true => Some(kept.section("world", &[WORLD, MOTION, DATASET], &mut commands, |c| {
+        true => Some(kept.section("world", &[WORLD, MOTION, DATASET, "world clips", "world frames", "seed", "distribution"], &mut commands, |x| {
             eprintln!("[world] controllability, path following, planning");
-            c.push(format!("drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --distribution {} --json", a.data.display(), plan.world_clips, plan.world_frames, a.seed, a.distribution));
+            x.commands.push(format!("drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --distribution {} --json", a.data.display(), plan.world_clips, plan.world_frames, a.seed, a.distribution));
             evaluate(&world_args(&a, &plan))
         })?),
         false => None,
     };
     let world_guided = match on("world") {
-        true => Some(kept.section("world_guided", &[WORLD, MOTION, DATASET], &mut commands, |c| {
+        true => Some(kept.section("world_guided", &[WORLD, MOTION, DATASET, "world clips", "world frames", "seed"], &mut commands, |x| {
             eprintln!("[world] path following with pose guidance {GUIDANCE}");
-            c.push(format!(
+            x.commands.push(format!(
                 "drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --paths {GUIDED_PATHS} --guidance {GUIDANCE} --planning false --distribution false --json",
                 a.data.display(),
                 plan.world_clips,
@@ -488,50 +524,49 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         false => None,
     };
     let ablation = match on("ablation") {
-        true => Some(kept.section("ablation", &[WORLD, VARIANT, DATASET], &mut commands, |_| {
+        true => Some(kept.section("ablation", &[WORLD, VARIANT, DATASET, "ablation clips", "ablation frames", "seed", "distribution"], &mut commands, |_| {
             eprintln!("[ablation] FVD by horizon along new drives, per variant");
             ablation_table(&a, &plan, &pipe, &variants)
         })?),
         false => None,
     };
-    // Speed depends on the architecture, not the weights: without a trained model (the tiny
-    // fallback) the table is for the shipped default's architecture, `small`.
-    let (cfg, compute_config) = match model_dir {
-        Some(_) => (pipe.world_config().clone(), format!("the model under test ({} matmul thread(s))", dw_worldmodel::bench::matmul_threads())),
-        None => {
-            (dw_worldmodel::WorldModelConfig::small(), format!("the `small` preset ({} matmul thread(s); no trained world model yet, and speed does not depend on the weights)", dw_worldmodel::bench::matmul_threads()))
-        }
-    };
-    let (compute, stream) = match on("compute") {
+    let (compute, stream, compute_config) = match on("compute") {
         true => {
-            let (compute, stream) = kept.section("compute", &[WORLD], &mut commands, |c| {
+            let (compute, stream, config) = kept.section("compute", &[WORLD, MACHINE, "quick", "sweep frames"], &mut commands, |x| {
                 eprintln!("[compute] per frame against context length, and the explorer's stream");
-                c.push(format!("drivingworld bench --what stream{ck} --json"));
-                Ok((compute_table(&cfg, a.quick, plan.sweep_frames)?, measure_stream_fresh(a.checkpoint.as_deref())?))
+                x.commands.push(format!("drivingworld bench --what stream{ck} --json"));
+                let threads = dw_worldmodel::bench::matmul_threads();
+                // Speed depends on the architecture, not the weights: without a trained model
+                // (the tiny fallback) the table is for the shipped default's, `small`.
+                let (cfg, config) = match model_dir {
+                    Some(_) => (pipe.world_config().clone(), format!("the model under test ({threads} matmul thread(s))")),
+                    None => (dw_worldmodel::WorldModelConfig::small(), format!("the `small` preset ({threads} matmul thread(s); no trained world model yet, and speed does not depend on the weights)")),
+                };
+                Ok((compute_table(&cfg, a.quick, plan.sweep_frames)?, measure_stream_fresh(a.checkpoint.as_deref())?, config))
             })?;
-            (Some(compute), Some(stream))
+            (Some(compute), Some(stream), config)
         }
-        false => (None, None),
+        false => (None, None, String::new()),
     };
     let dilution = match on("dilution") {
-        true => Some(kept.section("dilution", &[WORLD, VARIANT, GPT2, DATASET], &mut commands, |_| {
+        true => Some(kept.section("dilution", &[WORLD, VARIANT, GPT2, DATASET, "dilution clips"], &mut commands, |_| {
             eprintln!("[dilution] pose-token share of attention");
             dilution_table(&a, &plan, &pipe, &variants)
         })?),
         false => None,
     };
     let drift = match on("drift") {
-        true => Some(kept.section("drift", &[WORLD, DATASET], &mut commands, |_| {
+        true => Some(kept.section("drift", &[WORLD, DATASET, "drift clips", "drift frames", "seed", "distribution"], &mut commands, |_| {
             eprintln!("[drift] long rollouts");
             drift(&a, &plan)
         })?),
         false => None,
     };
     let motion = match on("motion") {
-        true => Some(kept.section("motion", &[WORLD, MOTION, DATASET], &mut commands, |c| {
+        true => Some(kept.section("motion", &[WORLD, MOTION, DATASET, "motion clips"], &mut commands, |x| {
             eprintln!("[motion] the estimator's own accuracy");
             // The tokenized row is `eval motion --tokens` on a token cache of this tokenizer.
-            c.push(format!("drivingworld eval motion --weights {} --data {} --clips {} --json  # add --tokens CACHE --tokenizer FILE for the tokenized row", a.motion.display(), a.data.display(), plan.motion_clips));
+            x.commands.push(format!("drivingworld eval motion --weights {} --data {} --clips {} --json  # add --tokens CACHE --tokenizer FILE for the tokenized row", a.motion.display(), a.data.display(), plan.motion_clips));
             motion_table(&a, &plan, &pipe)
         })?),
         false => None,
@@ -619,7 +654,7 @@ fn table1_tokenizer(a: &EvalAllArgs, pipe: &Pipeline) -> Option<PathBuf> {
 
 /// Table 1: the temporal tokenizer (`--tokenizer`, else the checkpoint's, else the shipped
 /// one, else the pipeline's) and the per-frame baseline when given.
-fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, commands: &mut Vec<String>) -> Result<BTreeMap<String, TokenizerQuality>> {
+fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, extras: &mut kept::Extras) -> Result<BTreeMap<String, TokenizerQuality>> {
     let split = open_split(&a.data, "test")?;
     ensure!(!split.is_empty(), "{}: the test split has no clips", a.data.display());
     let clips = plan.tokenizer_clips.min(split.len());
@@ -641,10 +676,10 @@ fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, commands: &mut
         out.insert("per_frame".to_string(), quality(&m, pf.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
     }
     bar.finish();
-    super::eval::save_montages(&a.out, "tokenizer_", &out)?;
+    extras.files = super::eval::save_montages(&a.out, "tokenizer_", &out)?;
     if let Some(f) = &file {
         let pf = a.per_frame_tokenizer.as_ref().map_or(String::new(), |p| format!(" --checkpoint {}", p.display()));
-        commands.push(format!("drivingworld eval tokenizer --checkpoint {}{pf} --data {} --clips {clips} --frames {frames} --json", f.display(), a.data.display()));
+        extras.commands.push(format!("drivingworld eval tokenizer --checkpoint {}{pf} --data {} --clips {clips} --frames {frames} --json", f.display(), a.data.display()));
     }
     Ok(out)
 }

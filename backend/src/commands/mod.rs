@@ -12,6 +12,7 @@ mod sim;
 mod tokenize;
 mod train;
 mod train_world;
+mod weights;
 
 use crate::cli::{CameraArgs, Cli, Command};
 use dw_world::Camera;
@@ -25,6 +26,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => crate::server::run(a),
         Command::Generate(a) => generate::run(a),
+        Command::Weights(a) => weights::run(a),
     }
 }
 
