@@ -5,8 +5,8 @@
 # skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
 # Then ship the f16 exports into models/weights/ with their manifest.json entries
-# (`scripts/ship.py world` for the world model; runs/tok-dec's export is the decoder
-# fine-tune of runs/tok-small's, see models/candidates/README.md).
+# (`scripts/ship.py world` for the world model; runs/tok-dec's export, the decoder
+# fine-tune of runs/tok-small's, is the shipped tokenizer).
 # On a fresh machine (no runs/ folder) each stage warm-starts from the shipped weights at
 # the step the manifest records, so a run split across machines still adds up.
 set -euo pipefail
@@ -85,9 +85,9 @@ if [ ! -f "$RUNS/world-small/world-f16.safetensors" ] && ! { [ -n "$wstep" ] && 
     "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume --turn-weight 2 "${warm[@]}"
 fi
 
-# Last, the tokenizer's decoder is fine-tuned on its frozen codes
-# (models/candidates/tokenizer-decoder): the codes stay the same, so the stages above,
-# which read only codes, did not wait for it.
+# Last, the tokenizer's decoder is fine-tuned on its frozen codes (the shipped tokenizer is
+# this fine-tune): the codes stay the same, so the stages above, which read only codes, did
+# not wait for it. Without runs/tok-small the shipped one stands in, already fine-tuned.
 DEC="$RUNS/tok-dec/tokenizer-f16.safetensors"
 if [ "$TOK" != models/weights/tokenizer.safetensors ] && [ ! -f "$DEC" ]; then
     "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps "$DECODER_STEPS" --lr 3e-4 \
