@@ -395,7 +395,7 @@ fn source_now(p: &Pipeline) -> Result<String> {
         PipelineSource::Files { tokenizer, world } => [world.clone(), tokenizer.clone()],
         PipelineSource::TinyRandom { seed } => return Ok(format!("tiny random, seed {seed}")),
     };
-    let [w, t] = files.map(|f| kept::file_sha256(&f).map(|h| format!("{h} ({})", f.display())));
+    let [w, t] = files.map(|f| dw_pipeline::file_sha256(&f).map(|h| format!("{h} ({})", f.display())));
     Ok(format!("world {}, tokenizer {}", w?, t?))
 }
 
@@ -407,7 +407,7 @@ fn inputs(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, Pa
     m.insert(WORLD.to_string(), source_now(pipe)?);
     for (name, file) in [(TABLE1, table1_tokenizer(a, pipe)), (PER_FRAME, a.per_frame_tokenizer.clone()), (GPT2, a.gpt2.clone()), (MOTION, Some(a.motion.clone()))] {
         if let Some(f) = file.filter(|f| f.is_file()) {
-            m.insert(name.to_string(), format!("{} ({})", kept::file_sha256(&f)?, f.display()));
+            m.insert(name.to_string(), format!("{} ({})", dw_pipeline::file_sha256(&f)?, f.display()));
         }
     }
     for (name, _, p) in variants {
@@ -415,8 +415,8 @@ fn inputs(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, Pa
     }
     let ds = dw_data::Dataset::open(&a.data)?;
     let test = ds.manifest().split("test").map(|s| a.data.join(&s.file));
-    let test_sha = test.as_deref().map(kept::file_sha256).transpose()?.unwrap_or_else(|| "none".into());
-    let manifest_sha = kept::file_sha256(&a.data.join(dw_data::format::MANIFEST_FILE))?;
+    let test_sha = test.as_deref().map(dw_pipeline::file_sha256).transpose()?.unwrap_or_else(|| "none".into());
+    let manifest_sha = dw_pipeline::file_sha256(&a.data.join(dw_data::format::MANIFEST_FILE))?;
     m.insert(DATASET.to_string(), format!("manifest {manifest_sha}, test split {test_sha} ({})", a.data.display()));
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     let rayon = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset".into());

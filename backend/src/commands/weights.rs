@@ -4,13 +4,12 @@
 
 use crate::cli::WeightsArgs;
 use anyhow::{bail, Context, Result};
+use dw_tokenizer::CONFIG_KEY as TOKENIZER_KEY;
+use dw_worldmodel::checkpoint::META_KEY as WORLD_KEY;
+use dw_motion::META_KEY as MOTION_KEY;
 use serde::Serialize;
+use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
-
-/// Metadata keys that name each kind of weights file.
-const TOKENIZER_KEY: &str = "dw_tokenizer_config";
-const WORLD_KEY: &str = "dw.meta";
-const MOTION_KEY: &str = "dw_motion_config";
 
 #[derive(Debug, Serialize)]
 struct WeightsInfo {
@@ -93,13 +92,13 @@ fn describe(file: &Path) -> Result<WeightsInfo> {
     let mut dtypes: Vec<String> = st.tensors().iter().map(|(_, t)| format!("{:?}", t.dtype())).collect();
     dtypes.sort();
     dtypes.dedup();
-    let sha256 = dw_pipeline::file_sha256(file)?;
+    let sha256 = format!("{:x}", Sha256::digest(&bytes));
     let mut info = WeightsInfo { file: file.to_path_buf(), kind: String::new(), sha256, codes_sha256: None, temporal: None, tokenizer_sha256: None, step: None, parameters, dtypes, bytes: bytes.len() as u64 };
     if meta.contains_key(TOKENIZER_KEY) {
         let cfg = dw_tokenizer::read_config(file)?.with_context(|| format!("{}: no tokenizer config", file.display()))?;
         info.kind = "tokenizer".into();
         info.temporal = Some(cfg.temporal);
-        info.codes_sha256 = Some(dw_pipeline::codes_sha256(file)?);
+        info.codes_sha256 = Some(dw_pipeline::codes_owner(file, || Ok(info.sha256.clone()))?);
     } else if meta.contains_key(WORLD_KEY) {
         let m = dw_worldmodel::read_meta(file)?;
         info.kind = if m.arch == "gpt2" { "gpt2".into() } else { "world".into() };

@@ -29,7 +29,7 @@ use dw_optim::{AdamW, AdamWConfig};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-const META_KEY: &str = "dw_motion_config";
+pub const META_KEY: &str = "dw_motion_config";
 
 /// Architecture and target scaling.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

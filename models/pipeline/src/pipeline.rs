@@ -141,9 +141,13 @@ fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Hex SHA-256 of a file's bytes (how weights are named in manifests and metadata).
+/// Hex SHA-256 of a file's bytes (how weights are named in manifests and metadata), read in
+/// pieces: callers also hash datasets and executables of hundreds of MB.
 pub fn file_sha256(path: &Path) -> Result<String> {
-    Ok(sha256_hex(&std::fs::read(path).with_context(|| format!("reading {}", path.display()))?))
+    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut h = Sha256::new();
+    std::io::copy(&mut f, &mut h).with_context(|| format!("reading {}", path.display()))?;
+    Ok(format!("{:x}", h.finalize()))
 }
 
 /// Whose codes a tokenizer file makes: the parent a decoder fine-tune names
@@ -155,7 +159,7 @@ pub fn codes_sha256(tokenizer: &Path) -> Result<String> {
 
 /// [`codes_sha256`] with the file's own hash supplied by the caller (asked for only when
 /// the file names no parent), for callers that have hashed the file already.
-fn codes_owner(tokenizer: &Path, own_sha256: impl FnOnce() -> Result<String>) -> Result<String> {
+pub fn codes_owner(tokenizer: &Path, own_sha256: impl FnOnce() -> Result<String>) -> Result<String> {
     match dw_tokenizer::read_codes_of(tokenizer)? {
         Some(parent) => Ok(parent),
         None => own_sha256(),

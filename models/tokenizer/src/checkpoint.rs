@@ -11,7 +11,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 /// Metadata key of the config JSON.
-const CONFIG_KEY: &str = "dw_tokenizer_config";
+pub const CONFIG_KEY: &str = "dw_tokenizer_config";
 /// Metadata key of a decoder fine-tune's parent: the hex SHA-256 of the tokenizer whose
 /// encoder and codebook it kept, so whose codes it reads and writes.
 const CODES_OF_KEY: &str = "dw_tokenizer_codes_of";

@@ -43,7 +43,7 @@ mod usage;
 
 pub use checkpoint::{
     expected_tensors, load, load_with_stored_config, parameter_count, read_codes_of, read_config, save_tensors,
-    save_varmap,
+    save_varmap, CONFIG_KEY,
 };
 pub use config::TokenizerConfig;
 pub use loss::{charbonnier, psnr, ssim, LossConfig, LossValues, TokenizerLoss};

@@ -23,7 +23,7 @@ use dw_optim::Rewarm;
 
 /// Version of the checkpoint layout.
 pub const FORMAT_VERSION: u32 = 1;
-const META_KEY: &str = "dw.meta";
+pub const META_KEY: &str = "dw.meta";
 
 /// What a weight file says about itself.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -9,7 +9,6 @@
 use anyhow::{Context, Result};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -158,18 +157,10 @@ impl<'a> Kept<'a> {
     }
 }
 
-/// Hex SHA-256 of a file, read in pieces (the executable is large).
-pub fn file_sha256(path: &Path) -> Result<String> {
-    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut h = Sha256::new();
-    std::io::copy(&mut f, &mut h).with_context(|| format!("reading {}", path.display()))?;
-    Ok(format!("{:x}", h.finalize()))
-}
-
 /// SHA-256 of the running executable.
 pub fn build_sha256() -> Result<String> {
     let exe = std::env::current_exe().context("cannot find the running executable")?;
-    file_sha256(&exe)
+    dw_pipeline::file_sha256(&exe)
 }
 
 #[cfg(test)]
