@@ -130,6 +130,13 @@ fn bench_stream_reports_what_the_explorer_streams() {
             assert!(r[key].as_f64().unwrap() > 0.0, "{key}: {r}");
         }
         assert_eq!(r["frames"], 40);
+        // Medians of the repeats, inside their spread.
+        assert!(r["repeats"].as_u64().unwrap() >= 3, "{r}");
+        for key in ["ms_to_first_frame", "ms_to_first_frame_cached", "frames_per_s"] {
+            let (lo, hi) = (r["spread"][key][0].as_f64().unwrap(), r["spread"][key][1].as_f64().unwrap());
+            let m = r[key].as_f64().unwrap();
+            assert!(lo <= m && m <= hi, "{key}: {m} outside [{lo}, {hi}]");
+        }
     }
     assert_eq!(s["frames_per_s"], rows[0]["frames_per_s"]);
     assert_eq!(s["checkpoint"].as_str().unwrap().len(), 64);

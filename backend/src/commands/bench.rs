@@ -70,21 +70,53 @@ pub fn run(a: BenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// One streamed rollout: decoded frames as the explorer sends them.
+/// One streamed rollout: decoded frames as the explorer sends them, timed over
+/// [`STREAM_REPEATS`] fresh generators (medians, with the spread beside them).
 #[derive(Debug, Serialize, Deserialize)]
 pub(crate) struct StreamBench {
     pub branches: usize,
     /// Pose guidance scale of the rollout (1: off; a guided branch runs a second row).
     pub guidance: f64,
     pub frames: usize,
+    /// Fresh generators timed (1 in reports from before repeats were kept).
+    #[serde(default = "one")]
+    pub repeats: usize,
     /// From the request to the first decoded frame of every branch: context encoding,
     /// prefill, the first frame's tokens and its decode (a scene not generated from before).
     pub ms_to_first_frame: f64,
     /// The same from a context encoded before: the explorer encodes a scene's context when
     /// the scene is opened and keeps the latest ones (other paths, seeds, sampling).
     pub ms_to_first_frame_cached: f64,
-    /// Decoded frames per second per branch after the first, best of the runs.
+    /// Decoded frames per second per branch after the first (median over every rollout).
     pub frames_per_s: f64,
+    /// Lowest and highest of the repeats, for each of the three.
+    #[serde(default)]
+    pub spread: Option<StreamSpread>,
+}
+
+/// `[lowest, highest]` over a stream row's repeats.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub(crate) struct StreamSpread {
+    pub ms_to_first_frame: [f64; 2],
+    pub ms_to_first_frame_cached: [f64; 2],
+    pub frames_per_s: [f64; 2],
+}
+
+/// ` [lowest-highest]` with `digits` decimals, or nothing without a spread.
+pub(crate) fn range_text(x: Option<[f64; 2]>, digits: usize) -> String {
+    x.map_or(String::new(), |[lo, hi]| format!(" [{lo:.digits$}-{hi:.digits$}]"))
+}
+
+fn one() -> usize {
+    1
+}
+
+/// The median and `[lowest, highest]` of some timings.
+fn median_and_range(mut xs: Vec<f64>) -> (f64, [f64; 2]) {
+    xs.sort_by(f64::total_cmp);
+    let n = xs.len();
+    let median = if n % 2 == 1 { xs[n / 2] } else { 0.5 * (xs[n / 2 - 1] + xs[n / 2]) };
+    (median, [xs[0], xs[n - 1]])
 }
 
 /// Streamed rollouts of one stream and of two branches, by [`measure_stream`].
@@ -97,6 +129,10 @@ pub(crate) struct StreamReport {
 
 /// Frames of each streamed rollout, as the explorer's default request.
 const STREAM_FRAMES: usize = 40;
+
+/// Fresh generators each stream row is timed with: one run alone moved by ~20% between
+/// reports on the same weights.
+const STREAM_REPEATS: usize = 3;
 
 /// Pose guidance of the guided row of the stream bench.
 const STREAM_GUIDANCE: f64 = 2.0;
@@ -158,26 +194,40 @@ fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
             attention_map: None,
             cancel: CancelToken::new(),
         };
-        // A fresh generator, so the first run encodes the context and the second reuses it.
-        let generator = match unused.take() {
-            Some(g) => g,
-            None => load()?,
-        };
-        let (mut first, mut rate) = (Vec::new(), 0.0f64);
-        for _ in 0..2 {
-            let t0 = Instant::now();
-            let mut stream = generator.start(&req)?;
-            stream.next_frame()?.context("the generator made no frame")?;
-            let t1 = Instant::now();
-            let mut n = 1;
-            while stream.next_frame()?.is_some() {
-                n += 1;
+        let (mut cold, mut cached, mut rates) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..STREAM_REPEATS {
+            // A fresh generator, so the first run encodes the context and the second reuses it.
+            let generator = match unused.take() {
+                Some(g) => g,
+                None => load()?,
+            };
+            for firsts in [&mut cold, &mut cached] {
+                let t0 = Instant::now();
+                let mut stream = generator.start(&req)?;
+                stream.next_frame()?.context("the generator made no frame")?;
+                let t1 = Instant::now();
+                let mut n = 1;
+                while stream.next_frame()?.is_some() {
+                    n += 1;
+                }
+                ensure!(n == STREAM_FRAMES, "the generator stopped after {n} of {STREAM_FRAMES} frames");
+                firsts.push((t1 - t0).as_secs_f64() * 1e3);
+                rates.push((n - 1) as f64 / t1.elapsed().as_secs_f64());
             }
-            ensure!(n == STREAM_FRAMES, "the generator stopped after {n} of {STREAM_FRAMES} frames");
-            first.push((t1 - t0).as_secs_f64() * 1e3);
-            rate = rate.max((n - 1) as f64 / t1.elapsed().as_secs_f64());
         }
-        rows.push(StreamBench { branches: kinds.len(), guidance, frames: STREAM_FRAMES, ms_to_first_frame: first[0], ms_to_first_frame_cached: first[1], frames_per_s: rate });
+        let (ms_to_first_frame, cold) = median_and_range(cold);
+        let (ms_to_first_frame_cached, cached) = median_and_range(cached);
+        let (frames_per_s, rates) = median_and_range(rates);
+        rows.push(StreamBench {
+            branches: kinds.len(),
+            guidance,
+            frames: STREAM_FRAMES,
+            repeats: STREAM_REPEATS,
+            ms_to_first_frame,
+            ms_to_first_frame_cached,
+            frames_per_s,
+            spread: Some(StreamSpread { ms_to_first_frame: cold, ms_to_first_frame_cached: cached, frames_per_s: rates }),
+        });
     }
     Ok(StreamReport { generator: info.name, checkpoint: info.checkpoint, rollouts: rows })
 }
@@ -207,9 +257,17 @@ fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Va
         println!("stream ({}: decoded frames through the explorer's generator, {STREAM_FRAMES} a rollout):", r.generator);
         for r in &r.rollouts {
             let guided = if r.guidance != 1.0 { format!(", guidance {}", r.guidance) } else { String::new() };
+            let (sp, range) = (r.spread, range_text);
             println!(
-                "  {} branch(es){guided}: first frame {:.0} ms ({:.0} ms once the scene is open: its context encoded), then {:.1} frames/s per branch",
-                r.branches, r.ms_to_first_frame, r.ms_to_first_frame_cached, r.frames_per_s
+                "  {} branch(es){guided}: first frame {:.0} ms{} ({:.0} ms{} once the scene is open: its context encoded), then {:.1}{} frames/s per branch (medians of {} fresh generators [lowest-highest])",
+                r.branches,
+                r.ms_to_first_frame,
+                range(sp.map(|s| s.ms_to_first_frame), 0),
+                r.ms_to_first_frame_cached,
+                range(sp.map(|s| s.ms_to_first_frame_cached), 0),
+                r.frames_per_s,
+                range(sp.map(|s| s.frames_per_s), 1),
+                r.repeats
             );
         }
     }

@@ -1110,9 +1110,26 @@ fn compute_md(s: &mut String, r: &AllReport) {
     let _ = writeln!(s, "\n![ms per frame](compute_ms.png) ![GFLOP per frame](compute_gflop.png)\n");
     if let Some(st) = &r.stream {
         let _ = writeln!(s, "What the explorer streams with the model under test ({}): decoded frames through its generator (context encoding, prefill, tokens and decode), {}-frame rollouts from a bundled-world scene along the straight preset, with the left curve as a second branch, and the left curve alone under pose guidance (twice the world-model rows); candle's threads sized as `serve` sizes them; the same as `bench --what stream`.\n", st.generator, st.rollouts.first().map_or(0, |r| r.frames));
+        let repeats = st.rollouts.first().map_or(1, |r| r.repeats);
+        if repeats > 1 {
+            let _ = writeln!(s, "Medians of {repeats} fresh generators, [lowest-highest] beside them.\n");
+        }
         let _ = writeln!(s, "| branches | pose guidance | first frame (ms), new scene | first frame (ms), scene open | frames/s per branch |\n|---|---|---|---|---|");
+        let range = super::bench::range_text;
         for b in &st.rollouts {
-            let _ = writeln!(s, "| {} | {} | {:.0} | {:.0} | {:.1} |", b.branches, if b.guidance == 1.0 { "off".to_string() } else { b.guidance.to_string() }, b.ms_to_first_frame, b.ms_to_first_frame_cached, b.frames_per_s);
+            let sp = b.spread;
+            let _ = writeln!(
+                s,
+                "| {} | {} | {:.0}{} | {:.0}{} | {:.1}{} |",
+                b.branches,
+                if b.guidance == 1.0 { "off".to_string() } else { b.guidance.to_string() },
+                b.ms_to_first_frame,
+                range(sp.map(|x| x.ms_to_first_frame), 0),
+                b.ms_to_first_frame_cached,
+                range(sp.map(|x| x.ms_to_first_frame_cached), 0),
+                b.frames_per_s,
+                range(sp.map(|x| x.frames_per_s), 1)
+            );
         }
         let _ = writeln!(s);
     }

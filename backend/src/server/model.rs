@@ -144,7 +144,9 @@ impl ModelGenerator {
         if let Some(t) = cached(&self.contexts.lock().expect("context cache")) {
             return Ok(t);
         }
-        let tokens = self.pipeline.tokenize_context(&ctx.frames, &ctx.poses)?;
+        // Nothing overlaps a context's encoding (its rollout waits for it), so it gets every
+        // core, not the one stage's share `serve` sizes candle's threads to.
+        let tokens = dw_pipeline::with_all_cores(|| self.pipeline.tokenize_context(&ctx.frames, &ctx.poses))?;
         let mut q = self.contexts.lock().expect("context cache");
         if cached(&q).is_none() {
             q.push_front((key, tokens.clone()));

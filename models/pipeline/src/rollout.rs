@@ -40,6 +40,18 @@ fn stage_pools() -> &'static (rayon::ThreadPool, rayon::ThreadPool) {
     })
 }
 
+/// Runs `f` on a pool of every core: for work nothing else overlaps, such as encoding a
+/// new context before its rollout starts (the tokenizer's kernels split frames over the
+/// pool they run in, so under a stage-sized global pool half the machine would idle).
+pub fn with_all_cores<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    static POOL: OnceLock<rayon::ThreadPool> = OnceLock::new();
+    let pool = POOL.get_or_init(|| {
+        let all = std::thread::available_parallelism().map_or(1, |n| n.get());
+        rayon::ThreadPoolBuilder::new().num_threads(all).thread_name(|i| format!("dw-all-{i}")).build().expect("a rayon thread pool")
+    });
+    pool.install(f)
+}
+
 /// What one branch does.
 #[derive(Debug, Clone, PartialEq)]
 pub enum BranchPlan {
