@@ -102,9 +102,21 @@ pub(crate) struct StreamSpread {
     pub frames_per_s: [f64; 2],
 }
 
-/// ` [lowest-highest]` with `digits` decimals, or nothing without a spread.
-pub(crate) fn range_text(x: Option<[f64; 2]>, digits: usize) -> String {
-    x.map_or(String::new(), |[lo, hi]| format!(" [{lo:.digits$}-{hi:.digits$}]"))
+impl StreamBench {
+    /// The first frame of a new scene and of an open one (ms) and the frames/s, as text, each
+    /// with ` [lowest-highest]` when the spread was kept.
+    pub(crate) fn cells(&self) -> [String; 3] {
+        let cell = |v: f64, range: Option<[f64; 2]>, d: usize| match range {
+            Some([lo, hi]) => format!("{v:.d$} [{lo:.d$}-{hi:.d$}]"),
+            None => format!("{v:.d$}"),
+        };
+        let sp = self.spread;
+        [
+            cell(self.ms_to_first_frame, sp.map(|s| s.ms_to_first_frame), 0),
+            cell(self.ms_to_first_frame_cached, sp.map(|s| s.ms_to_first_frame_cached), 0),
+            cell(self.frames_per_s, sp.map(|s| s.frames_per_s), 1),
+        ]
+    }
 }
 
 fn one() -> usize {
@@ -257,17 +269,10 @@ fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Va
         println!("stream ({}: decoded frames through the explorer's generator, {STREAM_FRAMES} a rollout):", r.generator);
         for r in &r.rollouts {
             let guided = if r.guidance != 1.0 { format!(", guidance {}", r.guidance) } else { String::new() };
-            let (sp, range) = (r.spread, range_text);
+            let [cold, open, rate] = r.cells();
             println!(
-                "  {} branch(es){guided}: first frame {:.0} ms{} ({:.0} ms{} once the scene is open: its context encoded), then {:.1}{} frames/s per branch (medians of {} fresh generators [lowest-highest])",
-                r.branches,
-                r.ms_to_first_frame,
-                range(sp.map(|s| s.ms_to_first_frame), 0),
-                r.ms_to_first_frame_cached,
-                range(sp.map(|s| s.ms_to_first_frame_cached), 0),
-                r.frames_per_s,
-                range(sp.map(|s| s.frames_per_s), 1),
-                r.repeats
+                "  {} branch(es){guided}: first frame {cold} ms ({open} ms once the scene is open: its context encoded), then {rate} frames/s per branch (medians of {} fresh generators [lowest-highest])",
+                r.branches, r.repeats
             );
         }
     }

@@ -1115,21 +1115,10 @@ fn compute_md(s: &mut String, r: &AllReport) {
             let _ = writeln!(s, "Medians of {repeats} fresh generators, [lowest-highest] beside them.\n");
         }
         let _ = writeln!(s, "| branches | pose guidance | first frame (ms), new scene | first frame (ms), scene open | frames/s per branch |\n|---|---|---|---|---|");
-        let range = super::bench::range_text;
         for b in &st.rollouts {
-            let sp = b.spread;
-            let _ = writeln!(
-                s,
-                "| {} | {} | {:.0}{} | {:.0}{} | {:.1}{} |",
-                b.branches,
-                if b.guidance == 1.0 { "off".to_string() } else { b.guidance.to_string() },
-                b.ms_to_first_frame,
-                range(sp.map(|x| x.ms_to_first_frame), 0),
-                b.ms_to_first_frame_cached,
-                range(sp.map(|x| x.ms_to_first_frame_cached), 0),
-                b.frames_per_s,
-                range(sp.map(|x| x.frames_per_s), 1)
-            );
+            let [cold, open, rate] = b.cells();
+            let guidance = if b.guidance == 1.0 { "off".to_string() } else { b.guidance.to_string() };
+            let _ = writeln!(s, "| {} | {guidance} | {cold} | {open} | {rate} |", b.branches);
         }
         let _ = writeln!(s);
     }

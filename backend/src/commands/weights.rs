@@ -8,7 +8,6 @@ use dw_tokenizer::CONFIG_KEY as TOKENIZER_KEY;
 use dw_worldmodel::checkpoint::META_KEY as WORLD_KEY;
 use dw_motion::META_KEY as MOTION_KEY;
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, Serialize)]
@@ -92,7 +91,7 @@ fn describe(file: &Path) -> Result<WeightsInfo> {
     let mut dtypes: Vec<String> = st.tensors().iter().map(|(_, t)| format!("{:?}", t.dtype())).collect();
     dtypes.sort();
     dtypes.dedup();
-    let sha256 = format!("{:x}", Sha256::digest(&bytes));
+    let sha256 = dw_pipeline::sha256_hex(&bytes);
     let mut info = WeightsInfo { file: file.to_path_buf(), kind: String::new(), sha256, codes_sha256: None, temporal: None, tokenizer_sha256: None, step: None, parameters, dtypes, bytes: bytes.len() as u64 };
     if meta.contains_key(TOKENIZER_KEY) {
         let cfg = dw_tokenizer::read_config(file)?.with_context(|| format!("{}: no tokenizer config", file.display()))?;

@@ -36,7 +36,7 @@ mod pipeline;
 pub mod rollout;
 
 pub use pipeline::{
-    codes_owner, codes_sha256, file_sha256, files_exist, tiny_tokenizer_config, tiny_world_config, write_random_checkpoint, PathTokens, Pipeline, PipelineInfo,
+    codes_owner, codes_sha256, file_sha256, files_exist, sha256_hex, tiny_tokenizer_config, tiny_world_config, write_random_checkpoint, PathTokens, Pipeline, PipelineInfo,
     PipelineSource, TOKENIZER_FILE, WORLD_FILE,
 };
 pub use images::tensor_to_frames;

@@ -137,7 +137,8 @@ fn short(sha: &str) -> &str {
     &sha[..sha.len().min(12)]
 }
 
-fn sha256_hex(bytes: &[u8]) -> String {
+/// Hex SHA-256 of bytes already in memory ([`file_sha256`] for a file on disk).
+pub fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
