@@ -316,16 +316,23 @@ fn bench_tokenizer(path: Option<&Path>, print: bool) -> Result<serde_json::Value
     let mut rows = Vec::new();
     for threads in [1, 2] {
         dw_worldmodel::bench::set_matmul_threads(threads);
-        let tp = dw_tokenizer::bench::throughput(&model, 1, 16, 3)?;
-        let window = cfg.temporal_window.max(1);
-        let codes = candle_core::Tensor::zeros((1, window, cfg.latent_hw().0, cfg.latent_hw().1), candle_core::DType::U32, &device)?;
-        model.decode_last(&codes)?;
-        let mut best = f64::MAX;
-        for _ in 0..5 {
-            let t = Instant::now();
+        // The tokenizer's kernels split their work over the rayon pool they run in, so each
+        // row runs in a pool of its own size: the global pool is sized once, by whatever ran
+        // first, which gave both rows the same thread count.
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+        let (tp, best) = pool.install(|| -> Result<_> {
+            let tp = dw_tokenizer::bench::throughput(&model, 1, 16, 3)?;
+            let window = cfg.temporal_window.max(1);
+            let codes = candle_core::Tensor::zeros((1, window, cfg.latent_hw().0, cfg.latent_hw().1), candle_core::DType::U32, &device)?;
             model.decode_last(&codes)?;
-            best = best.min(t.elapsed().as_secs_f64());
-        }
+            let mut best = f64::MAX;
+            for _ in 0..5 {
+                let t = Instant::now();
+                model.decode_last(&codes)?;
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+            Ok((tp, best))
+        })?;
         rows.push(TokenizerBench { weights: weights.clone(), threads, encode_frames_per_s: tp.encode_fps, decode_frames_per_s: tp.decode_fps, decode_last_frames_per_s: 1.0 / best });
     }
     if print {

@@ -363,13 +363,14 @@ impl TemporalBlock {
         let qkv = self.qkv.forward(x)?.reshape((s, t, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
         let q = qkv.i(0)?.contiguous()?; // (S, H, T, hd)
         let k = qkv.i(1)?.contiguous()?;
-        let v = qkv.i(2)?.contiguous()?;
+        let v_t = qkv.i(2)?.transpose(2, 3)?.contiguous()?; // (S, H, hd, T)
         // T is a handful of frames: S*H tiny matmuls cost more in dispatch than these
-        // broadcast products, which run as a few large elementwise passes.
+        // broadcast products, which run as a few large elementwise passes. Both reduce over
+        // the last dim: candle's sum over an inner dim is several times slower.
         let att = q.unsqueeze(3)?.broadcast_mul(&k.unsqueeze(2)?)?.sum(D::Minus1)?; // (S, H, T_q, T_k)
         let att = (att * (hd as f64).powf(-0.5))?.broadcast_add(&self.bias(t, q.dtype())?)?;
         let att = candle_nn::ops::softmax(&att, D::Minus1)?;
-        let y = att.unsqueeze(4)?.broadcast_mul(&v.unsqueeze(2)?)?.sum(3)?; // (S, H, T_q, hd)
+        let y = att.unsqueeze(3)?.broadcast_mul(&v_t.unsqueeze(2)?)?.sum(D::Minus1)?; // (S, H, T_q, hd)
         self.proj.forward(&y.transpose(1, 2)?.reshape((s, t, c))?) // (S, T, C)
     }
 

@@ -13,6 +13,7 @@
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
+use multiversion::multiversion;
 use rayon::prelude::*;
 
 /// Geometry of a square-kernel convolution with possibly asymmetric zero padding
@@ -89,6 +90,7 @@ macro_rules! impl_elem {
             fn to_f64(self) -> f64 {
                 self as f64
             }
+            #[inline(always)]
             fn exp(self) -> Self {
                 $exp(self)
             }
@@ -102,14 +104,19 @@ impl_elem!(f64, f64::exp);
 /// rounded to nearest, 2^f by its degree-6 Taylor polynomial on |f| <= 1/2 (relative
 /// error ~2e-7 plus ~1e-7 |x| from rounding x log2(e); ample inside a sigmoid), 2^n
 /// through the exponent bits.
+#[inline(always)]
 fn exp_f32(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting rounds to an integer
     let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
     let n = (t + ROUND) - ROUND;
     let f = (t - n) * std::f32::consts::LN_2;
     let p = 1.0 + f * (1.0 + f * (0.5 + f * (1.0 / 6.0 + f * (1.0 / 24.0 + f * (1.0 / 120.0 + f * (1.0 / 720.0))))));
-    f32::from_bits(((n as i32 + 127) as u32) << 23) * p
+    // n's integer sits in the low mantissa bits of t + ROUND; reading it from there instead
+    // of `n as i32` (a saturating cast, scalar code) keeps the loop vectorized.
+    let n_int = (t + ROUND).to_bits().wrapping_sub(ROUND.to_bits());
+    f32::from_bits(n_int.wrapping_add(127) << 23) * p
 }
+
 
 /// A row-major (or transposed, through the strides) matrix view for `gemm_into`.
 struct MatRef<'a, T> {
@@ -215,12 +222,14 @@ impl Geom {
     fn in_row(&self, oy: usize, ky: usize) -> Option<usize> {
         (oy * self.spec.stride + ky).checked_sub(self.spec.pad_lo).filter(|&iy| iy < self.h)
     }
-    /// For stride 1 and kernel column `kx`: the output columns [lo, hi) that read inside
-    /// the image (possibly empty), and the input column read by `lo`.
+    /// For kernel column `kx`: the output columns [lo, hi) that read inside the image
+    /// (possibly empty), and the input column read by `lo`; the next ones follow `stride`
+    /// apart (output column ox reads input column ox * stride + kx - pad_lo).
     fn valid_cols(&self, kx: usize) -> (usize, usize, usize) {
-        let lo = self.spec.pad_lo.saturating_sub(kx).min(self.ow);
-        let hi = (self.w + self.spec.pad_lo).saturating_sub(kx).min(self.ow).max(lo);
-        (lo, hi, (lo + kx).saturating_sub(self.spec.pad_lo))
+        let s = self.spec.stride;
+        let lo = self.spec.pad_lo.saturating_sub(kx).div_ceil(s).min(self.ow);
+        let hi = (self.w + self.spec.pad_lo).saturating_sub(kx).div_ceil(s).min(self.ow).max(lo);
+        (lo, hi, (lo * s + kx).saturating_sub(self.spec.pad_lo))
     }
 }
 
@@ -249,18 +258,15 @@ fn im2col<T: Elem>(g: &Geom, x: &[T], col: &mut [T], (oy0, oy1): (usize, usize))
                         continue;
                     };
                     let src = &plane[iy * g.w..(iy + 1) * g.w];
-                    if s == 1 {
-                        dst[..lo].fill(T::ZERO);
-                        dst[hi..].fill(T::ZERO);
-                        if hi > lo {
-                            dst[lo..hi].copy_from_slice(&src[src0..src0 + hi - lo]);
-                        }
+                    dst[..lo].fill(T::ZERO);
+                    dst[hi..].fill(T::ZERO);
+                    if hi == lo {
+                        // No column of this kernel offset reads inside the image.
+                    } else if s == 1 {
+                        dst[lo..hi].copy_from_slice(&src[src0..src0 + hi - lo]);
                     } else {
-                        for (ox, d) in dst.iter_mut().enumerate() {
-                            *d = (ox * s + kx)
-                                .checked_sub(g.spec.pad_lo)
-                                .filter(|&ix| ix < g.w)
-                                .map_or(T::ZERO, |ix| src[ix]);
+                        for (d, &v) in dst[lo..hi].iter_mut().zip(src[src0..].iter().step_by(s)) {
+                            *d = v;
                         }
                     }
                 }
@@ -283,17 +289,15 @@ fn col2im<T: Elem>(g: &Geom, col: &[T], gx: &mut [T], (oy0, oy1): (usize, usize)
                     let Some(iy) = g.in_row(oy, ky) else { continue };
                     let src = &row[(oy - oy0) * ow..(oy - oy0 + 1) * ow];
                     let dst = &mut plane[iy * g.w..(iy + 1) * g.w];
-                    if s == 1 {
-                        if hi > lo {
-                            for (d, &v) in dst[src0..src0 + hi - lo].iter_mut().zip(&src[lo..hi]) {
-                                *d += v;
-                            }
+                    if hi == lo {
+                        // No column of this kernel offset reads inside the image.
+                    } else if s == 1 {
+                        for (d, &v) in dst[src0..src0 + hi - lo].iter_mut().zip(&src[lo..hi]) {
+                            *d += v;
                         }
                     } else {
-                        for (ox, &v) in src.iter().enumerate() {
-                            if let Some(ix) = (ox * s + kx).checked_sub(g.spec.pad_lo).filter(|&ix| ix < g.w) {
-                                dst[ix] += v;
-                            }
+                        for (d, &v) in dst[src0..].iter_mut().step_by(s).zip(&src[lo..hi]) {
+                            *d += v;
                         }
                     }
                 }
@@ -606,6 +610,7 @@ impl GnGeom {
 
 /// Sum over zipped slices of f(a_i, b_i): 8 independent accumulators within 256-element
 /// blocks (no add-latency chain; vectorizes), f64 across blocks (no precision loss).
+#[inline(always)]
 fn lane_sum<T: Elem>(a: &[T], b: &[T], f: impl Fn(T, T) -> T) -> f64 {
     let mut total = 0f64;
     for (ab, bb) in a.chunks(256).zip(b.chunks(256)) {
@@ -623,6 +628,7 @@ fn lane_sum<T: Elem>(a: &[T], b: &[T], f: impl Fn(T, T) -> T) -> f64 {
 }
 
 /// Mean and 1/std of one group, two-pass.
+#[inline(always)]
 fn gn_stats<T: Elem>(xg: &[T], eps: f64) -> (f64, f64) {
     let m = xg.len() as f64;
     let mean = lane_sum(xg, xg, |x, _| x) / m;
@@ -631,74 +637,92 @@ fn gn_stats<T: Elem>(xg: &[T], eps: f64) -> (f64, f64) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
+#[inline(always)]
 fn sigmoid<T: Elem>(v: T) -> T {
     T::ONE / (T::ONE + (T::ZERO - v).exp())
 }
 
-fn gn_fwd<T: Elem>(p: &GnGeom, x: &[T], gamma: &[T], beta: &[T]) -> Vec<T> {
+/// Group `ng` of gn_fwd: y = gamma * xhat + beta, then the SiLU when fused. Also built for
+/// AVX2, picked at run time: the loops vectorize 8-wide instead of the baseline's 4, and as
+/// LLVM neither reorders nor fuses float operations the bits are the same.
+#[multiversion(targets("x86_64+avx2"))]
+fn gn_fwd_group<T: Elem>(p: &GnGeom, ng: usize, x: &[T], gamma: &[T], beta: &[T], yg: &mut [T]) {
     let (cg, hw) = (p.cg(), p.hw);
+    let xg = &x[ng * p.group_len()..(ng + 1) * p.group_len()];
+    let (mean, rstd) = gn_stats(xg, p.eps);
+    for cl in 0..cg {
+        let ch = (ng % p.groups) * cg + cl;
+        let a = gamma[ch].to_f64() * rstd;
+        let (a, b) = (T::from_f64(a), T::from_f64(beta[ch].to_f64() - mean * a));
+        let (xs, ys) = (&xg[cl * hw..(cl + 1) * hw], &mut yg[cl * hw..(cl + 1) * hw]);
+        for (yv, &xv) in ys.iter_mut().zip(xs) {
+            let v = xv * a + b;
+            *yv = if p.silu { v * sigmoid(v) } else { v };
+        }
+    }
+}
+
+fn gn_fwd<T: Elem>(p: &GnGeom, x: &[T], gamma: &[T], beta: &[T]) -> Vec<T> {
     let mut y = vec![T::ZERO; x.len()];
     y.par_chunks_mut(p.group_len()).enumerate().for_each(|(ng, yg)| {
-        let xg = &x[ng * p.group_len()..(ng + 1) * p.group_len()];
-        let (mean, rstd) = gn_stats(xg, p.eps);
-        for cl in 0..cg {
-            let ch = (ng % p.groups) * cg + cl;
-            let a = gamma[ch].to_f64() * rstd;
-            let (a, b) = (T::from_f64(a), T::from_f64(beta[ch].to_f64() - mean * a));
-            let (xs, ys) = (&xg[cl * hw..(cl + 1) * hw], &mut yg[cl * hw..(cl + 1) * hw]);
-            for (yv, &xv) in ys.iter_mut().zip(xs) {
-                let v = xv * a + b;
-                *yv = if p.silu { v * sigmoid(v) } else { v };
-            }
-        }
+        gn_fwd_group(p, ng, x, gamma, beta, yg)
     });
     y
 }
 
+/// Group `ng` of gn_bwd: its input gradient into `gxg`, and per channel (sum dy,
+/// sum dy * xhat) into `partg`. Built for AVX2 too, as gn_fwd_group.
+#[multiversion(targets("x86_64+avx2"))]
+#[allow(clippy::too_many_arguments)]
+fn gn_bwd_group<T: Elem>(p: &GnGeom, ng: usize, x: &[T], gamma: &[T], beta: &[T], gout: &[T], gxg: &mut [T], partg: &mut [(f64, f64)]) {
+    let (cg, hw, len) = (p.cg(), p.hw, p.group_len());
+    let xg = &x[ng * len..(ng + 1) * len];
+    let gog = &gout[ng * len..(ng + 1) * len];
+    let (mean, rstd) = gn_stats(xg, p.eps);
+    let (mut s1, mut s2) = (0f64, 0f64);
+    let (a, b) = (T::from_f64(rstd), T::from_f64(-mean * rstd));
+    for (cl, pc) in partg.iter_mut().enumerate() {
+        let ch = (ng % p.groups) * cg + cl;
+        let (gam, bet) = (gamma[ch], beta[ch]);
+        let (xs, gos) = (&xg[cl * hw..(cl + 1) * hw], &gog[cl * hw..(cl + 1) * hw]);
+        let dys = &mut gxg[cl * hw..(cl + 1) * hw];
+        // dy = d loss / d (gamma * xhat + beta), through the SiLU when fused.
+        for ((dy, &xv), &go) in dys.iter_mut().zip(xs).zip(gos) {
+            *dy = if p.silu {
+                let y = gam * (xv * a + b) + bet;
+                let sg = sigmoid(y);
+                go * sg * (T::ONE + y * (T::ONE - sg))
+            } else {
+                go
+            };
+        }
+        let dys = &*dys;
+        let c1 = lane_sum(dys, dys, |d, _| d);
+        let c2 = lane_sum(dys, xs, |d, x| d * (x * a + b));
+        *pc = (c1, c2);
+        s1 += c1 * gam.to_f64();
+        s2 += c2 * gam.to_f64();
+    }
+    let m = len as f64;
+    let (m1, m2, r) = (T::from_f64(s1 / m), T::from_f64(s2 / m), T::from_f64(rstd));
+    for cl in 0..cg {
+        let gam = gamma[(ng % p.groups) * cg + cl];
+        let xs = &xg[cl * hw..(cl + 1) * hw];
+        for (g, &xv) in gxg[cl * hw..(cl + 1) * hw].iter_mut().zip(xs) {
+            *g = r * (*g * gam - m1 - (xv * a + b) * m2);
+        }
+    }
+}
+
 /// Packed gradients [gx (N*C*H*W) | ggamma (C) | gbeta (C)], since a custom op has one output.
 fn gn_bwd<T: Elem>(p: &GnGeom, x: &[T], gamma: &[T], beta: &[T], gout: &[T]) -> Vec<T> {
-    let (cg, hw, len) = (p.cg(), p.hw, p.group_len());
+    let (cg, len) = (p.cg(), p.group_len());
     let mut out = vec![T::ZERO; x.len() + 2 * p.c];
     let (gx, gparams) = out.split_at_mut(x.len());
     // Per (n, channel): (sum dy, sum dy * xhat), reduced over n afterwards.
     let mut part = vec![(0f64, 0f64); p.n * p.c];
     gx.par_chunks_mut(len).zip(part.par_chunks_mut(cg)).enumerate().for_each(|(ng, (gxg, partg))| {
-        let xg = &x[ng * len..(ng + 1) * len];
-        let gog = &gout[ng * len..(ng + 1) * len];
-        let (mean, rstd) = gn_stats(xg, p.eps);
-        let (mut s1, mut s2) = (0f64, 0f64);
-        let (a, b) = (T::from_f64(rstd), T::from_f64(-mean * rstd));
-        for (cl, pc) in partg.iter_mut().enumerate() {
-            let ch = (ng % p.groups) * cg + cl;
-            let (gam, bet) = (gamma[ch], beta[ch]);
-            let (xs, gos) = (&xg[cl * hw..(cl + 1) * hw], &gog[cl * hw..(cl + 1) * hw]);
-            let dys = &mut gxg[cl * hw..(cl + 1) * hw];
-            // dy = d loss / d (gamma * xhat + beta), through the SiLU when fused.
-            for ((dy, &xv), &go) in dys.iter_mut().zip(xs).zip(gos) {
-                *dy = if p.silu {
-                    let y = gam * (xv * a + b) + bet;
-                    let sg = sigmoid(y);
-                    go * sg * (T::ONE + y * (T::ONE - sg))
-                } else {
-                    go
-                };
-            }
-            let dys = &*dys;
-            let c1 = lane_sum(dys, dys, |d, _| d);
-            let c2 = lane_sum(dys, xs, |d, x| d * (x * a + b));
-            *pc = (c1, c2);
-            s1 += c1 * gam.to_f64();
-            s2 += c2 * gam.to_f64();
-        }
-        let m = len as f64;
-        let (m1, m2, r) = (T::from_f64(s1 / m), T::from_f64(s2 / m), T::from_f64(rstd));
-        for cl in 0..cg {
-            let gam = gamma[(ng % p.groups) * cg + cl];
-            let xs = &xg[cl * hw..(cl + 1) * hw];
-            for (g, &xv) in gxg[cl * hw..(cl + 1) * hw].iter_mut().zip(xs) {
-                *g = r * (*g * gam - m1 - (xv * a + b) * m2);
-            }
-        }
+        gn_bwd_group(p, ng, x, gamma, beta, gout, gxg, partg)
     });
     let (ggamma, gbeta) = gparams.split_at_mut(p.c);
     for ch in 0..p.c {
@@ -882,11 +906,15 @@ mod tests {
     use super::*;
     use crate::testutil::{check_grads, project, randn, var};
 
-    const SPECS: [ConvSpec; 4] = [
+    const SPECS: [ConvSpec; 6] = [
         ConvSpec { k: 3, stride: 1, pad_lo: 1, pad_hi: 1 },
         ConvSpec { k: 1, stride: 1, pad_lo: 0, pad_hi: 0 },
         ConvSpec { k: 3, stride: 2, pad_lo: 0, pad_hi: 1 },
         ConvSpec { k: 3, stride: 1, pad_lo: 0, pad_hi: 0 },
+        // Strided with padding on both sides: the first output column's left taps fall
+        // outside, so the strided column ranges start past zero.
+        ConvSpec { k: 3, stride: 2, pad_lo: 1, pad_hi: 1 },
+        ConvSpec { k: 5, stride: 3, pad_lo: 2, pad_hi: 0 },
     ];
 
     /// candle's own conv, the reference (correct but slow backward).

@@ -7,9 +7,14 @@
 //! the small preset showed those, not the matmuls, dominating a training step. Each op
 //! here is one pass forward and one pass backward (f32 and f64; finite-difference tests in
 //! tests/grad.rs).
+//!
+//! The forward kernels are also built for AVX2 and picked at run time (`multiversion`): the
+//! build targets baseline x86-64, whose SSE2 loops are 4 lanes wide. LLVM neither reorders
+//! nor fuses float operations, so both builds give the same bits.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor, WithDType};
+use multiversion::multiversion;
 
 /// Float types the kernels support.
 trait Real: WithDType {
@@ -181,6 +186,7 @@ fn ln_stats<T: Real>(row: &[T], eps: f64) -> (T, T) {
     (mean, rstd)
 }
 
+#[multiversion(targets("x86_64+avx2"))]
 fn ln_fwd<T: Real>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
     let c = w.len();
     let mut y = vec![T::zero(); x.len()];
@@ -273,6 +279,7 @@ fn rms_rstd<T: Real>(row: &[T], eps: f64) -> T {
     T::one() / (ms / T::from_f64(row.len() as f64) + T::from_f64(eps)).sqrt()
 }
 
+#[multiversion(targets("x86_64+avx2"))]
 fn rms_fwd<T: Real>(x: &[T], w: &[T], eps: f64, scale: f64) -> Vec<T> {
     let c = w.len();
     let mut y = vec![T::zero(); x.len()];
@@ -376,13 +383,14 @@ impl BiasRows {
     }
 }
 
+#[multiversion(targets("x86_64+avx2"))]
 fn softmax_bias_rows<T: Real>(x: &[T], bias: &[T], rows: BiasRows, c: usize) -> Vec<T> {
-    let mut y = Vec::with_capacity(x.len());
-    for (r, xr) in x.chunks_exact(c).enumerate() {
+    let mut y = vec![T::zero(); x.len()];
+    for (r, (xr, yr)) in x.chunks_exact(c).zip(y.chunks_exact_mut(c)).enumerate() {
         let br = &bias[rows.row(r) * c..(rows.row(r) + 1) * c];
-        let start = y.len();
-        y.extend(xr.iter().zip(br).map(|(&a, &b)| a + b));
-        let yr = &mut y[start..];
+        for ((v, &a), &b) in yr.iter_mut().zip(xr).zip(br) {
+            *v = a + b;
+        }
         let max = row_max(yr);
         for v in yr.iter_mut() {
             *v = (*v - max).exp();
@@ -460,6 +468,18 @@ const FRAC_1_SQRT_2: f64 = std::f64::consts::FRAC_1_SQRT_2;
 /// 1 / sqrt(2 pi)
 const INV_SQRT_2PI: f64 = 0.398_942_280_401_432_7;
 
+#[multiversion(targets("x86_64+avx2"))]
+fn gelu_fwd<T: Real>(xs: &[T]) -> Vec<T> {
+    let (half, k) = (T::from_f64(0.5), T::from_f64(FRAC_1_SQRT_2));
+    // A plain loop, not map-collect: std's collect loop is not built for AVX2, and it could
+    // not inline an AVX2 closure.
+    let mut y = vec![T::zero(); xs.len()];
+    for (yv, &x) in y.iter_mut().zip(xs) {
+        *yv = half * x * (T::one() + (x * k).erf());
+    }
+    y
+}
+
 fn gelu_bwd<T: Real>(x: &Tensor, g: &Tensor) -> Result<Tensor> {
     with_data::<T, _>(x, |xs| {
         with_data::<T, _>(g, |gs| {
@@ -485,9 +505,7 @@ impl CustomOp1 for GeluOp {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         fn run<T: Real>(s: &CpuStorage, l: &Layout) -> Result<CpuStorage> {
-            let (half, k) = (T::from_f64(0.5), T::from_f64(FRAC_1_SQRT_2));
-            let y: Vec<T> = slice::<T>(s, l)?.iter().map(|&x| half * x * (T::one() + (x * k).erf())).collect();
-            Ok(T::to_cpu_storage_owned(y))
+            Ok(T::to_cpu_storage_owned(gelu_fwd(slice::<T>(s, l)?)))
         }
         let out = dispatch!(s.dtype(), self.name(), run(s, l))?;
         Ok((out, l.shape().clone()))
