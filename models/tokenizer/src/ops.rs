@@ -117,7 +117,6 @@ fn exp_f32(x: f32) -> f32 {
     f32::from_bits(n_int.wrapping_add(127) << 23) * p
 }
 
-
 /// A row-major (or transposed, through the strides) matrix view for `gemm_into`.
 struct MatRef<'a, T> {
     data: &'a [T],
@@ -260,11 +259,10 @@ fn im2col<T: Elem>(g: &Geom, x: &[T], col: &mut [T], (oy0, oy1): (usize, usize))
                     let src = &plane[iy * g.w..(iy + 1) * g.w];
                     dst[..lo].fill(T::ZERO);
                     dst[hi..].fill(T::ZERO);
-                    if hi == lo {
-                        // No column of this kernel offset reads inside the image.
-                    } else if s == 1 {
+                    // hi == lo: no output column of this kernel offset reads inside the image.
+                    if hi > lo && s == 1 {
                         dst[lo..hi].copy_from_slice(&src[src0..src0 + hi - lo]);
-                    } else {
+                    } else if hi > lo {
                         for (d, &v) in dst[lo..hi].iter_mut().zip(src[src0..].iter().step_by(s)) {
                             *d = v;
                         }
@@ -289,13 +287,11 @@ fn col2im<T: Elem>(g: &Geom, col: &[T], gx: &mut [T], (oy0, oy1): (usize, usize)
                     let Some(iy) = g.in_row(oy, ky) else { continue };
                     let src = &row[(oy - oy0) * ow..(oy - oy0 + 1) * ow];
                     let dst = &mut plane[iy * g.w..(iy + 1) * g.w];
-                    if hi == lo {
-                        // No column of this kernel offset reads inside the image.
-                    } else if s == 1 {
+                    if hi > lo && s == 1 {
                         for (d, &v) in dst[src0..src0 + hi - lo].iter_mut().zip(&src[lo..hi]) {
                             *d += v;
                         }
-                    } else {
+                    } else if hi > lo {
                         for (d, &v) in dst[src0..].iter_mut().step_by(s).zip(&src[lo..hi]) {
                             *d += v;
                         }
