@@ -371,6 +371,17 @@ fn bench_world(path: Option<&Path>, print: bool) -> Result<serde_json::Value> {
                 r.branches, r.threads, r.frames_per_s, r.first_frame_ms, r.context, r.cache_bytes as f64 / 1e6
             );
         }
+        for c in &rep.compute {
+            println!(
+                "  one stream, {} thread(s): {:.2} GFLOP per frame x {:.1} frames/s = {:.1} GFLOP/s, {:.0}% of the machine's matmul peak ({:.0} GFLOP/s, 1024^3 f32)",
+                c.threads,
+                c.gflop_per_frame,
+                c.frames_per_s,
+                c.gflops,
+                100.0 * c.share_of_peak,
+                c.peak_gflops
+            );
+        }
         println!("  per-frame ms vs context (ours / GPT-2 baseline):");
         for p in &rep.sweep {
             println!("    {:>2} frames: {:.1} / {:.1} ms, cache {:.2} / {:.2} MB", p.context, p.ours_ms, p.gpt2_ms, p.ours_cache_bytes as f64 / 1e6, p.gpt2_cache_bytes as f64 / 1e6);

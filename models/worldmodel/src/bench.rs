@@ -1,6 +1,7 @@
 //! Speed helpers for the CLI `bench` (never called by tests): training step time, rollout
 //! frames/s and time to first frame, and per-frame time / cache size against context
-//! length for DrivingWorld and the GPT-2 baseline (paper Fig. 6).
+//! length for DrivingWorld and the GPT-2 baseline (paper Fig. 6), and the GFLOP/s a
+//! stream achieves against the machine's matmul peak.
 //!
 //! Thread count: candle's CPU matmul reads `RAYON_NUM_THREADS` on every call, so
 //! [`set_matmul_threads`] switches it between runs (small decode matmuls are often faster
@@ -16,6 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::WorldModelConfig;
+use crate::cost;
 use crate::gpt2::Gpt2Baseline;
 use crate::init::seeded_var_builder;
 use crate::model::DrivingWorld;
@@ -306,6 +308,41 @@ impl Default for BenchOptions {
     }
 }
 
+/// Arithmetic rate of one stream against the machine's peak at one thread count.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ComputeRate {
+    /// Matmul threads.
+    pub threads: usize,
+    /// FLOPs of one generated frame with a full window, from the config ([`cost::drivingworld`]).
+    pub gflop_per_frame: f64,
+    /// The one-stream rollout's frames/s at this thread count.
+    pub frames_per_s: f64,
+    /// gflop_per_frame * frames_per_s.
+    pub gflops: f64,
+    /// The machine's peak as candle reaches it: a 1024^3 f32 matmul ([`matmul_peak_gflops`]).
+    pub peak_gflops: f64,
+    /// gflops / peak_gflops.
+    pub share_of_peak: f64,
+}
+
+/// GFLOP/s of candle's f32 matmul at its best on this machine: a 1024x1024 by 1024x1024
+/// product on `threads` threads, the fastest of 5 after a warm-up. Token-by-token decoding
+/// multiplies a few rows at a time and cannot come near it; this is the ceiling.
+pub fn matmul_peak_gflops(threads: usize, device: &Device) -> Result<f64> {
+    const N: usize = 1024;
+    set_matmul_threads(threads);
+    let a = Tensor::randn(0f32, 1f32, (N, N), device)?;
+    let b = Tensor::randn(0f32, 1f32, (N, N), device)?;
+    a.matmul(&b)?;
+    let mut best = f64::MAX;
+    for _ in 0..5 {
+        let t = Instant::now();
+        std::hint::black_box(a.matmul(&b)?);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (N * N * N) as f64 / best / 1e9)
+}
+
 /// Everything the CLI `bench` prints (serialisable as JSON).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BenchReport {
@@ -319,6 +356,9 @@ pub struct BenchReport {
     pub rollouts: Vec<RolloutBench>,
     /// Per-frame cost against context length, ours vs GPT-2 (at the last thread count).
     pub sweep: Vec<ContextPoint>,
+    /// One stream's GFLOP/s against the matmul peak, per thread count.
+    #[serde(default)]
+    pub compute: Vec<ComputeRate>,
 }
 
 /// Runs the whole benchmark for a config on randomly initialised weights.
@@ -337,5 +377,12 @@ pub fn run_bench(cfg: &WorldModelConfig, opts: &BenchOptions, device: &Device) -
     }
     let contexts: Vec<usize> = if opts.contexts.is_empty() { (1..=cfg.context_frames).collect() } else { opts.contexts.clone() };
     let sweep = bench_context_sweep(&model, &gpt2, &contexts, 2)?;
-    Ok(BenchReport { config: cfg.clone(), train, gpt2_train, rollouts, sweep })
+    let gflop_per_frame = cost::drivingworld(cfg, cfg.context_frames).flops / 1e9;
+    let mut compute = Vec::new();
+    for r in rollouts.iter().filter(|r| r.branches == 1) {
+        let peak_gflops = matmul_peak_gflops(r.threads, device)?;
+        let gflops = gflop_per_frame * r.frames_per_s;
+        compute.push(ComputeRate { threads: r.threads, gflop_per_frame, frames_per_s: r.frames_per_s, gflops, peak_gflops, share_of_peak: gflops / peak_gflops });
+    }
+    Ok(BenchReport { config: cfg.clone(), train, gpt2_train, rollouts, sweep, compute })
 }

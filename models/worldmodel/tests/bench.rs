@@ -18,4 +18,11 @@ fn run_bench_reports_every_section() {
     assert!(report.sweep[1].ours_cache_bytes > report.sweep[0].ours_cache_bytes);
     assert!(report.sweep[1].gpt2_cache_bytes > report.sweep[0].gpt2_cache_bytes);
     assert!(serde_json::to_string(&report).unwrap().contains("sweep"));
+    // One stream's arithmetic rate against the matmul peak, at each thread count measured.
+    assert_eq!(report.compute.len(), 1);
+    let c = report.compute[0];
+    assert_eq!((c.threads, c.frames_per_s), (report.rollouts[0].threads, report.rollouts[0].frames_per_s));
+    assert_eq!(c.gflop_per_frame, dw_worldmodel::cost::drivingworld(&cfg, cfg.context_frames).flops / 1e9);
+    assert!(c.peak_gflops > 0.0 && c.gflops > 0.0, "{c:?}");
+    assert!((c.gflops - c.gflop_per_frame * c.frames_per_s).abs() < 1e-9 && (c.share_of_peak - c.gflops / c.peak_gflops).abs() < 1e-12);
 }
