@@ -75,6 +75,19 @@ impl TemporalCache {
         self.layers.iter().map(|l| (l.k.elem_count() + l.v.elem_count()) * l.k.dtype().size_in_bytes()).sum()
     }
 
+    /// This one-stream cache copied to `batch` streams (each row then evolves on its own).
+    pub(crate) fn repeat_rows(&self, batch: usize) -> Result<Self> {
+        if self.batch != 1 {
+            bail!("only a one-stream temporal cache can be repeated, this one holds {}", self.batch);
+        }
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| Ok(LayerKv { k: l.k.repeat((batch, 1, 1, 1))?, v: l.v.repeat((batch, 1, 1, 1))? }))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self { layers, window: self.window, frames: self.frames, batch })
+    }
+
     /// Forgets every frame (the buffers are kept).
     pub fn clear(&mut self) {
         self.frames = 0;

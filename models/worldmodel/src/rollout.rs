@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::attention::{AttentionKind, AttentionRequest};
 use crate::cache::{FrameCache, TemporalCache};
-use crate::model::DrivingWorld;
+use crate::model::{DrivingWorld, StepOut};
 use crate::sampler::{Sampler, SamplerConfig};
 use crate::tokens::{check_tokens, FrameTokens, PoseTokens};
 
@@ -151,7 +151,6 @@ impl Rollout {
         }
         let sampler = Sampler::new(cfg.sampler, dims.b)?;
         let rows = if cfg.guided() { 2 * dims.b } else { dims.b };
-        let mut temporal = TemporalCache::new(mcfg, rows, window, model.dtype(), model.device())?;
         let frame_cache = FrameCache::new(mcfg, rows, model.dtype(), model.device())?;
         let keep = dims.t.min(window);
         let mut context = context.narrow(1, dims.t - keep, keep)?.to_device(model.device())?;
@@ -159,7 +158,7 @@ impl Rollout {
             context = Tensor::cat(&[&context, &context], 0)?; // the reference rows share the context
         }
         let recent = (0..keep).map(|i| context.narrow(1, i, 1)).collect::<candle_core::Result<VecDeque<_>>>()?;
-        let out = model.prefill(&context, &mut temporal, cfg.capture)?;
+        let (temporal, out) = Self::prefill(model, &context, window, cfg.capture)?;
         Ok(Self {
             model: model.clone(),
             cfg,
@@ -174,6 +173,29 @@ impl Rollout {
             produced: 0,
             branches: dims.b,
         })
+    }
+
+    /// The temporal cache and f after the (rows, T, S) context. Rows that share one context
+    /// (the branches of one scene, guidance's reference rows) share its prefill: it runs
+    /// once, on one row, and every row starts from a copy, so a second branch or guidance
+    /// costs no second prefill.
+    fn prefill(model: &DrivingWorld, context: &Tensor, window: usize, capture: Option<AttentionRequest>) -> Result<(TemporalCache, StepOut)> {
+        let (mcfg, rows) = (model.config(), context.dim(0)?);
+        let ids = context.flatten_from(1)?.to_vec2::<u32>()?;
+        if rows == 1 || ids.iter().any(|r| r != &ids[0]) {
+            let mut temporal = TemporalCache::new(mcfg, rows, window, model.dtype(), model.device())?;
+            let out = model.prefill(context, &mut temporal, capture)?;
+            return Ok((temporal, out));
+        }
+        let mut one = TemporalCache::new(mcfg, 1, window, model.dtype(), model.device())?;
+        let out = model.prefill(&context.narrow(0, 0, 1)?, &mut one, capture)?;
+        let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
+            let mut times = vec![1; t.rank()];
+            times[0] = rows;
+            t.repeat(times)
+        };
+        let weights = out.weights.as_ref().map(repeat).transpose()?;
+        Ok((one.repeat_rows(rows)?, StepOut { f: repeat(&out.f)?, weights }))
     }
 
     /// Starts `branches` rollouts from one (1, T, S) or (T, S) context.

@@ -115,6 +115,32 @@ fn branches_in_one_call_match_separate_rollouts() {
 }
 
 #[test]
+fn branches_of_one_context_share_its_prefill_and_capture_what_lone_rollouts_capture() {
+    // Branches of one context prefill it once and copy the cache; the copy must be exact,
+    // attention weights included (a lone rollout has one row and prefills it itself).
+    let (cfg, model) = common::tiny();
+    let ctx = common::tokens(&cfg, 1, 3, 8);
+    let rcfg = RolloutConfig { sampler: SamplerConfig { seed: 5, branch_noise: BranchNoise::Shared, ..Default::default() }, ..Default::default() };
+    for kind in [AttentionKind::Temporal, AttentionKind::Fusion] {
+        let capture = Some(AttentionRequest { kind, layer: 1, head: Head::Index(1) });
+        let cfg_c = RolloutConfig { capture, ..rcfg };
+        let mut both = Rollout::branches(&model, &ctx, 3, cfg_c).unwrap();
+        let mut lone = Rollout::new(&model, &ctx, cfg_c).unwrap();
+        let pose = PoseTokens { phi: 1, v: 2 };
+        for _ in 0..2 {
+            let out = both.next_frame(Some(&[pose; 3])).unwrap();
+            let one = lone.next_frame(Some(&[pose])).unwrap();
+            let w = out.attention.unwrap().weights.to_vec3::<f32>().unwrap();
+            let w1 = one.attention.unwrap().weights.to_vec3::<f32>().unwrap();
+            for b in 0..3 {
+                assert_eq!(out.frames[b], one.frames[0], "{kind:?} branch {b}");
+                assert_eq!(w[b], w1[0], "{kind:?} branch {b} weights");
+            }
+        }
+    }
+}
+
+#[test]
 fn attention_capture_only_when_asked_with_normalised_rows() {
     let (cfg, model) = common::tiny();
     let s = cfg.frame_tokens();
