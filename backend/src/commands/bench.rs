@@ -84,8 +84,9 @@ pub(crate) struct StreamBench {
     /// From the request to the first decoded frame of every branch: context encoding,
     /// prefill, the first frame's tokens and its decode (a scene not generated from before).
     pub ms_to_first_frame: f64,
-    /// The same from a context encoded before: the explorer encodes a scene's context when
-    /// the scene is opened and keeps the latest ones (other paths, seeds, sampling).
+    /// The same from a context met before: the explorer encodes and prefills a scene's
+    /// context when the scene is opened and keeps the latest ones (other paths, seeds,
+    /// sampling), so only the first frame's tokens and decode remain.
     pub ms_to_first_frame_cached: f64,
     /// Decoded frames per second per branch after the first (median over every rollout).
     pub frames_per_s: f64,
@@ -271,7 +272,7 @@ fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Va
             let guided = if r.guidance != 1.0 { format!(", guidance {}", r.guidance) } else { String::new() };
             let [cold, open, rate] = r.cells();
             println!(
-                "  {} branch(es){guided}: first frame {cold} ms ({open} ms once the scene is open: its context encoded), then {rate} frames/s per branch (medians of {} fresh generators [lowest-highest])",
+                "  {} branch(es){guided}: first frame {cold} ms ({open} ms once the scene is open: its context encoded and prefilled), then {rate} frames/s per branch (medians of {} fresh generators [lowest-highest])",
                 r.branches, r.repeats
             );
         }

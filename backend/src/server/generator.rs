@@ -251,8 +251,9 @@ pub trait Generator: Send + Sync {
     /// Start a rollout (the context is already at `info().frame_size`).
     fn start(&self, req: &RolloutRequest) -> anyhow::Result<Box<dyn RolloutStream>>;
 
-    /// Get ready for rollouts from this context (the world model encodes it), so their
-    /// first frame comes sooner; called when a scene is opened. Nothing by default.
+    /// Get ready for rollouts from this context (the world model encodes and prefills
+    /// it), so their first frame comes sooner; called when a scene is opened. Nothing by
+    /// default.
     fn prepare(&self, _context: &Context) -> anyhow::Result<()> {
         Ok(())
     }

@@ -20,7 +20,7 @@ use std::collections::VecDeque;
 use std::hash::{Hash, Hasher};
 use std::sync::{Mutex, OnceLock};
 use anyhow::{Context as _, Result};
-use dw_pipeline::{AttentionRequest, AttentionWeights, BranchPlan, FrameTokens, Pipeline, PipelineRollout, PipelineSource, RolloutSettings, SamplerConfig};
+use dw_pipeline::{AttentionRequest, AttentionWeights, BranchPlan, FrameTokens, Pipeline, PipelineRollout, PipelineSource, Prefilled, RolloutSettings, SamplerConfig};
 
 /// The most branches one rollout may ask for (they are batched in one forward pass).
 const MAX_BRANCHES: usize = 8;
@@ -36,13 +36,22 @@ pub struct ModelGenerator {
     max_frames: usize,
     /// The GPT-2 baseline for its attention matrix: given, or a random one made on first use.
     gpt2: OnceLock<Baseline>,
-    /// The latest contexts' tokens: people generate again and again from one scene (other
-    /// paths, seeds, sampling), and encoding the context is most of the first frame's wait.
-    contexts: Mutex<VecDeque<(u64, Vec<FrameTokens>)>>,
+    /// The latest contexts, newest first: people generate again and again from one scene
+    /// (other paths, seeds, sampling), and encoding and prefilling the context are most of
+    /// the first frame's wait.
+    contexts: Mutex<VecDeque<Prepared>>,
 }
 
-/// Encoded contexts kept per generator.
+/// Encoded contexts kept per generator (each with its prefill, ~6 MB for the shipped model).
 const CONTEXT_CACHE: usize = 8;
+
+/// A context the generator met lately: its tokens and, once a rollout or the scene's
+/// opening asked for it, the world model's prefill of them.
+struct Prepared {
+    key: u64,
+    tokens: Vec<FrameTokens>,
+    prefill: Option<Prefilled>,
+}
 
 /// A key naming a context's frames and poses (what its tokens depend on).
 fn context_key(ctx: &Context) -> u64 {
@@ -140,7 +149,7 @@ impl ModelGenerator {
     /// deterministic, so a cached encoding is the encoding).
     fn encode_context(&self, ctx: &Context) -> Result<Vec<FrameTokens>> {
         let key = context_key(ctx);
-        let cached = |q: &VecDeque<(u64, Vec<FrameTokens>)>| q.iter().find(|(k, _)| *k == key).map(|(_, t)| t.clone());
+        let cached = |q: &VecDeque<Prepared>| q.iter().find(|p| p.key == key).map(|p| p.tokens.clone());
         if let Some(t) = cached(&self.contexts.lock().expect("context cache")) {
             return Ok(t);
         }
@@ -149,10 +158,26 @@ impl ModelGenerator {
         let tokens = dw_pipeline::with_all_cores(|| self.pipeline.tokenize_context(&ctx.frames, &ctx.poses))?;
         let mut q = self.contexts.lock().expect("context cache");
         if cached(&q).is_none() {
-            q.push_front((key, tokens.clone()));
+            q.push_front(Prepared { key, tokens: tokens.clone(), prefill: None });
             q.truncate(CONTEXT_CACHE);
         }
         Ok(tokens)
+    }
+
+    /// The context's tokens and the world model's prefill of them, both from the cache when
+    /// they were made lately (a prefill is a function of the tokens, so a kept one is exact).
+    fn prepared_context(&self, ctx: &Context) -> Result<(Vec<FrameTokens>, Prefilled)> {
+        let tokens = self.encode_context(ctx)?;
+        let key = context_key(ctx);
+        let kept = |q: &VecDeque<Prepared>| q.iter().find(|p| p.key == key).and_then(|p| p.prefill.clone());
+        if let Some(p) = kept(&self.contexts.lock().expect("context cache")) {
+            return Ok((tokens, p));
+        }
+        let prefill = self.pipeline.prefill(&tokens)?;
+        if let Some(entry) = self.contexts.lock().expect("context cache").iter_mut().find(|p| p.key == key) {
+            entry.prefill = Some(prefill.clone());
+        }
+        Ok((tokens, prefill))
     }
 
     /// A context as one (1, K, S) token tensor for the attention probes.
@@ -239,13 +264,13 @@ impl Generator for ModelGenerator {
     }
 
     fn prepare(&self, context: &Context) -> Result<()> {
-        self.encode_context(context).map(|_| ())
+        self.prepared_context(context).map(|_| ())
     }
 
     fn start(&self, req: &RolloutRequest) -> Result<Box<dyn RolloutStream>> {
         let ctx = &req.context;
         let last = ctx.last_pose();
-        let context = self.encode_context(ctx)?;
+        let select = if req.attention { req.attention_map.or_else(|| self.info().attention.map(|a| a.default_select())) } else { None };
         let mut plans = Vec::with_capacity(req.branches.len());
         for b in &req.branches {
             plans.push(match b {
@@ -261,10 +286,14 @@ impl Generator for ModelGenerator {
                 BranchSpec::DriveItself { .. } => BranchPlan::DriveItself,
             });
         }
-        let select = if req.attention { req.attention_map.or_else(|| self.info().attention.map(|a| a.default_select())) } else { None };
+        // A capturing rollout needs the prefill's attention weights, so it prefills itself.
+        let (context, prefill) = match select {
+            Some(_) => (self.encode_context(ctx)?, None),
+            None => self.prepared_context(ctx).map(|(t, p)| (t, Some(p)))?,
+        };
         let settings = RolloutSettings { sampler: sampler_config(&req.sampling, req.seed), capture: select.map(attention_request), guidance: req.sampling.guidance, ..RolloutSettings::default() };
         anyhow::ensure!(!req.cancel.is_cancelled(), "cancelled");
-        let rollout = self.pipeline.rollout(&context, last, plans, req.frames, settings)?;
+        let rollout = self.pipeline.rollout_prefilled(&context, prefill.as_ref(), last, plans, req.frames, settings)?;
         let w = self.pipeline.world_config();
         Ok(Box::new(ModelStream { rollout, select, grid: (w.image_h, w.image_w) }))
     }
@@ -380,6 +409,45 @@ mod tests {
         assert_eq!((a.layers, a.internal_layers, a.heads), (2, 1, 4));
         assert_eq!(i.checkpoint.unwrap().len(), 64);
         assert_eq!(i.context.max, 15);
+    }
+
+    #[test]
+    fn an_opened_scene_keeps_its_prefill_and_streams_what_a_fresh_generator_streams() {
+        use super::super::generator::CancelToken;
+        let size = ModelGenerator::tiny(0, 640).unwrap().info().frame_size;
+        let frames: Vec<_> = (0..4u8).map(|k| image::RgbImage::from_pixel(size.width, size.height, image::Rgb([30 * k, 80, 190 - 20 * k]))).collect();
+        let poses: Vec<_> = (0..4).map(|k| dw_data::Pose { x: k as f64, y: 0.0, yaw: 0.0 }).collect();
+        let ctx = Context { frames, poses, fps: 10.0, start_time: 0.0, world: None, recorded_future: None };
+        let path = |dy: f64| (1..=3).map(|k| dw_data::Pose { x: 3.0 + k as f64, y: dy * k as f64, yaw: 0.0 }).collect::<Vec<_>>();
+        let frames_of = |g: &ModelGenerator, guidance: f64, attention: bool| {
+            let req = RolloutRequest {
+                context: std::sync::Arc::new(ctx.clone()),
+                branches: vec![BranchSpec::Path { name: "a".into(), poses: path(0.0) }, BranchSpec::Path { name: "b".into(), poses: path(0.2) }],
+                frames: 3,
+                sampling: Sampling { guidance, ..Sampling::default() },
+                seed: 4,
+                attention,
+                attention_map: None,
+                cancel: CancelToken::new(),
+            };
+            let mut stream = g.start(&req).unwrap();
+            let mut out = Vec::new();
+            while let Some(f) = stream.next_frame().unwrap() {
+                out.extend(f.into_iter().map(|b| b.image.into_raw()));
+            }
+            out
+        };
+        for guidance in [1.0, 2.0] {
+            let opened = ModelGenerator::tiny(0, 640).unwrap();
+            opened.prepare(&ctx).unwrap();
+            assert!(opened.contexts.lock().unwrap()[0].prefill.is_some(), "opening a scene prefills its context");
+            let fresh = ModelGenerator::tiny(0, 640).unwrap();
+            let expect = frames_of(&fresh, guidance, false);
+            assert_eq!(frames_of(&opened, guidance, false), expect, "guidance {guidance}");
+            assert_eq!(frames_of(&opened, guidance, false), expect, "the kept prefill is unchanged by a rollout");
+            // Capturing attention prefills anew (the kept prefill has no weights): same frames.
+            assert_eq!(frames_of(&opened, guidance, true), expect);
+        }
     }
 
     #[test]

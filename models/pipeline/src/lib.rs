@@ -45,7 +45,7 @@ pub use rollout::{AttentionWeights, BranchOutput, BranchPlan, PipelineRollout, R
 // What users of the pipeline name in its API, so they need no direct dependency.
 pub use dw_tokenizer::TokenizerConfig;
 pub use dw_worldmodel::{
-    AttentionKind, AttentionRequest, BranchNoise, Head, HeadReduce, FrameTokens, PoseTokens, SamplerConfig, WindowMode, WorldModelConfig,
+    AttentionKind, AttentionRequest, BranchNoise, Head, HeadReduce, FrameTokens, PoseTokens, Prefilled, SamplerConfig, WindowMode, WorldModelConfig,
 };
 
 #[cfg(test)]

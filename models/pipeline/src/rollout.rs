@@ -15,7 +15,7 @@ use std::sync::OnceLock;
 use anyhow::{ensure, Result};
 use candle_core::{DType, IndexOp, Tensor};
 use dw_data::Pose;
-use dw_worldmodel::{AttentionRequest, FrameTokens, PoseTokens, Rollout, RolloutConfig, SamplerConfig, WindowMode};
+use dw_worldmodel::{AttentionRequest, FrameTokens, PoseTokens, Prefilled, Rollout, RolloutConfig, SamplerConfig, WindowMode};
 use image::RgbImage;
 
 use crate::images::tensor_to_frames;
@@ -161,6 +161,28 @@ impl Pipeline {
     /// [`Pipeline::tokenize_context`]) whose last pose is `last_pose`, one branch per plan.
     /// A `Follow` plan needs at least `frames` poses and tokens.
     pub fn rollout(&self, context: &[FrameTokens], last_pose: Pose, plans: Vec<BranchPlan>, frames: usize, settings: RolloutSettings) -> Result<PipelineRollout> {
+        self.rollout_prefilled(context, None, last_pose, plans, frames, settings)
+    }
+
+    /// The world model's prefill of `context` ([`Rollout::prefilled`]) for
+    /// [`Pipeline::rollout_prefilled`]: the explorer computes it once, when a scene opens.
+    pub fn prefill(&self, context: &[FrameTokens]) -> Result<Prefilled> {
+        ensure!(!context.is_empty(), "a context needs at least one frame");
+        Rollout::prefilled(self.world(), &self.context_tensor(context)?, None)
+    }
+
+    /// [`Pipeline::rollout`] that starts from `prefilled`, the prefill of this very
+    /// `context`, instead of prefilling it again (the same frames, less time). Rollouts that
+    /// capture attention need the prefill's weights, so they prefill anyway.
+    pub fn rollout_prefilled(
+        &self,
+        context: &[FrameTokens],
+        prefilled: Option<&Prefilled>,
+        last_pose: Pose,
+        plans: Vec<BranchPlan>,
+        frames: usize,
+        settings: RolloutSettings,
+    ) -> Result<PipelineRollout> {
         ensure!(!plans.is_empty(), "a rollout needs at least one branch");
         ensure!(frames >= 1, "a rollout needs at least one frame");
         ensure!(last_pose.is_finite(), "the last context pose is not finite: {last_pose:?}");
@@ -175,13 +197,19 @@ impl Pipeline {
             }
         }
         let context_t = self.context_tensor(context)?;
+        if let Some(p) = prefilled {
+            ensure!(p.is_of(&context_t)?, "the prefill given is of another context");
+        }
         let cfg = RolloutConfig { sampler: settings.sampler, window: None, window_mode: settings.window_mode, capture: settings.capture, guidance: settings.guidance };
         let mut groups = Vec::new();
         for follows in [true, false] {
             let members: Vec<usize> = plans.iter().enumerate().filter(|(_, p)| matches!(p, BranchPlan::Follow { .. }) == follows).map(|(b, _)| b).collect();
             if !members.is_empty() {
                 let cfg = if follows { cfg } else { RolloutConfig { guidance: 1.0, ..cfg } };
-                let rollout = Rollout::branches(self.world(), &context_t, members.len(), cfg)?;
+                let rollout = match prefilled {
+                    Some(p) if cfg.capture.is_none() => Rollout::from_prefilled(self.world(), p, members.len(), cfg)?,
+                    _ => Rollout::branches(self.world(), &context_t, members.len(), cfg)?,
+                };
                 groups.push(Group { rollout, members, follows });
             }
         }

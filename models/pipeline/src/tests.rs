@@ -308,6 +308,11 @@ fn a_bad_rollout_request_is_an_error() {
     let bad = RolloutSettings { capture: Some(AttentionRequest { kind: AttentionKind::Internal, layer: 5, head: Head::Index(0) }), ..RolloutSettings::default() };
     let e = p.rollout(&ctx, poses[2], vec![BranchPlan::DriveItself], 1, bad).err().unwrap().to_string();
     assert!(e.contains("layer 5 out of range"), "{e}");
+    // A prefill of another context is refused, not used.
+    let other = p.prefill(&ctx[..2]).unwrap();
+    let e = p.rollout_prefilled(&ctx, Some(&other), poses[2], vec![BranchPlan::DriveItself], 1, RolloutSettings::default()).err().unwrap().to_string();
+    assert!(e.contains("another context"), "{e}");
+    assert!(p.rollout_prefilled(&ctx, Some(&p.prefill(&ctx).unwrap()), poses[2], vec![BranchPlan::DriveItself], 1, RolloutSettings::default()).is_ok());
 }
 
 #[test]

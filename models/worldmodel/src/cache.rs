@@ -19,6 +19,20 @@ pub(crate) struct LayerKv {
     pub v: Tensor,
 }
 
+/// `t` with its first dimension (one row) repeated `rows` times, always in new storage:
+/// caches are written in place, and the one copied from must stay as it was (candle's
+/// `repeat` by 1 returns the same storage).
+pub(crate) fn repeat_rows(t: &Tensor, rows: usize) -> candle_core::Result<Tensor> {
+    match rows {
+        1 => t.copy(),
+        _ => {
+            let mut times = vec![1; t.rank()];
+            times[0] = rows;
+            t.repeat(times)
+        }
+    }
+}
+
 /// The temporal KV ring of all next-frame layers.
 #[derive(Debug, Clone)]
 pub struct TemporalCache {
@@ -83,7 +97,7 @@ impl TemporalCache {
         let layers = self
             .layers
             .iter()
-            .map(|l| Ok(LayerKv { k: l.k.repeat((batch, 1, 1, 1))?, v: l.v.repeat((batch, 1, 1, 1))? }))
+            .map(|l| Ok(LayerKv { k: repeat_rows(&l.k, batch)?, v: repeat_rows(&l.v, batch)? }))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self { layers, window: self.window, frames: self.frames, batch })
     }

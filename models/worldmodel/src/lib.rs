@@ -85,7 +85,7 @@ pub use init::seeded_var_builder;
 pub use masking::{random_mask, MaskStats, Masked};
 pub use model::{DrivingWorld, LossParts, Logits};
 pub use dw_optim::{AdamW, AdamWConfig, Rewarm};
-pub use rollout::{guidance_error, CapturedAttention, FrameOut, Rollout, RolloutConfig, WindowMode, MAX_GUIDANCE};
+pub use rollout::{guidance_error, CapturedAttention, FrameOut, Prefilled, Rollout, RolloutConfig, WindowMode, MAX_GUIDANCE};
 pub use sampler::{BranchNoise, Sampler, SamplerConfig};
 pub use token_cache::{CacheManifest, CacheWriter, TokenCache, TokenSplit, WindowSampler};
 pub use tokens::{tokens_from_frames, FrameTokens, PoseTokens};

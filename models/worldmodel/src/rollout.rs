@@ -14,7 +14,7 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use crate::attention::{AttentionKind, AttentionRequest};
-use crate::cache::{FrameCache, TemporalCache};
+use crate::cache::{repeat_rows, FrameCache, TemporalCache};
 use crate::model::{DrivingWorld, StepOut};
 use crate::sampler::{Sampler, SamplerConfig};
 use crate::tokens::{check_tokens, FrameTokens, PoseTokens};
@@ -97,6 +97,39 @@ impl FrameOut {
     }
 }
 
+/// One context's prefill (its temporal KV cache and features), for rollouts that start
+/// from it again and again ([`Rollout::from_prefilled`]).
+#[derive(Debug, Clone)]
+pub struct Prefilled {
+    /// (1, T, S) tokens of the context frames inside the window.
+    context: Tensor,
+    window: usize,
+    temporal: TemporalCache,
+    /// (1, S, C) features of the newest context frame.
+    f: Tensor,
+}
+
+impl Prefilled {
+    /// Whether this is the prefill of the (1, T, S) context `context` (its last frames
+    /// inside the window are the ones prefilled).
+    pub fn is_of(&self, context: &Tensor) -> Result<bool> {
+        if context.rank() != 3 || context.dim(0)? != 1 {
+            return Ok(false);
+        }
+        let (t, keep) = (context.dim(1)?, self.context.dim(1)?);
+        if t.min(self.window) != keep {
+            return Ok(false);
+        }
+        let tail = context.narrow(1, t - keep, keep)?.flatten_all()?.to_vec1::<u32>()?;
+        Ok(tail == self.context.flatten_all()?.to_vec1::<u32>()?)
+    }
+
+    /// Bytes held (the temporal cache is preallocated for the whole window).
+    pub fn bytes(&self) -> usize {
+        self.temporal.bytes() + self.f.elem_count() * self.f.dtype().size_in_bytes()
+    }
+}
+
 /// A streaming rollout over B branches.
 pub struct Rollout {
     model: DrivingWorld,
@@ -134,6 +167,61 @@ impl Rollout {
     pub fn new(model: &DrivingWorld, context: &Tensor, cfg: RolloutConfig) -> Result<Self> {
         let mcfg = model.config();
         let dims = check_tokens(mcfg, context, 1)?;
+        let window = Self::check_config(model, &cfg)?;
+        let sampler = Sampler::new(cfg.sampler, dims.b)?;
+        let keep = dims.t.min(window);
+        let mut context = context.narrow(1, dims.t - keep, keep)?.to_device(model.device())?;
+        if cfg.guided() {
+            context = Tensor::cat(&[&context, &context], 0)?; // the reference rows share the context
+        }
+        let (temporal, out) = Self::prefill(model, &context, window, cfg.capture)?;
+        Self::assemble(model, cfg, window, sampler, &context, temporal, out)
+    }
+
+    /// Starts `branches` rollouts from a context prefilled once ([`Rollout::prefilled`]),
+    /// exactly as [`Rollout::branches`] would from that context, without its prefill. A
+    /// prefill keeps no attention weights, so capturing rollouts start from the context.
+    pub fn from_prefilled(model: &DrivingWorld, prefilled: &Prefilled, branches: usize, cfg: RolloutConfig) -> Result<Self> {
+        if branches == 0 {
+            bail!("need at least one branch");
+        }
+        if cfg.capture.is_some() {
+            bail!("a prefilled context holds no attention weights: start a capturing rollout from the context tokens");
+        }
+        let window = Self::check_config(model, &cfg)?;
+        if window != prefilled.window {
+            bail!("the context was prefilled for a window of {} frames, the rollout asks for {window}", prefilled.window);
+        }
+        let sampler = Sampler::new(cfg.sampler, branches)?;
+        let rows = if cfg.guided() { 2 * branches } else { branches };
+        let (_, t, s) = prefilled.context.dims3()?;
+        let context = prefilled.context.broadcast_as((rows, t, s))?.contiguous()?;
+        let out = StepOut { f: repeat_rows(&prefilled.f, rows)?, weights: None };
+        Self::assemble(model, cfg, window, sampler, &context, prefilled.temporal.repeat_rows(rows)?, out)
+    }
+
+    /// The prefill of one (1, T, S) or (T, S) context for rollouts of `window` frames (None:
+    /// the model's context_frames), which [`Rollout::from_prefilled`] starts from: the
+    /// explorer prefills a scene's context once, when the scene is opened.
+    pub fn prefilled(model: &DrivingWorld, context: &Tensor, window: Option<usize>) -> Result<Prefilled> {
+        let context = match context.rank() {
+            2 => context.unsqueeze(0)?,
+            _ => context.clone(),
+        };
+        let dims = check_tokens(model.config(), &context, 1)?;
+        if dims.b != 1 {
+            bail!("a prefill is of one context, got {} rows", dims.b);
+        }
+        let window = Self::check_config(model, &RolloutConfig { window, ..RolloutConfig::default() })?;
+        let keep = dims.t.min(window);
+        let context = context.narrow(1, dims.t - keep, keep)?.to_device(model.device())?;
+        let (temporal, out) = Self::prefill(model, &context, window, None)?;
+        Ok(Prefilled { context, window, temporal, f: out.f })
+    }
+
+    /// Checks the settings against the model; returns the window.
+    fn check_config(model: &DrivingWorld, cfg: &RolloutConfig) -> Result<usize> {
+        let mcfg = model.config();
         let window = cfg.window.unwrap_or(mcfg.context_frames);
         if window == 0 || window > mcfg.context_frames {
             bail!("rollout window {window} must be in 1..={} (context_frames)", mcfg.context_frames);
@@ -149,29 +237,29 @@ impl Rollout {
         if !(cfg.guidance.is_finite() && cfg.guidance >= 0.0) {
             bail!("pose guidance scale {} must be finite and >= 0 (1: off)", cfg.guidance);
         }
-        let sampler = Sampler::new(cfg.sampler, dims.b)?;
-        let rows = if cfg.guided() { 2 * dims.b } else { dims.b };
-        let frame_cache = FrameCache::new(mcfg, rows, model.dtype(), model.device())?;
-        let keep = dims.t.min(window);
-        let mut context = context.narrow(1, dims.t - keep, keep)?.to_device(model.device())?;
-        if cfg.guided() {
-            context = Tensor::cat(&[&context, &context], 0)?; // the reference rows share the context
-        }
-        let recent = (0..keep).map(|i| context.narrow(1, i, 1)).collect::<candle_core::Result<VecDeque<_>>>()?;
-        let (temporal, out) = Self::prefill(model, &context, window, cfg.capture)?;
+        Ok(window)
+    }
+
+    /// A rollout over the (rows, T, S) context whose prefill is done; `sampler` draws for
+    /// its branches (rows without guidance's reference rows).
+    fn assemble(model: &DrivingWorld, cfg: RolloutConfig, window: usize, sampler: Sampler, context: &Tensor, temporal: TemporalCache, out: StepOut) -> Result<Self> {
+        let mcfg = model.config();
+        let rows = context.dim(0)?;
+        let branches = if cfg.guided() { rows / 2 } else { rows };
+        let recent = (0..context.dim(1)?).map(|i| context.narrow(1, i, 1)).collect::<candle_core::Result<VecDeque<_>>>()?;
         Ok(Self {
             model: model.clone(),
             cfg,
             window,
             sampler,
             temporal,
-            frame_cache,
+            frame_cache: FrameCache::new(mcfg, rows, model.dtype(), model.device())?,
             recent,
             pending: None,
             f: out.f,
             f_weights: out.weights,
             produced: 0,
-            branches: dims.b,
+            branches,
         })
     }
 
@@ -189,13 +277,8 @@ impl Rollout {
         }
         let mut one = TemporalCache::new(mcfg, 1, window, model.dtype(), model.device())?;
         let out = model.prefill(&context.narrow(0, 0, 1)?, &mut one, capture)?;
-        let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
-            let mut times = vec![1; t.rank()];
-            times[0] = rows;
-            t.repeat(times)
-        };
-        let weights = out.weights.as_ref().map(repeat).transpose()?;
-        Ok((one.repeat_rows(rows)?, StepOut { f: repeat(&out.f)?, weights }))
+        let weights = out.weights.as_ref().map(|w| repeat_rows(w, rows)).transpose()?;
+        Ok((one.repeat_rows(rows)?, StepOut { f: repeat_rows(&out.f, rows)?, weights }))
     }
 
     /// Starts `branches` rollouts from one (1, T, S) or (T, S) context.

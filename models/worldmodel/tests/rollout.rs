@@ -141,6 +141,47 @@ fn branches_of_one_context_share_its_prefill_and_capture_what_lone_rollouts_capt
 }
 
 #[test]
+fn a_prefilled_context_starts_the_rollouts_its_tokens_start() {
+    let (cfg, model) = common::tiny();
+    let ctx = common::tokens(&cfg, 1, 4, 9);
+    let prefilled = Rollout::prefilled(&model, &ctx, None).unwrap();
+    let (straight, curved) = (PoseTokens { phi: (cfg.phi_vocab / 2) as u32, v: 3 }, PoseTokens { phi: 0, v: 7 });
+    let sampler = SamplerConfig { seed: 3, ..Default::default() };
+    for guidance in [1.0, 2.0] {
+        let rcfg = RolloutConfig { sampler, guidance, ..Default::default() };
+        let mut fresh = Rollout::branches(&model, &ctx, 2, rcfg).unwrap();
+        let mut reused = Rollout::from_prefilled(&model, &prefilled, 2, rcfg).unwrap();
+        for _ in 0..3 {
+            let (a, b) = match guidance == 1.0 {
+                true => (fresh.next_frame(Some(&[straight, curved])).unwrap(), reused.next_frame(Some(&[straight, curved])).unwrap()),
+                false => (
+                    fresh.next_frame_guided(&[straight, curved], &[straight, straight]).unwrap(),
+                    reused.next_frame_guided(&[straight, curved], &[straight, straight]).unwrap(),
+                ),
+            };
+            assert_eq!(a.frames, b.frames, "guidance {guidance}");
+        }
+    }
+    // The prefill is copied, never written: a lone branch started from it twice, with
+    // frames generated in between, makes the same frames both times.
+    let once = |n| {
+        let mut r = Rollout::from_prefilled(&model, &prefilled, 1, RolloutConfig { sampler, ..Default::default() }).unwrap();
+        (0..n).map(|_| r.next_frame(Some(&[straight])).unwrap().frames).collect::<Vec<_>>()
+    };
+    let first = once(8);
+    assert_eq!(once(8), first);
+    // Settings the prefill cannot serve are errors, not silent recomputation.
+    let capture = Some(AttentionRequest { kind: AttentionKind::Temporal, layer: 0, head: Head::Index(0) });
+    assert!(Rollout::from_prefilled(&model, &prefilled, 1, RolloutConfig { capture, ..Default::default() }).is_err());
+    assert!(Rollout::from_prefilled(&model, &prefilled, 1, RolloutConfig { window: Some(2), ..Default::default() }).is_err());
+    assert!(Rollout::from_prefilled(&model, &prefilled, 0, RolloutConfig::default()).is_err());
+    assert!(Rollout::prefilled(&model, &common::tokens(&cfg, 2, 4, 9), None).is_err());
+    assert!(prefilled.is_of(&ctx).unwrap());
+    assert!(!prefilled.is_of(&common::tokens(&cfg, 1, 4, 10)).unwrap());
+    assert!(!prefilled.is_of(&ctx.narrow(1, 1, 3).unwrap()).unwrap(), "a shorter context is another context");
+}
+
+#[test]
 fn attention_capture_only_when_asked_with_normalised_rows() {
     let (cfg, model) = common::tiny();
     let s = cfg.frame_tokens();
