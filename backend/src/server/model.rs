@@ -173,7 +173,9 @@ impl ModelGenerator {
         if let Some(p) = kept(&self.contexts.lock().expect("context cache")) {
             return Ok((tokens, p));
         }
-        let prefill = self.pipeline.prefill(&tokens)?;
+        // Like the encoding, nothing overlaps the prefill: every core (the world model's
+        // large matmuls split their rows over them).
+        let prefill = dw_pipeline::with_all_cores(|| self.pipeline.prefill(&tokens))?;
         if let Some(entry) = self.contexts.lock().expect("context cache").iter_mut().find(|p| p.key == key) {
             entry.prefill = Some(prefill.clone());
         }

@@ -85,13 +85,30 @@ impl Linear {
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let mut out_dims = dims[..dims.len() - 1].to_vec();
         out_dims.push(out_dim);
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight)?;
+        let x = x.reshape((rows, in_dim))?;
+        let y = match split_rows(rows) {
+            Some(half) => {
+                let (a, b) = rayon::join(|| x.narrow(0, 0, half)?.matmul(&self.weight), || x.narrow(0, half, rows - half)?.matmul(&self.weight));
+                Tensor::cat(&[a?, b?], 0)?
+            }
+            None => x.matmul(&self.weight)?,
+        };
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
             None => y,
         };
         y.reshape(out_dims)
     }
+}
+
+/// Where to cut a matmul of `rows` rows into two halves run side by side, if anywhere:
+/// only where candle's gemm runs on one thread (`RAYON_NUM_THREADS=1`, as `serve` sets it
+/// for its two overlapped stages) inside a rayon pool of more (the explorer prefilling a
+/// new context on every core), on enough rows to pay for the split. Each output row is
+/// computed as before, so the result is the same.
+fn split_rows(rows: usize) -> Option<usize> {
+    const MIN_ROWS: usize = 512;
+    (rows >= MIN_ROWS && rayon::current_num_threads() > 1 && candle_core::utils::get_num_threads() == 1).then_some(rows / 2)
 }
 
 /// A linear layer without bias, weights ~ N(0, std). Blocks use no biases: with pre-norm
