@@ -42,7 +42,8 @@ pub struct ModelGenerator {
     contexts: Mutex<VecDeque<Prepared>>,
 }
 
-/// Encoded contexts kept per generator (each with its prefill, ~6 MB for the shipped model).
+/// Encoded contexts kept per generator (each with its prefill: the temporal cache of the
+/// whole window, ~12 MB for the shipped model).
 const CONTEXT_CACHE: usize = 8;
 
 /// A context the generator met lately: its tokens and, once a rollout or the scene's
