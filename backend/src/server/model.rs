@@ -149,7 +149,11 @@ impl ModelGenerator {
     /// The context's tokens, from the cache when it was encoded lately (encoding is
     /// deterministic, so a cached encoding is the encoding).
     fn encode_context(&self, ctx: &Context) -> Result<Vec<FrameTokens>> {
-        let key = context_key(ctx);
+        self.encode_keyed(ctx, context_key(ctx))
+    }
+
+    /// [`Self::encode_context`] of a context whose key is known.
+    fn encode_keyed(&self, ctx: &Context, key: u64) -> Result<Vec<FrameTokens>> {
         let cached = |q: &VecDeque<Prepared>| q.iter().find(|p| p.key == key).map(|p| p.tokens.clone());
         if let Some(t) = cached(&self.contexts.lock().expect("context cache")) {
             return Ok(t);
@@ -168,8 +172,8 @@ impl ModelGenerator {
     /// The context's tokens and the world model's prefill of them, both from the cache when
     /// they were made lately (a prefill is a function of the tokens, so a kept one is exact).
     fn prepared_context(&self, ctx: &Context) -> Result<(Vec<FrameTokens>, Prefilled)> {
-        let tokens = self.encode_context(ctx)?;
         let key = context_key(ctx);
+        let tokens = self.encode_keyed(ctx, key)?;
         let kept = |q: &VecDeque<Prepared>| q.iter().find(|p| p.key == key).and_then(|p| p.prefill.clone());
         if let Some(p) = kept(&self.contexts.lock().expect("context cache")) {
             return Ok((tokens, p));

@@ -123,11 +123,6 @@ impl Prefilled {
         let tail = context.narrow(1, t - keep, keep)?.flatten_all()?.to_vec1::<u32>()?;
         Ok(tail == self.context.flatten_all()?.to_vec1::<u32>()?)
     }
-
-    /// Bytes held (the temporal cache is preallocated for the whole window).
-    pub fn bytes(&self) -> usize {
-        self.temporal.bytes() + self.f.elem_count() * self.f.dtype().size_in_bytes()
-    }
 }
 
 /// A streaming rollout over B branches.
