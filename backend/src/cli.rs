@@ -470,6 +470,11 @@ pub struct TrainTokenizerArgs {
     /// --resume continues as the checkpoint was started.
     #[arg(long)]
     pub decoder_only: bool,
+    /// With --decoder-only: add this many ResBlocks to every decoder level, after the
+    /// trained ones, each starting as the identity (its second conv at zero), so the
+    /// fine-tune starts from the parent's reconstructions with more capacity to fill.
+    #[arg(long, default_value_t = 0, requires = "decoder_only")]
+    pub grow_decoder: usize,
     /// Total optimisation steps (the cosine schedule's length).
     #[arg(long, default_value_t = 20_000)]
     pub steps: usize,

@@ -218,6 +218,30 @@ fn tokenize_then_train_world_model_and_resume() {
         let read = |c: &str| std::fs::read(Path::new(c).join(&split)).unwrap();
         assert!(read(&cache) == read(&p("cache-dec")), "{split:?}: the fine-tune's codes differ from its parent's");
     }
+    // A grown decoder (--grow-decoder) makes the same codes too, and its weights carry the
+    // grown config: they decode the parent's cache, and a resume must grow as it started.
+    let grown = p("tok-grown");
+    let grow = |extra: &[&str]| {
+        let mut args = vec!["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &grown, "--steps", "2", "--batch", "1", "--frames", "2", "--val-every", "2", "--val-windows", "1", "--init-from", &weights, "--init-step", "0", "--decoder-only"];
+        args.extend_from_slice(extra);
+        dw(&args)
+    };
+    let o = grow(&["--grow-decoder", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("decoder grown by 1 ResBlock(s) per level"), "{}", stderr(&o));
+    let grown_weights = format!("{grown}/tokenizer-f16.safetensors");
+    let o = dw(&["data", "tokenize", "--data", &ds, "--tokenizer", &grown_weights, "--out", &p("cache-grown")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let grown_manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(format!("{}/tokens.json", p("cache-grown"))).unwrap()).unwrap();
+    assert_eq!(grown_manifest["tokenizer_sha256"], manifest["tokenizer_sha256"], "the grown decoder's codes are its parent's");
+    let o = dw(&["eval", "tokenizer", "--checkpoint", &format!("g={grown_weights}"), "--data", &ds, "--clips", "2", "--frames", "4", "--distribution", "false", "--json"]);
+    assert!(o.status.success(), "the grown weights load with the config they carry: {}", stderr(&o));
+    let o = grow(&["--grow-decoder", "2", "--resume"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("not --grow-decoder 2"), "{}", stderr(&o));
+    let o = dw(&["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &p("tok-grow-nodec"), "--steps", "2", "--grow-decoder", "1"]);
+    assert_eq!(o.status.code(), Some(2), "--grow-decoder needs --decoder-only: {}", stderr(&o));
+
     let o = dw(&["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &p("tok-dec2"), "--steps", "2", "--decoder-only"]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("--decoder-only fine-tunes a trained tokenizer"), "{}", stderr(&o));

@@ -77,6 +77,9 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         if a.decoder_only && !tr.decoder_only() {
             bail!("{} trains the whole tokenizer, not only its decoder: resume it without --decoder-only", ckpt.display());
         }
+        if a.grow_decoder > tr.config().decoder_extra_blocks {
+            bail!("{} has {} grown decoder block(s) per level, not --grow-decoder {}: resume it as it was started", ckpt.display(), tr.config().decoder_extra_blocks, a.grow_decoder);
+        }
         if let Some(n) = a.schedule_steps {
             eprintln!("schedule now ends at step {n} (was {})", tr.train_config().total_steps);
             tr.set_total_steps(n)?;
@@ -92,11 +95,18 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
             (Some(w), Some(step)) => {
                 let mut tr = Trainer::warm_start(w, &train, step, a.rewarm, &device)
                     .with_context(|| format!("--init-from {}", w.display()))?;
+                // A grown decoder is still the preset's tokenizer.
+                cfg.decoder_extra_blocks = tr.config().decoder_extra_blocks;
                 let diff = tr.config().differences(&cfg);
                 if !diff.is_empty() {
                     bail!("--init-from {}: not a {} tokenizer{}: {}", w.display(), a.preset, if a.no_temporal { " (--no-temporal)" } else { "" }, diff.join(", "));
                 }
                 eprintln!("warm start from {} at step {step} (fresh optimizer moments)", w.display());
+                if a.grow_decoder > 0 {
+                    let params = tr.parameter_count();
+                    tr.grow_decoder(a.grow_decoder)?;
+                    eprintln!("decoder grown by {} ResBlock(s) per level: {params} -> {} params, decoding as before", a.grow_decoder, tr.parameter_count());
+                }
                 if a.decoder_only {
                     // A fine-tune of a fine-tune still makes the first tokenizer's codes.
                     let parent = dw_pipeline::codes_sha256(w)?;

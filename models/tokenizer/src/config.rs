@@ -37,6 +37,15 @@ pub struct TokenizerConfig {
     pub temporal_heads: usize,
     /// Hidden width of the temporal MLP as a multiple of `z_channels`.
     pub temporal_mlp_ratio: usize,
+    /// ResBlocks each decoder level has beyond VQGAN's `num_res_blocks + 1`: capacity grown
+    /// into a trained decoder (`train tokenizer --decoder-only --grow-decoder N`). Left out
+    /// of the JSON when zero, so configs written before it read and hash as they did.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub decoder_extra_blocks: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl TokenizerConfig {
@@ -57,6 +66,7 @@ impl TokenizerConfig {
             temporal_window: 4,
             temporal_heads: 2,
             temporal_mlp_ratio: 2,
+            decoder_extra_blocks: 0,
         }
     }
 
@@ -81,6 +91,7 @@ impl TokenizerConfig {
             temporal_window: 4,
             temporal_heads: 4,
             temporal_mlp_ratio: 2,
+            decoder_extra_blocks: 0,
         }
     }
 
@@ -103,6 +114,7 @@ impl TokenizerConfig {
             temporal_window: 16,
             temporal_heads: 8,
             temporal_mlp_ratio: 4,
+            decoder_extra_blocks: 0,
         }
     }
 
@@ -120,6 +132,11 @@ impl TokenizerConfig {
     pub fn per_frame(mut self) -> Self {
         self.temporal = false;
         self
+    }
+
+    /// ResBlocks per decoder level.
+    pub fn decoder_blocks(&self) -> usize {
+        self.num_res_blocks + 1 + self.decoder_extra_blocks
     }
 
     /// Spatial downsampling factor, 2^(levels - 1).
@@ -191,9 +208,13 @@ impl TokenizerConfig {
         let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) = (a, b) else {
             return vec!["configs could not be compared".into()];
         };
-        a.iter()
-            .filter(|(k, v)| b.get(*k) != Some(v))
-            .map(|(k, v)| format!("{k}: checkpoint {v}, requested {}", b.get(k).cloned().unwrap_or_default()))
+        // Both sides' keys: a field left out of one JSON (a default) still shows.
+        let mut keys: Vec<&String> = a.keys().chain(b.keys().filter(|k| !a.contains_key(*k))).collect();
+        keys.sort();
+        let shown = |m: &serde_json::Map<String, serde_json::Value>, k: &str| m.get(k).map_or("default".to_string(), |v| v.to_string());
+        keys.into_iter()
+            .filter(|k| a.get(*k) != b.get(*k))
+            .map(|k| format!("{k}: checkpoint {}, requested {}", shown(&a, k), shown(&b, k)))
             .collect()
     }
 }

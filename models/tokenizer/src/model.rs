@@ -233,8 +233,8 @@ impl Decoder {
         let mut levels = Vec::with_capacity(cfg.channel_mult.len());
         for (i, m) in cfg.channel_mult.iter().enumerate().rev() {
             let vbl = vb.pp(format!("up.{i}"));
-            let mut blocks = Vec::with_capacity(cfg.num_res_blocks + 1);
-            for j in 0..cfg.num_res_blocks + 1 {
+            let mut blocks = Vec::with_capacity(cfg.decoder_blocks());
+            for j in 0..cfg.decoder_blocks() {
                 blocks.push(ResBlock::new(c, cfg.channels * m, g, vbl.pp(format!("block.{j}")))?);
                 c = cfg.channels * m;
             }

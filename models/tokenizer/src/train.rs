@@ -232,6 +232,41 @@ impl Trainer {
         Ok(tr)
     }
 
+    /// Adds `extra` ResBlocks to every decoder level, after the trained ones. Each new
+    /// block's second conv starts at zero, so the block starts as the identity and the
+    /// grown decoder decodes exactly as before; training then has more capacity to fill.
+    /// Only before the first step of a run (the Adam moments are rebuilt for the new
+    /// variables), as after [`warm_start`](Self::warm_start).
+    pub fn grow_decoder(&mut self, extra: usize) -> Result<()> {
+        if self.opt.steps() > 0 {
+            bail!("the decoder can only grow before a run's first step ({} taken)", self.opt.steps());
+        }
+        if self.frozen.is_some() {
+            bail!("grow the decoder before freezing the codes");
+        }
+        let before: std::collections::HashSet<String> = self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.keys().cloned().collect();
+        let mut cfg = self.cfg.clone();
+        cfg.decoder_extra_blocks += extra;
+        // Variables already in the varmap come back as they are; only the new blocks are created.
+        let device = self.varmap.all_vars().first().map(|v| v.device().clone()).unwrap_or(Device::Cpu);
+        let model = VideoTokenizer::new(&cfg, seeded_var_builder(&self.varmap, self.train.seed, DType::F32, &device))?;
+        for (name, var) in self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.iter() {
+            if before.contains(name) {
+                continue;
+            }
+            if !name.starts_with("decoder.up.") {
+                bail!("growing the decoder created {name}, outside the decoder's levels");
+            }
+            if name.contains(".conv2.") {
+                var.set(&var.as_tensor().zeros_like()?)?;
+            }
+        }
+        self.opt = new_optimizer(&self.varmap, &self.train)?;
+        self.model = model;
+        self.cfg = cfg;
+        Ok(())
+    }
+
     /// Turns this into a decoder fine-tune of the tokenizer whose file hash is `codes_of`
     /// (the weights loaded by [`warm_start`](Self::warm_start)): from now on only the
     /// decoding path ([`VideoTokenizer::is_decoding_path`]) trains, with no code restarts,
@@ -639,6 +674,60 @@ mod tests {
         var.set(&(var.as_tensor() * 1.01)?)?;
         let e = format!("{:#}", c.export(&child, DType::F16).unwrap_err());
         assert!(e.contains("encoder or codebook changed") && e.contains(&parent_sha), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    #[test]
+    fn a_grown_decoder_decodes_as_before_then_learns() -> Result<()> {
+        let cfg = TokenizerConfig::tiny();
+        let tc = TrainConfig { lr: 2e-3, ..tiny_train() };
+        let mut a = Trainer::new(&cfg, &tc, &Device::Cpu)?;
+        for i in 0..3 {
+            a.step(&clip(60 + i)?)?;
+        }
+        let dir = std::env::temp_dir().join(format!("dw-tokenizer-test-{}-grow", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        let parent = dir.join("parent.safetensors");
+        a.export(&parent, DType::F32)?;
+
+        let mut b = Trainer::warm_start(&parent, &tc, 0, 1, &Device::Cpu)?;
+        let x = clip(70)?;
+        let before = b.model().forward_train(&x)?.recon;
+        let params = b.parameter_count();
+        b.grow_decoder(1)?;
+        assert_eq!((b.config().decoder_extra_blocks, b.config().decoder_blocks()), (1, cfg.num_res_blocks + 2));
+        assert!(b.parameter_count() > params);
+        let grown = b.model().forward_train(&x)?.recon;
+        let d = (&grown - &before)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert_eq!(d, 0.0, "the new blocks start as the identity");
+
+        b.freeze_codes(&"cd".repeat(32))?;
+        assert!(b.grow_decoder(1).is_err(), "growing after freezing");
+        let first = b.step(&x)?;
+        assert!(b.grow_decoder(1).is_err(), "growing after a step");
+        let mut last = first.clone();
+        for _ in 0..30 {
+            last = b.step(&x)?;
+        }
+        assert!(last.psnr > first.psnr + 1.0, "the grown decoder learns: psnr {} -> {}", first.psnr, last.psnr);
+        let new_conv = b.varmap.data().lock().unwrap()["decoder.up.0.block.2.conv2.weight"].as_tensor().clone();
+        assert!(new_conv.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()? > 0.0, "a new block trained");
+
+        // The config travels with the weights: exports load as grown, checkpoints resume grown,
+        // and a file of the parent's shape is refused for the grown config.
+        let child = dir.join("grown.safetensors");
+        b.export(&child, DType::F32)?;
+        let loaded = checkpoint::load_with_stored_config(&child, &Device::Cpu)?;
+        let d = (loaded.forward_train(&x)?.recon - b.model().forward_train(&x)?.recon)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert_eq!(d, 0.0);
+        b.save(&dir.join("ckpt"))?;
+        assert_eq!(Trainer::resume(&dir.join("ckpt"), &Device::Cpu)?.config().decoder_extra_blocks, 1);
+        let e = match checkpoint::load(&parent, b.config(), &Device::Cpu) {
+            Ok(_) => panic!("the parent's file loaded as the grown config"),
+            Err(e) => format!("{e:#}"),
+        };
+        assert!(e.contains("decoder_extra_blocks"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }
