@@ -622,18 +622,24 @@ mod tests {
         Ok(())
     }
 
-    #[test]
-    fn decoder_fine_tune_keeps_every_code() -> Result<()> {
-        let cfg = TokenizerConfig::tiny();
-        let tc = TrainConfig { lr: 2e-3, ..tiny_train() };
-        let mut a = Trainer::new(&cfg, &tc, &Device::Cpu)?;
+    /// The parent of a decoder fine-tune: a tiny tokenizer trained 3 steps (clips from
+    /// `seed`) at `tc`, exported in f32 as `parent.safetensors` in a temp folder named by `tag`.
+    fn exported_parent(tc: &TrainConfig, tag: &str, seed: u64) -> Result<(Trainer, std::path::PathBuf, std::path::PathBuf)> {
+        let mut a = Trainer::new(&TokenizerConfig::tiny(), tc, &Device::Cpu)?;
         for i in 0..3 {
-            a.step(&clip(40 + i)?)?;
+            a.step(&clip(seed + i)?)?;
         }
-        let dir = std::env::temp_dir().join(format!("dw-tokenizer-test-{}-decoder", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("dw-tokenizer-test-{}-{tag}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         let parent = dir.join("parent.safetensors");
         a.export(&parent, DType::F32)?;
+        Ok((a, dir, parent))
+    }
+
+    #[test]
+    fn decoder_fine_tune_keeps_every_code() -> Result<()> {
+        let tc = TrainConfig { lr: 2e-3, ..tiny_train() };
+        let (a, dir, parent) = exported_parent(&tc, "decoder", 40)?;
         let parent_sha = "ab".repeat(32);
 
         // Aggressive restart settings: a decoder fine-tune must ignore them.
@@ -680,23 +686,14 @@ mod tests {
 
     #[test]
     fn a_grown_decoder_decodes_as_before_then_learns() -> Result<()> {
-        let cfg = TokenizerConfig::tiny();
         let tc = TrainConfig { lr: 2e-3, ..tiny_train() };
-        let mut a = Trainer::new(&cfg, &tc, &Device::Cpu)?;
-        for i in 0..3 {
-            a.step(&clip(60 + i)?)?;
-        }
-        let dir = std::env::temp_dir().join(format!("dw-tokenizer-test-{}-grow", std::process::id()));
-        std::fs::create_dir_all(&dir)?;
-        let parent = dir.join("parent.safetensors");
-        a.export(&parent, DType::F32)?;
-
+        let (_, dir, parent) = exported_parent(&tc, "grow", 60)?;
         let mut b = Trainer::warm_start(&parent, &tc, 0, 1, &Device::Cpu)?;
         let x = clip(70)?;
         let before = b.model().forward_train(&x)?.recon;
         let params = b.parameter_count();
         b.grow_decoder(1)?;
-        assert_eq!((b.config().decoder_extra_blocks, b.config().decoder_blocks()), (1, cfg.num_res_blocks + 2));
+        assert_eq!((b.config().decoder_extra_blocks, b.config().decoder_blocks()), (1, TokenizerConfig::tiny().num_res_blocks + 2));
         assert!(b.parameter_count() > params);
         let grown = b.model().forward_train(&x)?.recon;
         let d = (&grown - &before)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
