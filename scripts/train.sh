@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Trains every shipped model on the bundled world, or resumes each stage where it stopped:
 # dataset -> tokenizer -> token cache -> motion estimator -> world model -> the
-# tokenizer's decoder fine-tune. Run it again after an interruption; finished stages are
-# skipped. On a 2-core machine:
+# tokenizer's decoder fine-tune -> its grown decoder. Run it again after an interruption;
+# finished stages are skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
 # Then ship the f16 exports into models/weights/ with their manifest.json entries
-# (`scripts/ship.py world` for the world model; runs/tok-dec's export, the decoder
-# fine-tune of runs/tok-small's, is the shipped tokenizer).
+# (`scripts/ship.py world` for the world model; runs/tok-grow2's export, runs/tok-dec's
+# decoder grown by 2 ResBlocks per level and fine-tuned again, is the shipped tokenizer).
 # On a fresh machine (no runs/ folder) each stage warm-starts from the shipped weights at
 # the step the manifest records, so a run split across machines still adds up.
 set -euo pipefail
@@ -16,6 +16,7 @@ DATA=${DATA:-data/world-v1}
 RUNS=${RUNS:-runs}
 TOKENIZER_STEPS=${TOKENIZER_STEPS:-3200}
 DECODER_STEPS=${DECODER_STEPS:-3000}
+GROW_STEPS=${GROW_STEPS:-5400}
 WORLD_STEPS=${WORLD_STEPS:-3000}
 # The world model draws windows uniformly until here, then weighted to turns (--turn-weight 2).
 WORLD_TURNS_FROM=${WORLD_TURNS_FROM:-2226}
@@ -82,5 +83,12 @@ DEC="$RUNS/tok-dec/tokenizer-f16.safetensors"
 if [ "$TOK" != models/weights/tokenizer.safetensors ] && [ ! -f "$DEC" ]; then
     "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps "$DECODER_STEPS" --lr 3e-4 \
         --init-from "$TOK" --init-step 0 --decoder-only --resume
+fi
+# Then that decoder is grown by 2 ResBlocks per level (each starts as the identity) and
+# fine-tuned again on the same frozen codes.
+GROW="$RUNS/tok-grow2/tokenizer-f16.safetensors"
+if [ "$TOK" != models/weights/tokenizer.safetensors ] && [ ! -f "$GROW" ]; then
+    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-grow2" --steps "$GROW_STEPS" --lr 3e-4 \
+        --init-from "$DEC" --init-step 0 --decoder-only --grow-decoder 2 --resume
 fi
 echo "all stages done"
