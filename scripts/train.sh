@@ -76,19 +76,15 @@ if [ ! -f "$RUNS/world-small/world-f16.safetensors" ] && ! { [ -n "$wstep" ] && 
     "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume --turn-weight 2 "${warm[@]}"
 fi
 
-# Last, the tokenizer's decoder is fine-tuned on its frozen codes (the shipped tokenizer is
-# this fine-tune): the codes stay the same, so the stages above, which read only codes, did
-# not wait for it. Without runs/tok-small the shipped one stands in, already fine-tuned.
-DEC="$RUNS/tok-dec/tokenizer-f16.safetensors"
-if [ "$TOK" != models/weights/tokenizer.safetensors ] && [ ! -f "$DEC" ]; then
-    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps "$DECODER_STEPS" --lr 3e-4 \
+# Last, the tokenizer's decoder is fine-tuned on its frozen codes, then grown by 2 ResBlocks
+# per level (each starts as the identity) and fine-tuned again (the shipped tokenizer is
+# the grown one): the codes stay the same, so the stages above, which read only codes, did
+# not wait for them. Without runs/tok-small the shipped one stands in, already grown.
+if [ "$TOK" != models/weights/tokenizer.safetensors ]; then
+    DEC="$RUNS/tok-dec/tokenizer-f16.safetensors"
+    [ -f "$DEC" ] || "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps "$DECODER_STEPS" --lr 3e-4 \
         --init-from "$TOK" --init-step 0 --decoder-only --resume
-fi
-# Then that decoder is grown by 2 ResBlocks per level (each starts as the identity) and
-# fine-tuned again on the same frozen codes.
-GROW="$RUNS/tok-grow2/tokenizer-f16.safetensors"
-if [ "$TOK" != models/weights/tokenizer.safetensors ] && [ ! -f "$GROW" ]; then
-    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-grow2" --steps "$GROW_STEPS" --lr 3e-4 \
-        --init-from "$DEC" --init-step 0 --decoder-only --grow-decoder 2 --resume
+    [ -f "$RUNS/tok-grow2/tokenizer-f16.safetensors" ] || "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-grow2" \
+        --steps "$GROW_STEPS" --lr 3e-4 --init-from "$DEC" --init-step 0 --decoder-only --grow-decoder 2 --resume
 fi
 echo "all stages done"
