@@ -21,28 +21,20 @@ use image::RgbImage;
 use crate::images::tensor_to_frames;
 use crate::pipeline::{PathTokens, Pipeline};
 
-/// Threads for each of the two overlapped stages of a rollout (decode frame k, sample
-/// frame k+1): half the cores. A server that only streams should also set
-/// `RAYON_NUM_THREADS` to this, since candle's matmuls size their work by it: with both
-/// stages asking for every core, 2 cores streamed ~9 frames/s against ~20 this way.
+/// Candle's matmul threads for a rollout (`RAYON_NUM_THREADS`, which candle's matmuls read
+/// at every call): half the cores, since a rollout runs two stages side by side (decode
+/// frame k, sample frame k+1). A server that only streams should set it to this: with
+/// both stages' matmuls asking for every core, 2 cores streamed ~9 frames/s against ~20.
 pub fn stage_threads() -> usize {
     (std::thread::available_parallelism().map_or(1, |n| n.get()) / 2).max(1)
 }
 
-fn stage_pools() -> &'static (rayon::ThreadPool, rayon::ThreadPool) {
-    static POOLS: OnceLock<(rayon::ThreadPool, rayon::ThreadPool)> = OnceLock::new();
-    POOLS.get_or_init(|| {
-        let half = stage_threads();
-        let pool = |name: &'static str| {
-            rayon::ThreadPoolBuilder::new().num_threads(half).thread_name(move |i| format!("{name}-{i}")).build().expect("a rayon thread pool")
-        };
-        (pool("dw-decode"), pool("dw-sample"))
-    })
-}
-
-/// Runs `f` on a pool of every core: for work nothing else overlaps, such as encoding a
-/// new context before its rollout starts (the tokenizer's kernels split frames over the
-/// pool they run in, so under a stage-sized global pool half the machine would idle).
+/// Runs `f` on a pool of every core: the work nothing else overlaps (encoding and
+/// prefilling a new context) and a rollout's two stages, joined on it. The tokenizer's
+/// kernels split frames over the pool they run in, so the stage that finishes first
+/// steals the other's pieces: two branches decode two frames a step, about twice what
+/// sampling them costs, and on 2 cores they streamed 9.4 frames/s each on this pool
+/// against 8.3 with one pool per stage (interleaved medians, the same machine).
 pub fn with_all_cores<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     static POOL: OnceLock<rayon::ThreadPool> = OnceLock::new();
     let pool = POOL.get_or_init(|| {
@@ -259,8 +251,8 @@ impl PipelineRollout {
     /// The next frame of every branch, or `None` after the last one.
     ///
     /// Decoding frame k (tokenizer) and sampling frame k+1 (world model) are independent,
-    /// so they run on two threads: the next call finds its tokens ready. The sampling
-    /// order is unchanged, so the output is the same as one thread's.
+    /// so they run side by side ([`with_all_cores`]): the next call finds its tokens ready.
+    /// The sampling order is unchanged, so the output is the same as one thread's.
     pub fn next_frame(&mut self) -> Result<Option<StepOutput>> {
         if self.produced >= self.frames {
             return Ok(None);
@@ -287,16 +279,11 @@ impl PipelineRollout {
         let pipeline = self.pipeline.clone();
         let decode = move || -> Result<Vec<RgbImage>> { tensor_to_frames(&pipeline.tokenizer().decode_last(&codes)?) };
         let images = if k + 1 < self.frames {
-            let (decode_pool, sample_pool) = stage_pools();
-            let (images, next) = std::thread::scope(|scope| {
-                let decoding = scope.spawn(|| decode_pool.install(decode));
-                let next = sample_pool.install(|| self.sample(k + 1));
-                (decoding.join(), next)
-            });
+            let (images, next) = with_all_cores(|| rayon::join(decode, || self.sample(k + 1)));
             self.lookahead = Some(next?);
-            images.map_err(|_| anyhow::anyhow!("the decoding thread panicked"))??
+            images?
         } else {
-            decode()?
+            with_all_cores(decode)?
         };
 
         let mut branches = Vec::with_capacity(self.branches.len());
