@@ -322,6 +322,18 @@ fn tokenize_then_train_world_model_and_resume() {
     let o = dw(&["train", "world", "--tokens", &cache2, "--preset", "tiny", "--out", &p("wm4"), "--steps", "4", "--batch", "2", "--frames", "4", "--init-from", &snap]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("a warm start needs the same tokenizer"), "{}", stderr(&o));
+    // --new-codes starts from it anyway, measures the start before any step, and the
+    // export then names the new tokenizer's codes.
+    let wm_new = p("wm-new-codes");
+    let o = dw(&["train", "world", "--tokens", &cache2, "--preset", "tiny", "--out", &wm_new, "--steps", "4", "--batch", "2", "--frames", "4", "--val-every", "2", "--val-windows", "2", "--init-from", &snap, "--new-codes"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--new-codes") && stderr(&o).contains("before training"), "{}", stderr(&o));
+    let steps: Vec<u64> = std::fs::read_to_string(format!("{wm_new}/val.jsonl")).unwrap().lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, [2, 4], "the warm start's own loss, then the last step's");
+    let meta = dw_worldmodel::read_meta(format!("{wm_new}/world-f16.safetensors")).unwrap();
+    let cache2_sha = dw_worldmodel::TokenCache::open(&cache2).unwrap().manifest().tokenizer_sha256.clone();
+    assert_eq!(meta.tokenizer_sha256, Some(cache2_sha));
+    assert_ne!(meta.tokenizer_sha256.as_deref(), manifest["tokenizer_sha256"].as_str());
 
     // Mirror augmentation: the same clips flipped, so every yaw step changes sign about the
     // zero step and the image codes are other codes; they join the training windows.

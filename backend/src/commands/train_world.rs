@@ -74,6 +74,8 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         frames: a.frames,
     };
     let info_path = a.out.join("run.json");
+    // Set by a warm start (not a resume), whose loss before any step is then measured.
+    let mut warm_started = false;
     let mut tr: Trainer<M> = if resumes(&ckpt, &a.out, a.resume)? {
         if let Ok(text) = std::fs::read_to_string(&info_path) {
             let old: RunInfo = serde_json::from_str(&text).with_context(|| format!("parsing {}", info_path.display()))?;
@@ -105,14 +107,17 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         match &a.init_from {
             Some(w) => {
                 let named = dw_worldmodel::read_meta(w).with_context(|| format!("--init-from {}", w.display()))?.tokenizer_sha256;
-                if let Some(t) = named.filter(|t| *t != info.tokenizer_sha256) {
-                    bail!("--init-from {} learned the codes of tokenizer {t}, but --tokens holds the codes of tokenizer {}: a warm start needs the same tokenizer", w.display(), info.tokenizer_sha256);
+                match named.filter(|t| *t != info.tokenizer_sha256) {
+                    Some(t) if a.new_codes => eprintln!("--new-codes: {} learned the codes of tokenizer {t}; they are read as the codes of {}", w.display(), info.tokenizer_sha256),
+                    Some(t) => bail!("--init-from {} learned the codes of tokenizer {t}, but --tokens holds the codes of tokenizer {}: a warm start needs the same tokenizer (or --new-codes, to start from them anyway)", w.display(), info.tokenizer_sha256),
+                    None => {}
                 }
                 let tr = Trainer::<M>::warm_start(w, train, a.rewarm, &device).with_context(|| format!("--init-from {}", w.display()))?;
                 if tr.model().config() != &cfg {
                     bail!("--init-from {}: its config differs from --preset {} with these flags on this token cache", w.display(), a.preset);
                 }
                 eprintln!("warm start from {} at step {} (fresh optimizer moments)", w.display(), tr.steps_done());
+                warm_started = true;
                 tr
             }
             None => Trainer::<M>::new(&cfg, train, &device)?,
@@ -169,6 +174,13 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
     let mut last_ckpt = Instant::now();
     let mut recent = Vec::new();
     let stop = a.until.map_or(total, |u| u.min(total));
+    if warm_started {
+        // What the starting weights know of this data, before any step.
+        let (loss, pose_loss, image_loss) = validate(&tr, &val_split, &val_windows, a.frames, a.batch, &device)?;
+        let rec = ValRecord { step: tr.steps_done(), loss, pose_loss, image_loss, train_loss: f64::NAN };
+        writeln!(val_log, "{}", serde_json::to_string(&rec)?)?;
+        eprintln!("step {} (the warm start, before training): val loss {loss:.4} (pose {pose_loss:.4}, image {image_loss:.4})", rec.step);
+    }
     while tr.steps_done() < stop {
         let x = train_split.windows_tensor(&sampler.draw(seed, tr.steps_done() as u64, a.batch), a.frames, &device)?;
         let st = tr.step(&x)?;
