@@ -465,15 +465,6 @@ pub struct TrainTokenizerArgs {
     /// The step the --init-from weights were trained to (the schedule continues there).
     #[arg(long, requires = "init_from")]
     pub init_step: Option<usize>,
-    /// With --init-from: the tokenizer whose codes those weights learned, when --tokens
-    /// holds another tokenizer's codes. Each new code then starts from the embedding and
-    /// head rows of the old code it most often replaces on the same frames (train clips of
-    /// the cache's source data, encoded by both).
-    #[arg(long, requires = "init_from")]
-    pub translate_codes: Option<PathBuf>,
-    /// Train clips encoded to match old codes with new ones (--translate-codes).
-    #[arg(long, default_value_t = 100, requires = "translate_codes")]
-    pub translate_clips: usize,
     /// Steps over which the learning rate ramps back up after --init-from.
     #[arg(long, default_value_t = 100)]
     pub rewarm: usize,
