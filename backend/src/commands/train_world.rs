@@ -44,8 +44,9 @@ pub fn run(a: TrainWorldArgs) -> Result<()> {
     }
 }
 
-/// Mean clean-input loss over fixed validation windows.
-fn validate<M: WorldModel>(tr: &Trainer<M>, val: &TokenSplit, windows: &[(usize, usize)], frames: usize, batch: usize, device: &Device) -> Result<(f64, f64, f64)> {
+/// Mean clean-input loss over fixed validation windows, as the record `val.jsonl` keeps
+/// (beside `train_loss`, the mean training loss since the last record).
+fn validate<M: WorldModel>(tr: &Trainer<M>, val: &TokenSplit, windows: &[(usize, usize)], frames: usize, batch: usize, train_loss: f64, device: &Device) -> Result<ValRecord> {
     let (mut loss, mut pose, mut image) = (0.0, 0.0, 0.0);
     for chunk in windows.chunks(batch) {
         let x = val.windows_tensor(chunk, frames, device)?;
@@ -56,7 +57,7 @@ fn validate<M: WorldModel>(tr: &Trainer<M>, val: &TokenSplit, windows: &[(usize,
         image += st.image_loss * w;
     }
     let n = windows.len() as f64;
-    Ok((loss / n, pose / n, image / n))
+    Ok(ValRecord { step: tr.steps_done(), loss: loss / n, pose_loss: pose / n, image_loss: image / n, train_loss })
 }
 
 fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
@@ -176,10 +177,9 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
     let stop = a.until.map_or(total, |u| u.min(total));
     if warm_started {
         // What the starting weights know of this data, before any step.
-        let (loss, pose_loss, image_loss) = validate(&tr, &val_split, &val_windows, a.frames, a.batch, &device)?;
-        let rec = ValRecord { step: tr.steps_done(), loss, pose_loss, image_loss, train_loss: f64::NAN };
+        let rec = validate(&tr, &val_split, &val_windows, a.frames, a.batch, f64::NAN, &device)?;
         writeln!(val_log, "{}", serde_json::to_string(&rec)?)?;
-        eprintln!("step {} (the warm start, before training): val loss {loss:.4} (pose {pose_loss:.4}, image {image_loss:.4})", rec.step);
+        eprintln!("step {} (the warm start, before training): val loss {:.4} (pose {:.4}, image {:.4})", rec.step, rec.loss, rec.pose_loss, rec.image_loss);
     }
     while tr.steps_done() < stop {
         let x = train_split.windows_tensor(&sampler.draw(seed, tr.steps_done() as u64, a.batch), a.frames, &device)?;
@@ -195,12 +195,11 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
         }
         let done = st.step >= stop;
         if st.step % a.val_every == 0 || done {
-            let (loss, pose_loss, image_loss) = validate(&tr, &val_split, &val_windows, a.frames, a.batch, &device)?;
             let train_loss = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
             recent.clear();
-            let rec = ValRecord { step: st.step, loss, pose_loss, image_loss, train_loss };
+            let rec = validate(&tr, &val_split, &val_windows, a.frames, a.batch, train_loss, &device)?;
             writeln!(val_log, "{}", serde_json::to_string(&rec)?)?;
-            eprintln!("step {}: val loss {loss:.4} (pose {pose_loss:.4}, image {image_loss:.4}), train loss {train_loss:.4}", rec.step);
+            eprintln!("step {}: val loss {:.4} (pose {:.4}, image {:.4}), train loss {train_loss:.4}", rec.step, rec.loss, rec.pose_loss, rec.image_loss);
             if let Err(e) = plot_curves(&a.out) {
                 eprintln!("warning: no loss curve: {e:#}");
             }
