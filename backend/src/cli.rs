@@ -371,6 +371,11 @@ pub struct EvalAllArgs {
     /// the shipped models/weights/ablation/tokenizer-per-frame.safetensors, if there).
     #[arg(long)]
     pub per_frame_tokenizer: Option<PathBuf>,
+    /// A temporal tokenizer trained with the per-frame baseline's budget, for Table 1 when
+    /// the one under test was trained longer (default: the shipped
+    /// models/weights/ablation/tokenizer-v1.safetensors, if there).
+    #[arg(long)]
+    pub equal_budget_tokenizer: Option<PathBuf>,
     /// Ablation variants for Table 3, `NAME=PATH` (repeat): a checkpoint folder or a world
     /// model's weights (run with the shipped tokenizer it names). Default: the shipped ones,
     /// models/weights/ablation/world-{full,no-ba,no-rms,neither}.safetensors.

@@ -577,6 +577,10 @@ fn eval_all_quick_writes_every_table() {
     }
     let per_frame_shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-per-frame.safetensors")).is_file();
     assert_eq!(out.join("tokenizer_per_frame.png").is_file(), per_frame_shipped, "the shipped per-frame tokenizer is Table 1's baseline");
+    // The temporal tokenizer of the baseline's budget is a row of its own, once shipped.
+    let equal_budget_shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-v1.safetensors")).is_file();
+    assert_eq!(out.join("tokenizer_temporal_equal_budget.png").is_file(), equal_budget_shipped, "{md}");
+    assert_eq!(summary.contains("Tokenizer (Table 1) at the per-frame baseline's budget"), equal_budget_shipped && per_frame_shipped, "{summary}");
     for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png", "drift_psnr.png", "tokenizer_temporal.png"] {
         assert!(image::open(out.join(png)).is_ok(), "{png}");
     }

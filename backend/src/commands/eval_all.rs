@@ -167,6 +167,11 @@ struct AllReport {
 
 /// Table 1's per-frame tokenizer as shipped.
 const SHIPPED_PER_FRAME_TOKENIZER: &str = "ablation/tokenizer-per-frame.safetensors";
+/// The temporal tokenizer trained with the per-frame baseline's budget, as shipped once the
+/// shipped tokenizer was trained further.
+const SHIPPED_EQUAL_BUDGET_TOKENIZER: &str = "ablation/tokenizer-v1.safetensors";
+/// Table 1's row of that tokenizer.
+const EQUAL_BUDGET_ROW: &str = "temporal_equal_budget";
 /// The trained GPT-2 baseline as shipped (also what `serve` shows).
 const SHIPPED_GPT2: &str = "gpt2.safetensors";
 
@@ -380,6 +385,7 @@ fn test_tokens(p: &Pipeline, data: &Path, clips: usize) -> Result<candle_core::T
 const WORLD: &str = "world model";
 const TABLE1: &str = "Table 1 tokenizer";
 const PER_FRAME: &str = "per-frame tokenizer";
+const EQUAL_BUDGET: &str = "equal-budget tokenizer";
 const GPT2: &str = "GPT-2 baseline";
 const MOTION: &str = "motion estimator";
 /// A group: `variant/NAME` per ablation variant.
@@ -405,7 +411,7 @@ fn source_now(p: &Pipeline) -> Result<String> {
 fn inputs(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, PathBuf, Pipeline)]) -> Result<BTreeMap<String, String>> {
     let mut m = BTreeMap::new();
     m.insert(WORLD.to_string(), source_now(pipe)?);
-    for (name, file) in [(TABLE1, table1_tokenizer(a, pipe)), (PER_FRAME, a.per_frame_tokenizer.clone()), (GPT2, a.gpt2.clone()), (MOTION, Some(a.motion.clone()))] {
+    for (name, file) in [(TABLE1, table1_tokenizer(a, pipe)), (PER_FRAME, a.per_frame_tokenizer.clone()), (EQUAL_BUDGET, a.equal_budget_tokenizer.clone()), (GPT2, a.gpt2.clone()), (MOTION, Some(a.motion.clone()))] {
         if let Some(f) = file.filter(|f| f.is_file()) {
             m.insert(name.to_string(), format!("{} ({})", dw_pipeline::file_sha256(&f)?, f.display()));
         }
@@ -486,6 +492,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     }
     let a = EvalAllArgs {
         per_frame_tokenizer: a.per_frame_tokenizer.clone().or_else(|| shipped_file(SHIPPED_PER_FRAME_TOKENIZER).filter(|_| on("tokenizer"))),
+        equal_budget_tokenizer: a.equal_budget_tokenizer.clone().or_else(|| shipped_file(SHIPPED_EQUAL_BUDGET_TOKENIZER).filter(|_| on("tokenizer"))),
         gpt2: a.gpt2.clone().or_else(|| shipped_file(SHIPPED_GPT2).filter(|g| on("dilution") && reads_codes_of(g, &pipe))),
         ..a
     };
@@ -493,7 +500,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     let mut kept = kept::Kept::new(&a.out, kept::build_sha256()?, Box::new(|| inputs(&a, &plan, &pipe, &variants)), a.fresh)?;
 
     let tokenizer = match on("tokenizer") {
-        true => Some(kept.section("tokenizer", &[TABLE1, PER_FRAME, DATASET, "tokenizer clips", "tokenizer frames", "distribution"], &mut commands, |x| {
+        true => Some(kept.section("tokenizer", &[TABLE1, PER_FRAME, EQUAL_BUDGET, DATASET, "tokenizer clips", "tokenizer frames", "distribution"], &mut commands, |x| {
             eprintln!("[tokenizer] reconstruction quality");
             tokenizer_table(&a, &plan, &pipe, x)
         })?),
@@ -624,6 +631,7 @@ fn reproduce(a: &EvalAllArgs) -> String {
     flag("checkpoint", path(&a.checkpoint));
     flag("tokenizer", path(&a.tokenizer));
     flag("per-frame-tokenizer", path(&a.per_frame_tokenizer));
+    flag("equal-budget-tokenizer", path(&a.equal_budget_tokenizer));
     for v in &a.variant {
         flag("variant", Some(v.clone()));
     }
@@ -653,7 +661,8 @@ fn table1_tokenizer(a: &EvalAllArgs, pipe: &Pipeline) -> Option<PathBuf> {
 }
 
 /// Table 1: the temporal tokenizer (`--tokenizer`, else the checkpoint's, else the shipped
-/// one, else the pipeline's) and the per-frame baseline when given.
+/// one, else the pipeline's), the per-frame baseline when given, and a temporal tokenizer
+/// of the baseline's budget when given and not the one under test.
 fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, extras: &mut kept::Extras) -> Result<BTreeMap<String, TokenizerQuality>> {
     let split = open_split(&a.data, "test")?;
     ensure!(!split.is_empty(), "{}: the test split has no clips", a.data.display());
@@ -666,8 +675,13 @@ fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, extras: &mut k
         None => None,
     };
     let temporal = loaded.as_ref().unwrap_or(pipe.tokenizer());
+    let same_file = |x: &Path, y: &Path| -> Result<bool> { Ok(dw_pipeline::file_sha256(x)? == dw_pipeline::file_sha256(y)?) };
+    let equal_budget = match (&a.equal_budget_tokenizer, &file) {
+        (Some(e), Some(f)) if same_file(e, f)? => None,
+        (e, _) => e.clone(),
+    };
     let mut out = BTreeMap::new();
-    let bar = Progress::new((clips * (1 + a.per_frame_tokenizer.is_some() as usize)) as u64, "clips");
+    let bar = Progress::new((clips * (1 + a.per_frame_tokenizer.is_some() as usize + equal_budget.is_some() as usize)) as u64, "clips");
     let name = file.clone().unwrap_or_else(|| PathBuf::from("(tiny random)"));
     out.insert(if temporal.config().temporal { "temporal" } else { "per_frame" }.to_string(), quality(temporal, name, &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
     if let Some(pf) = &a.per_frame_tokenizer {
@@ -675,10 +689,15 @@ fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, extras: &mut k
         ensure!(!m.config().temporal, "--per-frame-tokenizer {}: this tokenizer has temporal layers", pf.display());
         out.insert("per_frame".to_string(), quality(&m, pf.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
     }
+    if let Some(e) = &equal_budget {
+        let m = dw_tokenizer::load_with_stored_config(e, &Device::Cpu).with_context(|| format!("--equal-budget-tokenizer {}", e.display()))?;
+        ensure!(m.config().temporal, "--equal-budget-tokenizer {}: this tokenizer has no temporal layers", e.display());
+        out.insert(EQUAL_BUDGET_ROW.to_string(), quality(&m, e.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
+    }
     bar.finish();
     extras.files = super::eval::save_montages(&a.out, "tokenizer_", &out)?;
     if let Some(f) = &file {
-        let pf = a.per_frame_tokenizer.as_ref().map_or(String::new(), |p| format!(" --checkpoint {}", p.display()));
+        let pf: String = [&a.per_frame_tokenizer, &equal_budget].into_iter().flatten().map(|p| format!(" --checkpoint {}", p.display())).collect();
         extras.commands.push(format!("drivingworld eval tokenizer --checkpoint {}{pf} --data {} --clips {clips} --frames {frames} --json", f.display(), a.data.display()));
     }
     Ok(out)
@@ -807,6 +826,9 @@ fn summary_md(r: &AllReport) -> String {
         if let Some(temporal) = t.get("temporal") {
             let base = t.get("per_frame").map_or("no per-frame baseline".into(), |b| format!("per-frame: {}", q(b)));
             row("Tokenizer (Table 1): PSNR / SSIM / flicker / code usage / FID / FVD", q(temporal), base);
+        }
+        if let (Some(equal), Some(base)) = (t.get(EQUAL_BUDGET_ROW), t.get("per_frame")) {
+            row("Tokenizer (Table 1) at the per-frame baseline's budget: temporal", q(equal), format!("per-frame: {}", q(base)));
         }
     }
     if let Some(w) = &r.world {
@@ -947,6 +969,9 @@ fn tokenizer_md(s: &mut String, r: &AllReport) {
     }
     if !tokenizer.contains_key("per_frame") {
         let _ = writeln!(s, "\nThe per-frame baseline was not given (`--per-frame-tokenizer`), so its row is missing.");
+    }
+    if tokenizer.contains_key(EQUAL_BUDGET_ROW) {
+        let _ = writeln!(s, "\n`{EQUAL_BUDGET_ROW}` is a temporal tokenizer trained with the per-frame baseline's budget (`--equal-budget-tokenizer`): the temporal layers' effect is that row against `per_frame`; `temporal` is the tokenizer under test, trained longer.");
     }
     for name in tokenizer.keys() {
         let _ = writeln!(s, "\n{name}, the first test clip: frames, reconstructions and their error (x 4):\n\n![{name} reconstructions](tokenizer_{name}.png)");
