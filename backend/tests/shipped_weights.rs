@@ -91,10 +91,12 @@ fn a_world_model_file_finds_the_tokenizer_it_names() {
 }
 
 /// Candidates (`models/candidates/`, weights measured but not yet shipped) are what their
-/// manifest says, and a tokenizer candidate that names a parent makes the codes the
-/// shipped world model was trained on, so it can replace the shipped tokenizer alone.
+/// manifest says; a tokenizer candidate that names a parent makes the codes the shipped
+/// world model was trained on, so it can replace the shipped tokenizer alone; and a world
+/// model candidate lies in a checkpoint folder with the tokenizer whose codes it learned,
+/// so the folder is a pair to try (`serve --checkpoint DIR`) or to ship whole.
 #[test]
-fn every_candidate_is_described_and_pairs_with_the_shipped_world_model() {
+fn every_candidate_is_described_and_pairs_with_what_it_replaces() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/candidates");
     let Ok(text) = std::fs::read(dir.join("manifest.json")) else {
         eprintln!("no candidates: nothing to check");
@@ -110,6 +112,12 @@ fn every_candidate_is_described_and_pairs_with_the_shipped_world_model() {
         assert!(entry["what"].is_string() && entry["command"].is_string(), "{f} has no manifest entry saying what it is and how it was made");
         let got = format!("{:x}", Sha256::digest(std::fs::read(dir.join(f)).unwrap()));
         assert_eq!(entry["sha256"].as_str(), Some(got.as_str()), "{f}: the file is not the one the manifest describes");
+        if let Ok(meta) = dw_worldmodel::read_meta(dir.join(f)) {
+            let folder = dir.join(f).parent().unwrap().to_path_buf();
+            let pair = drivingworld::load_checkpoint(&folder).unwrap_or_else(|e| panic!("{f}: its folder is not a checkpoint folder that loads: {e:#}"));
+            assert!(meta.tokenizer_sha256.is_some() && pair.info().codes_sha256 == meta.tokenizer_sha256, "{f} does not name the codes of the tokenizer beside it");
+            continue;
+        }
         let Some(parent) = dw_tokenizer::read_codes_of(&dir.join(f)).unwrap() else { continue };
         assert_eq!(entry["codes_of"].as_str(), Some(parent.as_str()), "{f}: the manifest names another parent");
         if world_tok.as_deref() == Some(parent.as_str()) {
