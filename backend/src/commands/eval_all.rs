@@ -684,15 +684,13 @@ fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, extras: &mut k
     let bar = Progress::new((clips * (1 + a.per_frame_tokenizer.is_some() as usize + equal_budget.is_some() as usize)) as u64, "clips");
     let name = file.clone().unwrap_or_else(|| PathBuf::from("(tiny random)"));
     out.insert(if temporal.config().temporal { "temporal" } else { "per_frame" }.to_string(), quality(temporal, name, &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
-    if let Some(pf) = &a.per_frame_tokenizer {
-        let m = dw_tokenizer::load_with_stored_config(pf, &Device::Cpu).with_context(|| format!("--per-frame-tokenizer {}", pf.display()))?;
-        ensure!(!m.config().temporal, "--per-frame-tokenizer {}: this tokenizer has temporal layers", pf.display());
-        out.insert("per_frame".to_string(), quality(&m, pf.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
-    }
-    if let Some(e) = &equal_budget {
-        let m = dw_tokenizer::load_with_stored_config(e, &Device::Cpu).with_context(|| format!("--equal-budget-tokenizer {}", e.display()))?;
-        ensure!(m.config().temporal, "--equal-budget-tokenizer {}: this tokenizer has no temporal layers", e.display());
-        out.insert(EQUAL_BUDGET_ROW.to_string(), quality(&m, e.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
+    // The comparison rows: (file, its flag, whether it must have temporal layers, its row).
+    let extra = [(&a.per_frame_tokenizer, "--per-frame-tokenizer", false, "per_frame"), (&equal_budget, "--equal-budget-tokenizer", true, EQUAL_BUDGET_ROW)];
+    for (f, flag, temporal, row) in extra.into_iter().filter_map(|(f, flag, t, row)| f.as_ref().map(|f| (f, flag, t, row))) {
+        let m = dw_tokenizer::load_with_stored_config(f, &Device::Cpu).with_context(|| format!("{flag} {}", f.display()))?;
+        let has = if m.config().temporal { "has temporal layers" } else { "has no temporal layers" };
+        ensure!(m.config().temporal == temporal, "{flag} {}: this tokenizer {has}", f.display());
+        out.insert(row.to_string(), quality(&m, f.clone(), &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
     }
     bar.finish();
     extras.files = super::eval::save_montages(&a.out, "tokenizer_", &out)?;
