@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The paper's Table 3 ablations (and the GPT-2 baseline) at one equal budget, on the token
-# cache of the shipped tokenizer: full, w/o balanced attention, w/o RMS, neither, gpt2.
+# cache of v1's tokenizer (models/weights/ablation/tokenizer-v1.safetensors, whose codes
+# data/world-v1-tokens holds): full, w/o balanced attention, w/o RMS, neither, gpt2.
 # Resumable like scripts/train.sh; each run lands in runs/ablation-<name>/ and is shipped
 # by scripts/ship.py.
 #   nohup nice scripts/ablations.sh > runs/ablations.log 2>&1 &
@@ -10,8 +11,7 @@ BIN=${BIN:-target/release/drivingworld}
 TOKENS=${TOKENS:-data/world-v1-tokens}
 STEPS=${ABLATION_STEPS:-1000}
 export CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
-[ -f "$TOKENS/tokens.json" ] || { echo "no token cache in $TOKENS: run scripts/train.sh first"; exit 1; }
-TOKENIZER=${TOKENIZER:-models/weights/tokenizer.safetensors}
+[ -f "$TOKENS/tokens.json" ] || "$BIN" data tokenize --data "${DATA:-data/world-v1}" --tokenizer models/weights/ablation/tokenizer-v1.safetensors --out "$TOKENS"
 run() {
   local name=$1; shift
   local out="runs/ablation-$name"

@@ -1,25 +1,24 @@
 #!/usr/bin/env bash
-# Trains every shipped model on the bundled world, or resumes each stage where it stopped:
-# dataset -> tokenizer -> token cache -> motion estimator -> world model -> the
-# tokenizer's decoder fine-tune -> its grown decoder. Run it again after an interruption;
-# finished stages are skipped. On a 2-core machine:
+# Trains every shipped model on the bundled world, or resumes each stage where it stopped.
+# Two generations of tokenizer and world model:
+#   v1: tokenizer (3200 joint steps, then its decoder fine-tuned and grown on the frozen
+#       codes) -> its token cache -> world model (3000 steps). The ablation world models
+#       (scripts/ablations.sh) read these codes; v1's tokenizer ships for them as
+#       models/weights/ablation/tokenizer-v1.safetensors.
+#   v2 (the explorer's default): v1's grown tokenizer trained jointly again (encoder and
+#       codebook too) to step 8000 -> its token cache -> the world model warm-started
+#       from v1's with --new-codes and trained to step 5000. The motion estimator that
+#       scores path following is v1's (fine-tuned on v1's reconstructions).
+# Run it again after an interruption; finished stages are skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
 # Then ship the f16 exports into models/weights/ with their manifest.json entries
-# (`scripts/ship.py world` for the world model; runs/tok-grow2's export, runs/tok-dec's
-# decoder grown by 2 ResBlocks per level and fine-tuned again, is the shipped tokenizer).
-# On a fresh machine (no runs/ folder) each stage warm-starts from the shipped weights at
-# the step the manifest records, so a run split across machines still adds up.
+# (`scripts/ship.py world runs/world-long` for the world model). On a fresh machine (no
+# runs/ folder) the stages whose results are shipped are not trained again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-target/release/drivingworld}
 DATA=${DATA:-data/world-v1}
 RUNS=${RUNS:-runs}
-TOKENIZER_STEPS=${TOKENIZER_STEPS:-3200}
-DECODER_STEPS=${DECODER_STEPS:-3000}
-GROW_STEPS=${GROW_STEPS:-5400}
-WORLD_STEPS=${WORLD_STEPS:-3000}
-# The world model draws windows uniformly until here, then weighted to turns (--turn-weight 2).
-WORLD_TURNS_FROM=${WORLD_TURNS_FROM:-2226}
 MOTION_STEPS=${MOTION_STEPS:-3000}
 MOTION_FINETUNE_STEPS=${MOTION_FINETUNE_STEPS:-800}
 export CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
@@ -33,58 +32,83 @@ json_field() {
     python3 -c "import json; print(json.load(open('$1'))$2)" 2>/dev/null || true
 }
 MANIFEST=models/weights/manifest.json
+# The step a training run's checkpoint reached (0 without one).
+ckpt_step() {
+    python3 -c "import json; d = json.load(open('$1/checkpoint/trainer.json')); print(d.get('step', d.get('meta', {}).get('step', 0)))" 2>/dev/null || echo 0
+}
+# Re-encode $2 into the cache $3 when it is missing or was made by another tokenizer's codes.
+tokens_of() {
+    local want have
+    want=$("$BIN" weights --field codes_sha256 "$1")
+    have=$(json_field "$2/tokens.json" "['tokenizer_sha256']")
+    [ "$want" = "$have" ] || "$BIN" data tokenize --data "$DATA" --tokenizer "$1" --out "$2"
+}
 
-# Without its checkpoint (a fresh machine), the tokenizer continues from the shipped
-# weights at the step they reached.
-TOK="$RUNS/tok-small/tokenizer-f16.safetensors"
-step=$(json_field "$MANIFEST" "['tokenizer.safetensors']['steps']")
-if [ ! -f "$TOK" ] && [ -n "$step" ] && [ "$step" -ge "$TOKENIZER_STEPS" ]; then
+# --- v1 -------------------------------------------------------------------------------
+# The tokenizer, its decoder fine-tuned on the frozen codes, then grown by 2 ResBlocks per
+# level (each starts as the identity) and fine-tuned again.
+TOK_V1="$RUNS/tok-grow2/tokenizer-f16.safetensors"
+if [ ! -f "$TOK_V1" ] && [ -f models/weights/ablation/tokenizer-v1.safetensors ]; then
+    TOK_V1=models/weights/ablation/tokenizer-v1.safetensors
+elif [ ! -f "$TOK_V1" ]; then
+    [ -f "$RUNS/tok-small/tokenizer-f16.safetensors" ] || "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-small" --steps 3200 --resume
+    [ -f "$RUNS/tok-dec/tokenizer-f16.safetensors" ] || "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps 3000 --lr 3e-4 \
+        --init-from "$RUNS/tok-small/tokenizer-f16.safetensors" --init-step 0 --decoder-only --resume
+    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-grow2" --steps 5400 --lr 3e-4 \
+        --init-from "$RUNS/tok-dec/tokenizer-f16.safetensors" --init-step 0 --decoder-only --grow-decoder 2 --resume
+fi
+TOKENS_V1="$DATA-tokens"
+
+# The v1 world model, v2's starting point, ships beside v2 (ablation/world-v1.safetensors).
+WORLD_V1="$RUNS/world-small/world-f16.safetensors"
+if [ ! -f "$WORLD_V1" ] && [ -f models/weights/ablation/world-v1.safetensors ]; then
+    WORLD_V1=models/weights/ablation/world-v1.safetensors
+elif [ ! -f "$WORLD_V1" ]; then
+    tokens_of "$TOK_V1" "$TOKENS_V1"
+    # Windows drawn uniformly to step 2226, then weighted to turns (--turn-weight 2).
+    "$BIN" train world --tokens "$TOKENS_V1" --preset small --out "$RUNS/world-small" --steps 3000 --resume --until 2226
+    "$BIN" train world --tokens "$TOKENS_V1" --preset small --out "$RUNS/world-small" --steps 3000 --resume --turn-weight 2
+fi
+
+# --- v2 -------------------------------------------------------------------------------
+# v1's grown tokenizer trained jointly from step 3200: one 12800-step cosine, shortened to
+# end at step 8000 when it reached step 4242 (as the shipped run was).
+TOK="$RUNS/tok-long/tokenizer-f16.safetensors"
+tstep=$(json_field "$MANIFEST" "['tokenizer.safetensors']['steps']")
+if [ ! -f "$TOK" ] && [ -n "$tstep" ] && [ "$tstep" -ge 8000 ]; then
     TOK=models/weights/tokenizer.safetensors
 elif [ ! -f "$TOK" ]; then
-    warm=()
-    [ -n "$step" ] && warm=(--init-from models/weights/tokenizer.safetensors --init-step "$step")
-    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-small" --steps "$TOKENIZER_STEPS" --resume "${warm[@]}"
+    if [ "$(ckpt_step "$RUNS/tok-long")" -lt 4242 ]; then
+        "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-long" --init-from "$TOK_V1" --init-step 3200 --steps 12800 --until 4242 --resume
+    fi
+    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-long" --resume --schedule-steps 8000
 fi
-
-# Re-encode when the cache is missing or was made by another tokenizer.
-TOKENS="$DATA-tokens"
-# Whose codes a tokenizer makes (a decoder fine-tune makes its parent's): what token caches
-# and world models are paired by.
+TOKENS="$DATA-tokens-long"
 want=$("$BIN" weights --field codes_sha256 "$TOK")
-have=$(json_field "$TOKENS/tokens.json" "['tokenizer_sha256']")
-[ "$want" = "$have" ] || "$BIN" data tokenize --data "$DATA" --tokenizer "$TOK" --out "$TOKENS"
 
-# The motion estimator: on rendered frames, then fine-tuned on a half-and-half mix with the
-# tokenizer's reconstructions (what world-model video is decoded into).
-# The shipped one stands while it was fine-tuned on this tokenizer's reconstructions.
+# The motion estimator: on rendered frames, then fine-tuned on a half-and-half mix with v1's
+# reconstructions (what world-model video is decoded into). It reads v2's reconstructions
+# as well as a further 800-step fine-tune on them does (60 test clips: dx error 0.166 vs
+# 0.165 m, path error at 3 s 3.57 vs 3.67 m), so it stays.
 mtok=$(json_field "$MANIFEST" "['motion.safetensors']['tokenizer_sha256']")
-if ! { [ -f models/weights/motion.safetensors ] && [ "$mtok" = "$want" ]; } && [ ! -f "$RUNS/motion-recon/motion-f16.safetensors" ]; then
+want_v1=$("$BIN" weights --field codes_sha256 "$TOK_V1")
+if ! { [ -f models/weights/motion.safetensors ] && [ "$mtok" = "$want_v1" ]; } && [ ! -f "$RUNS/motion-recon/motion-f16.safetensors" ]; then
+    tokens_of "$TOK_V1" "$TOKENS_V1"
     [ -f "$RUNS/motion/motion-f16.safetensors" ] || "$BIN" train motion --data "$DATA" --out "$RUNS/motion" --steps "$MOTION_STEPS" --resume
     "$BIN" train motion --data "$DATA" --out "$RUNS/motion-recon" --steps "$MOTION_FINETUNE_STEPS" --val-every 400 --lr 1e-3 \
-        --init-from "$RUNS/motion/motion-f16.safetensors" --tokens "$TOKENS" --tokenizer "$TOK" --resume
+        --init-from "$RUNS/motion/motion-f16.safetensors" --tokens "$TOKENS_V1" --tokenizer "$TOK_V1" --resume
 fi
 
-# The world model likewise continues from the shipped weights, if they were trained on
-# this tokenizer's tokens.
+# The world model, warm-started from v1's on the new codes (each code keeps its number:
+# the codebook was continued), windows uniform to step 4000, then weighted to turns.
 wstep=$(json_field "$MANIFEST" "['world.safetensors']['steps']")
 wtok=$(json_field "$MANIFEST" "['world.safetensors']['tokenizer_sha256']")
-if [ ! -f "$RUNS/world-small/world-f16.safetensors" ] && ! { [ -n "$wstep" ] && [ "$wstep" -ge "$WORLD_STEPS" ]; }; then
-    warm=()
-    [ -n "$wstep" ] && [ "$wtok" = "$want" ] && warm=(--init-from models/weights/world.safetensors)
-    # Both calls carry the warm start: the second needs it when the first had nothing to train.
-    "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume --until "$WORLD_TURNS_FROM" "${warm[@]}"
-    "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-small" --steps "$WORLD_STEPS" --resume --turn-weight 2 "${warm[@]}"
-fi
-
-# Last, the tokenizer's decoder is fine-tuned on its frozen codes, then grown by 2 ResBlocks
-# per level (each starts as the identity) and fine-tuned again (the shipped tokenizer is
-# the grown one): the codes stay the same, so the stages above, which read only codes, did
-# not wait for them. Without runs/tok-small the shipped one stands in, already grown.
-if [ "$TOK" != models/weights/tokenizer.safetensors ]; then
-    DEC="$RUNS/tok-dec/tokenizer-f16.safetensors"
-    [ -f "$DEC" ] || "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps "$DECODER_STEPS" --lr 3e-4 \
-        --init-from "$TOK" --init-step 0 --decoder-only --resume
-    [ -f "$RUNS/tok-grow2/tokenizer-f16.safetensors" ] || "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-grow2" \
-        --steps "$GROW_STEPS" --lr 3e-4 --init-from "$DEC" --init-step 0 --decoder-only --grow-decoder 2 --resume
+if [ ! -f "$RUNS/world-long/world-f16.safetensors" ] && ! { [ "$wtok" = "$want" ] && [ -n "$wstep" ] && [ "$wstep" -ge 5000 ]; }; then
+    tokens_of "$TOK" "$TOKENS"
+    warm=(--init-from "$WORLD_V1" --new-codes)
+    if [ "$(ckpt_step "$RUNS/world-long")" -lt 4000 ]; then
+        "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-long" --steps 5000 --resume --until 4000 "${warm[@]}"
+    fi
+    "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-long" --steps 5000 --resume --turn-weight 2 "${warm[@]}"
 fi
 echo "all stages done"
