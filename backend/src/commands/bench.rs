@@ -255,9 +255,9 @@ pub(crate) fn measure_stream_fresh(checkpoint: Option<&Path>) -> Result<StreamRe
     if let Some(c) = checkpoint {
         cmd.arg("--checkpoint").arg(c);
     }
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        cmd.env("RAYON_NUM_THREADS", dw_pipeline::stage_threads().to_string());
-    }
+    // Sized as a plain `serve` sizes them, whatever this process was given: an evaluation
+    // run with RAYON_NUM_THREADS at every core would hand that to both of the rollout's stages.
+    cmd.env("RAYON_NUM_THREADS", dw_pipeline::stage_threads().to_string());
     let out = cmd.stderr(std::process::Stdio::inherit()).output().context("running `bench --what stream`")?;
     ensure!(out.status.success(), "`bench --what stream` failed ({})", out.status);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("reading the JSON of `bench --what stream`")?;
