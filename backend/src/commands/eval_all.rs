@@ -680,13 +680,16 @@ fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, extras: &mut k
         (Some(e), Some(f)) if same_file(e, f)? => None,
         (e, _) => e.clone(),
     };
+    // The comparison rows given: (file, its flag, whether it must have temporal layers, its row).
+    let extra: Vec<(&PathBuf, &str, bool, &str)> = [(&a.per_frame_tokenizer, "--per-frame-tokenizer", false, "per_frame"), (&equal_budget, "--equal-budget-tokenizer", true, EQUAL_BUDGET_ROW)]
+        .into_iter()
+        .filter_map(|(f, flag, temporal, row)| Some((f.as_ref()?, flag, temporal, row)))
+        .collect();
     let mut out = BTreeMap::new();
-    let bar = Progress::new((clips * (1 + a.per_frame_tokenizer.is_some() as usize + equal_budget.is_some() as usize)) as u64, "clips");
+    let bar = Progress::new((clips * (1 + extra.len())) as u64, "clips");
     let name = file.clone().unwrap_or_else(|| PathBuf::from("(tiny random)"));
     out.insert(if temporal.config().temporal { "temporal" } else { "per_frame" }.to_string(), quality(temporal, name, &split, clips, frames, a.distribution, &Device::Cpu, &bar)?);
-    // The comparison rows: (file, its flag, whether it must have temporal layers, its row).
-    let extra = [(&a.per_frame_tokenizer, "--per-frame-tokenizer", false, "per_frame"), (&equal_budget, "--equal-budget-tokenizer", true, EQUAL_BUDGET_ROW)];
-    for (f, flag, temporal, row) in extra.into_iter().filter_map(|(f, flag, t, row)| f.as_ref().map(|f| (f, flag, t, row))) {
+    for &(f, flag, temporal, row) in &extra {
         let m = dw_tokenizer::load_with_stored_config(f, &Device::Cpu).with_context(|| format!("{flag} {}", f.display()))?;
         let has = if m.config().temporal { "has temporal layers" } else { "has no temporal layers" };
         ensure!(m.config().temporal == temporal, "{flag} {}: this tokenizer {has}", f.display());
@@ -695,7 +698,7 @@ fn tokenizer_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, extras: &mut k
     bar.finish();
     extras.files = super::eval::save_montages(&a.out, "tokenizer_", &out)?;
     if let Some(f) = &file {
-        let pf: String = [&a.per_frame_tokenizer, &equal_budget].into_iter().flatten().map(|p| format!(" --checkpoint {}", p.display())).collect();
+        let pf: String = extra.iter().map(|(p, ..)| format!(" --checkpoint {}", p.display())).collect();
         extras.commands.push(format!("drivingworld eval tokenizer --checkpoint {}{pf} --data {} --clips {clips} --frames {frames} --json", f.display(), a.data.display()));
     }
     Ok(out)
