@@ -372,8 +372,8 @@ pub struct EvalAllArgs {
     #[arg(long)]
     pub per_frame_tokenizer: Option<PathBuf>,
     /// A temporal tokenizer trained with the per-frame baseline's budget, for Table 1 when
-    /// the one under test was trained longer (default: the shipped
-    /// models/weights/ablation/tokenizer-v1.safetensors, if there).
+    /// the one under test was trained longer (none by default: the shipped per-frame
+    /// baseline has the shipped tokenizer's budget; the tokenizer under test is left out).
     #[arg(long)]
     pub equal_budget_tokenizer: Option<PathBuf>,
     /// Ablation variants for Table 3, `NAME=PATH` (repeat): a checkpoint folder or a world

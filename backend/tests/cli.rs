@@ -577,10 +577,8 @@ fn eval_all_quick_writes_every_table() {
     }
     let per_frame_shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-per-frame.safetensors")).is_file();
     assert_eq!(out.join("tokenizer_per_frame.png").is_file(), per_frame_shipped, "the shipped per-frame tokenizer is Table 1's baseline");
-    // The temporal tokenizer of the baseline's budget is a row of its own, once shipped.
-    let equal_budget_shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-v1.safetensors")).is_file();
-    assert_eq!(out.join("tokenizer_temporal_equal_budget.png").is_file(), equal_budget_shipped, "{md}");
-    assert_eq!(summary.contains("Tokenizer (Table 1) at the per-frame baseline's budget"), equal_budget_shipped && per_frame_shipped, "{summary}");
+    // The shipped baseline has the shipped tokenizer's budget: no equal-budget row unless given.
+    assert!(!out.join("tokenizer_temporal_equal_budget.png").is_file() && !summary.contains("at the per-frame baseline's budget"), "{md}");
     for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png", "drift_psnr.png", "tokenizer_temporal.png"] {
         assert!(image::open(out.join(png)).is_ok(), "{png}");
     }
@@ -671,6 +669,24 @@ fn eval_all_quick_writes_every_table() {
     let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert_eq!(quoted, format!("# x\n<!-- eval all: begin -->\n{summary}<!-- eval all: end -->\nend\n"));
     assert!(summary.contains("Compute (Fig. 6)"), "{summary}");
+    // --equal-budget-tokenizer: a temporal tokenizer of the baseline's budget gets a row of
+    // its own (and a summary line beside the baseline); the tokenizer under test is no such row.
+    let v1: &'static str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-v1.safetensors");
+    let shipped_tokenizer: &'static str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/tokenizer.safetensors");
+    if Path::new(v1).is_file() && per_frame_shipped {
+        let o = run(&["--sections", "tokenizer", "--equal-budget-tokenizer", v1]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+        assert!(out.join("tokenizer_temporal_equal_budget.png").is_file() && summary.contains("Tokenizer (Table 1) at the per-frame baseline's budget"), "{summary}");
+        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+        assert!(r["tokenizer"]["temporal_equal_budget"]["psnr"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    if Path::new(shipped_tokenizer).is_file() {
+        let o = run(&["--sections", "tokenizer", "--tokenizer", shipped_tokenizer, "--equal-budget-tokenizer", shipped_tokenizer]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+        assert!(r["tokenizer"]["temporal"].is_object() && r["tokenizer"]["temporal_equal_budget"].is_null(), "{r}");
+    }
     let o = run(&["--sections", "tokenizer,speed"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("unknown section `speed`"), "{}", stderr(&o));

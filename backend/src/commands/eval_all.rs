@@ -167,10 +167,7 @@ struct AllReport {
 
 /// Table 1's per-frame tokenizer as shipped.
 const SHIPPED_PER_FRAME_TOKENIZER: &str = "ablation/tokenizer-per-frame.safetensors";
-/// The temporal tokenizer trained with the per-frame baseline's budget, as shipped once the
-/// shipped tokenizer was trained further.
-const SHIPPED_EQUAL_BUDGET_TOKENIZER: &str = "ablation/tokenizer-v1.safetensors";
-/// Table 1's row of that tokenizer.
+/// Table 1's row of a temporal tokenizer trained with the per-frame baseline's budget.
 const EQUAL_BUDGET_ROW: &str = "temporal_equal_budget";
 /// The trained GPT-2 baseline as shipped (also what `serve` shows).
 const SHIPPED_GPT2: &str = "gpt2.safetensors";
@@ -492,7 +489,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     }
     let a = EvalAllArgs {
         per_frame_tokenizer: a.per_frame_tokenizer.clone().or_else(|| shipped_file(SHIPPED_PER_FRAME_TOKENIZER).filter(|_| on("tokenizer"))),
-        equal_budget_tokenizer: a.equal_budget_tokenizer.clone().or_else(|| shipped_file(SHIPPED_EQUAL_BUDGET_TOKENIZER).filter(|_| on("tokenizer"))),
+        equal_budget_tokenizer: a.equal_budget_tokenizer.clone(),
         gpt2: a.gpt2.clone().or_else(|| shipped_file(SHIPPED_GPT2).filter(|g| on("dilution") && reads_codes_of(g, &pipe))),
         ..a
     };
