@@ -144,8 +144,8 @@ pub(crate) struct StreamReport {
 const STREAM_FRAMES: usize = 40;
 
 /// Fresh generators each stream row is timed with: one run alone moved by ~20% between
-/// reports on the same weights.
-const STREAM_REPEATS: usize = 3;
+/// reports on the same weights, and the median of 3 by as much on this shared machine.
+const STREAM_REPEATS: usize = 5;
 
 /// Pose guidance of the guided row of the stream bench.
 const STREAM_GUIDANCE: f64 = 2.0;
@@ -183,7 +183,12 @@ fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
     use crate::server::generator::{BranchSpec, CancelToken, Generator, RolloutRequest, Sampling};
     use crate::server::scenes::{SceneCatalog, SceneId};
     let limits = crate::server::protocol::Limits::default();
-    let load = || crate::server::load_model_generator(checkpoint, limits.max_frames);
+    // Warmed up as `serve` warms its default generator before it listens.
+    let load = || -> Result<_> {
+        let g = crate::server::load_model_generator(checkpoint, limits.max_frames)?;
+        g.warm_up()?;
+        Ok(g)
+    };
     // The first rollout's generator is the one read for its info (its cache still empty).
     let mut unused = Some(load()?);
     let info = unused.as_ref().expect("just loaded").info();

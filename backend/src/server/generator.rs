@@ -258,6 +258,14 @@ pub trait Generator: Send + Sync {
         Ok(())
     }
 
+    /// Run the work of a rollout once, on a made-up context, before anyone asks: the first
+    /// rollout of a process pays for its thread pools and buffers (its first frame of a new
+    /// scene took 483-592 ms, against 285-376 ms after a warm-up, on 2 cores). Nothing by
+    /// default.
+    fn warm_up(&self) -> anyhow::Result<()> {
+        Ok(())
+    }
+
     /// How much of the attention of image-token queries goes to the pose tokens over this
     /// context, per layer, with balanced attention on and off (paper Fig. 3); `None` for
     /// generators without attention.

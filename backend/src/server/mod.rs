@@ -362,6 +362,10 @@ pub fn run(a: ServeArgs) -> Result<()> {
         ..Limits::default()
     };
     let generators = load_generators(&a, &camera, &limits)?;
+    // Before listening, so the first visitor's rollout is not the one that pays for it.
+    let t = std::time::Instant::now();
+    generators[0].warm_up().context("warming up the default generator")?;
+    tracing::info!(ms = t.elapsed().as_millis() as u64, generator = %generators[0].info().id, "warmed up");
     let web_root = a.web.clone().unwrap_or_else(default_web_root);
     anyhow::ensure!(web_root.join("frontend").is_dir(), "{} has no frontend/ folder (give --web DIR)", web_root.display());
     let study = Some(study::StudyOptions::from_flags(a.study_dir.as_deref(), a.admin_token_file.as_deref())?);

@@ -274,6 +274,23 @@ impl Generator for ModelGenerator {
         self.prepared_context(context).map(|_| ())
     }
 
+    fn warm_up(&self) -> Result<()> {
+        // A grey road at 8 m/s, encoded, prefilled and rolled two frames as `start` does, but
+        // past the context cache: it holds scenes people opened.
+        let size = self.pipeline.frame_size();
+        let k = self.info().context.default.max(1);
+        let frames = vec![image::RgbImage::from_pixel(size.width, size.height, image::Rgb([110, 110, 110])); k];
+        let pose = |i: usize| dw_data::Pose { x: 0.8 * i as f64, y: 0.0, yaw: 0.0 };
+        let poses: Vec<_> = (0..k).map(pose).collect();
+        let tokens = dw_pipeline::with_all_cores(|| self.pipeline.tokenize_context(&frames, &poses))?;
+        let prefill = dw_pipeline::with_all_cores(|| self.pipeline.prefill(&tokens))?;
+        let path: Vec<_> = (k..k + 2).map(pose).collect();
+        let plan = BranchPlan::follow(path.clone(), &self.pipeline.path_tokens(poses[k - 1], &path)?);
+        let mut rollout = self.pipeline.rollout_prefilled(&tokens, Some(&prefill), poses[k - 1], vec![plan], path.len(), RolloutSettings::default())?;
+        while rollout.next_frame()?.is_some() {}
+        Ok(())
+    }
+
     fn start(&self, req: &RolloutRequest) -> Result<Box<dyn RolloutStream>> {
         let ctx = &req.context;
         let last = ctx.last_pose();
@@ -455,6 +472,11 @@ mod tests {
             // Capturing attention prefills anew (the kept prefill has no weights): same frames.
             assert_eq!(frames_of(&opened, guidance, true), expect);
         }
+        // Warming up leaves no scene behind and changes nothing a rollout streams.
+        let warmed = ModelGenerator::tiny(0, 640).unwrap();
+        warmed.warm_up().unwrap();
+        assert!(warmed.contexts.lock().unwrap().is_empty(), "the warm-up's made-up context is not kept");
+        assert_eq!(frames_of(&warmed, 1.0, false), frames_of(&ModelGenerator::tiny(0, 640).unwrap(), 1.0, false));
     }
 
     #[test]
