@@ -209,12 +209,8 @@ pub struct EvalWorldArgs {
     /// Motion-estimator weights (from `train motion`).
     #[arg(long, default_value = "models/weights/motion.safetensors")]
     pub motion: PathBuf,
-    #[arg(long, default_value_t = 1.0)]
-    pub temperature: f64,
-    #[arg(long, default_value_t = 0)]
-    pub top_k: u32,
-    #[arg(long, default_value_t = 1.0)]
-    pub top_p: f64,
+    #[command(flatten)]
+    pub sampling: EvalSampling,
     /// Pose guidance of the paths (1: off; see `generate --guidance`).
     #[arg(long, default_value_t = 1.0)]
     pub guidance: f64,
@@ -401,6 +397,9 @@ pub struct EvalAllArgs {
     /// Sampling seed of the first context.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The sampling of every rollout (world-model tables, Table 3, long rollouts).
+    #[command(flatten)]
+    pub sampling: EvalSampling,
     /// A Markdown file (the project README) whose block between `<!-- eval all: begin -->`
     /// and `<!-- eval all: end -->` is replaced with the report's summary table.
     #[arg(long)]
@@ -413,6 +412,21 @@ pub struct EvalAllArgs {
     /// Also print the whole report as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Token sampling of an evaluation's rollouts: the paper's (temperature 1 over all tokens)
+/// unless told; the explorer's and `generate`'s default is top-k 30, the authors' release's.
+#[derive(Debug, Clone, Args)]
+pub struct EvalSampling {
+    /// Sampling temperature (0: greedy).
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f64,
+    /// Keep the k most likely tokens (0: all).
+    #[arg(long, default_value_t = 0)]
+    pub top_k: u32,
+    /// Keep the smallest set of tokens with probability >= p (1: all).
+    #[arg(long, default_value_t = 1.0)]
+    pub top_p: f64,
 }
 
 #[derive(Debug, Args)]

@@ -649,6 +649,14 @@ fn eval_all_quick_writes_every_table() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("measured with another seed") && stderr(&o).contains("[drift] long rollouts"), "{}", stderr(&o));
     assert!(stderr(&o).contains("[motion] kept from an earlier run"), "{}", stderr(&o));
+    // Another sampling (the explorer's top-k 30) rolls out again, and the report says which.
+    let o = run(&["--sections", "drift", "--seed", "1", "--top-k", "30"]);
+    assert!(o.status.success() && stderr(&o).contains("measured with another sampling"), "{}", stderr(&o));
+    let md = std::fs::read_to_string(out.join("README.md")).unwrap();
+    assert!(md.contains("(temperature 1, top-k 30)"), "{md}");
+    let o = run(&["--sections", "drift", "--top-p", "0"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("--top-p must be in (0, 1], got 0"), "{}", stderr(&o));
     let o = run(&["--sections", "motion", "--seed", "1", "--fresh"]);
     assert!(o.status.success() && stderr(&o).contains("[motion] the estimator's own accuracy"), "{}", stderr(&o));
 

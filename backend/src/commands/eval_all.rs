@@ -109,6 +109,9 @@ struct AblationTable {
     clips: usize,
     context_frames: usize,
     frames: usize,
+    /// The rollouts' sampling (`temperature 1` in reports from before it was kept).
+    #[serde(default = "temperature_1")]
+    sampling: String,
     /// Row (model, tokenizer floor, variant) -> horizon (frames) -> FVD.
     rows: BTreeMap<String, BTreeMap<String, f64>>,
 }
@@ -118,7 +121,14 @@ struct DriftReport {
     clips: usize,
     context_frames: usize,
     frames: usize,
+    /// As [`AblationTable::sampling`].
+    #[serde(default = "temperature_1")]
+    sampling: String,
     windows: Vec<DriftWindow>,
+}
+
+fn temperature_1() -> String {
+    "temperature 1".into()
 }
 
 /// The estimator that reads path following from video, scored on test clips against
@@ -219,10 +229,8 @@ fn world_args(a: &EvalAllArgs, plan: &Plan) -> EvalWorldArgs {
         floor: true,
         fid: true,
         motion: a.motion.clone(),
-        temperature: 1.0,
+        sampling: a.sampling.clone(),
         guidance: 1.0,
-        top_k: 0,
-        top_p: 1.0,
         seed: a.seed,
         supersample: 2,
         json: false,
@@ -237,7 +245,7 @@ fn drift(a: &EvalAllArgs, plan: &Plan) -> Result<DriftReport> {
     use crate::server::generator::Generator;
     let model = crate::server::load_model_generator(a.checkpoint.as_deref(), plan.drift_frames)?;
     let drives = record_drives(&a.data, plan.drift_clips, DRIVE_CONTEXT, plan.drift_frames, DRIFT_DRIVES, model.info().frame_size)?;
-    let gen_clips = follow_drives(&model, &drives, a.seed, "long rollouts")?;
+    let gen_clips = follow_drives(&model, &drives, a, "long rollouts")?;
     let true_clips: Vec<Vec<image::RgbImage>> = drives.iter().map(|d| d.future.clone()).collect();
     let mut windows = Vec::new();
     for start in (0..plan.drift_frames).step_by(DRIFT_WINDOW) {
@@ -255,7 +263,29 @@ fn drift(a: &EvalAllArgs, plan: &Plan) -> Result<DriftReport> {
         };
         windows.push(DriftWindow { first: start + 1, last: end, psnr, fid, fvd });
     }
-    Ok(DriftReport { clips: plan.drift_clips, context_frames: DRIVE_CONTEXT, frames: plan.drift_frames, windows })
+    Ok(DriftReport { clips: plan.drift_clips, context_frames: DRIVE_CONTEXT, frames: plan.drift_frames, sampling: sampling_text(a)?, windows })
+}
+
+/// The sampling of every rollout the report makes (no pose guidance but the guided section's).
+fn sampling(a: &EvalAllArgs) -> Result<crate::server::generator::Sampling> {
+    a.sampling.with_guidance(1.0)
+}
+
+/// The report's sampling as [`sampling_of`] writes it.
+fn sampling_text(a: &EvalAllArgs) -> Result<String> {
+    Ok(sampling_of(&sampling(a)?))
+}
+
+/// A sampling as the report names it: `temperature T`, then top-k / top-p where they cut.
+fn sampling_of(s: &crate::server::generator::Sampling) -> String {
+    let mut t = format!("temperature {}", s.temperature);
+    if s.top_k > 0 {
+        let _ = write!(t, ", top-k {}", s.top_k);
+    }
+    if s.top_p < 1.0 {
+        let _ = write!(t, ", top-p {}", s.top_p);
+    }
+    t
 }
 
 /// Context frames of the drives that Table 3 and the long rollouts score.
@@ -297,9 +327,9 @@ fn record_drives(data: &Path, n: usize, context: usize, frames: usize, first_cli
 }
 
 /// The generator's rollout along each drive's logged path, as many frames as the drive
-/// has (sampling at temperature 1, drive i seeded `seed + i`).
-fn follow_drives(generator: &dyn crate::server::generator::Generator, drives: &[Drive], seed: u64, what: &'static str) -> Result<Vec<Vec<image::RgbImage>>> {
-    use crate::server::generator::{BranchSpec, CancelToken, RolloutRequest, Sampling};
+/// has (the report's sampling, drive i seeded `seed + i`).
+fn follow_drives(generator: &dyn crate::server::generator::Generator, drives: &[Drive], a: &EvalAllArgs, what: &'static str) -> Result<Vec<Vec<image::RgbImage>>> {
+    use crate::server::generator::{BranchSpec, CancelToken, RolloutRequest};
     let bar = Progress::new(drives.len() as u64, what);
     let mut out = Vec::with_capacity(drives.len());
     for (i, d) in drives.iter().enumerate() {
@@ -308,8 +338,8 @@ fn follow_drives(generator: &dyn crate::server::generator::Generator, drives: &[
             context: d.context.clone(),
             branches: vec![BranchSpec::Path { name: "policy".into(), poses: path }],
             frames: d.future.len(),
-            sampling: Sampling::default(),
-            seed: seed.wrapping_add(i as u64),
+            sampling: sampling(a)?,
+            seed: a.seed.wrapping_add(i as u64),
             attention: false,
             attention_map: None,
             cancel: CancelToken::new(),
@@ -327,7 +357,7 @@ fn follow_drives(generator: &dyn crate::server::generator::Generator, drives: &[
 /// follow the same drives from the same contexts and seeds; FVD at 10 / 25 / 40 frames.
 fn ablation_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, PathBuf, Pipeline)]) -> Result<AblationTable> {
     let frames = plan.ablation_frames;
-    let mut table = AblationTable { clips: plan.ablation_clips, context_frames: DRIVE_CONTEXT, frames, rows: BTreeMap::new() };
+    let mut table = AblationTable { clips: plan.ablation_clips, context_frames: DRIVE_CONTEXT, frames, sampling: sampling_text(a)?, rows: BTreeMap::new() };
     if !a.distribution {
         // Table 3 is FVD: without it the rollouts would score nothing.
         for (name, _, _) in variants {
@@ -340,7 +370,7 @@ fn ablation_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(St
     let mut sets: Vec<(String, Vec<Vec<image::RgbImage>>)> = Vec::new();
     // Generators over the pipelines already loaded (cheap clones: the weights are shared).
     let generator = |p: &Pipeline| crate::server::ModelGenerator::new(crate::server::ModelGenerator::ID, p.clone(), frames);
-    sets.push(("model".into(), follow_drives(&generator(pipe), &drives, a.seed, "model under test")?));
+    sets.push(("model".into(), follow_drives(&generator(pipe), &drives, a, "model under test")?));
     let floor = drives.iter().map(|d| {
         let clip: Vec<image::RgbImage> = d.context.frames.iter().chain(&d.future).cloned().collect();
         Ok(pipe.reconstruct(&clip)?.split_off(d.context.frames.len()))
@@ -348,7 +378,7 @@ fn ablation_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(St
     sets.push((FLOOR_ROW.into(), floor.collect::<Result<_>>()?));
     for (name, _, p) in variants {
         eprintln!("[ablation] variant {name}");
-        sets.push((name.clone(), follow_drives(&generator(p), &drives, a.seed, "variant rollouts")?));
+        sets.push((name.clone(), follow_drives(&generator(p), &drives, a, "variant rollouts")?));
     }
     let scores = super::eval_world::distribution_scores(&truth, &sets.iter().map(|(_, s)| s.as_slice()).collect::<Vec<_>>(), &FVD_HORIZONS, false)?;
     for ((name, _), score) in sets.into_iter().zip(scores) {
@@ -438,6 +468,7 @@ fn inputs(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, Pa
         ("ablation frames", plan.ablation_frames.to_string()),
         ("quick", a.quick.to_string()),
         ("seed", a.seed.to_string()),
+        ("sampling", sampling_text(a)?),
         ("distribution", a.distribution.to_string()),
     ];
     m.extend(args.into_iter().map(|(k, v)| (k.to_string(), v)));
@@ -455,6 +486,8 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
             *slot = n;
         }
     }
+    // Bad sampling flags fail before any work.
+    sampling(&a)?;
     let sections: Vec<String> = match &a.sections {
         None => SECTIONS.iter().map(|s| s.to_string()).collect(),
         Some(list) => list.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
@@ -505,7 +538,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
     };
     let ck = a.checkpoint.as_ref().map_or(String::new(), |c| format!(" --checkpoint {}", c.display()));
     let world = match on("world") {
-        true => Some(kept.section("world", &[WORLD, MOTION, DATASET, "world clips", "world frames", "seed", "distribution"], &mut commands, |x| {
+        true => Some(kept.section("world", &[WORLD, MOTION, DATASET, "world clips", "world frames", "seed", "sampling", "distribution"], &mut commands, |x| {
             eprintln!("[world] controllability, path following, planning");
             x.commands.push(format!("drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --distribution {} --json", a.data.display(), plan.world_clips, plan.world_frames, a.seed, a.distribution));
             evaluate(&world_args(&a, &plan))
@@ -513,7 +546,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         false => None,
     };
     let world_guided = match on("world") {
-        true => Some(kept.section("world_guided", &[WORLD, MOTION, DATASET, "world clips", "world frames", "seed"], &mut commands, |x| {
+        true => Some(kept.section("world_guided", &[WORLD, MOTION, DATASET, "world clips", "world frames", "seed", "sampling"], &mut commands, |x| {
             eprintln!("[world] path following with pose guidance {GUIDANCE}");
             x.commands.push(format!(
                 "drivingworld eval world --data {}{ck} --clips {} --context 10 --frames {} --seed {} --paths {GUIDED_PATHS} --guidance {GUIDANCE} --planning false --distribution false --json",
@@ -528,7 +561,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         false => None,
     };
     let ablation = match on("ablation") {
-        true => Some(kept.section("ablation", &[WORLD, VARIANT, DATASET, "ablation clips", "ablation frames", "seed", "distribution"], &mut commands, |_| {
+        true => Some(kept.section("ablation", &[WORLD, VARIANT, DATASET, "ablation clips", "ablation frames", "seed", "sampling", "distribution"], &mut commands, |_| {
             eprintln!("[ablation] FVD by horizon along new drives, per variant");
             ablation_table(&a, &plan, &pipe, &variants)
         })?),
@@ -560,7 +593,7 @@ pub fn run(a: EvalAllArgs) -> Result<()> {
         false => None,
     };
     let drift = match on("drift") {
-        true => Some(kept.section("drift", &[WORLD, DATASET, "drift clips", "drift frames", "seed", "distribution"], &mut commands, |_| {
+        true => Some(kept.section("drift", &[WORLD, DATASET, "drift clips", "drift frames", "seed", "sampling", "distribution"], &mut commands, |_| {
             eprintln!("[drift] long rollouts");
             drift(&a, &plan)
         })?),
@@ -638,6 +671,10 @@ fn reproduce(a: &EvalAllArgs) -> String {
     flag("world-clips", a.world_clips.map(|n| n.to_string()));
     flag("drift-clips", a.drift_clips.map(|n| n.to_string()));
     flag("seed", Some(a.seed.to_string()));
+    let s = &a.sampling;
+    flag("temperature", (s.temperature != 1.0).then(|| s.temperature.to_string()));
+    flag("top-k", (s.top_k != 0).then(|| s.top_k.to_string()));
+    flag("top-p", (s.top_p != 1.0).then(|| s.top_p.to_string()));
     flag("readme", path(&a.readme));
     if a.quick {
         c.push_str(" --quick");
@@ -985,8 +1022,8 @@ fn world_md(s: &mut String, r: &AllReport) {
     };
     let _ = writeln!(
         s,
-        "{} test contexts of {} frames, {} future frames per path, seed {}. The world renders the TRUE future along the same path; path error is the ego-motion estimator's reading of the generated video against the requested path. In brackets: the same estimator on the true frames (its own floor) and on the true frames passed through the tokenizer (the floor of a perfect world model on this tokenizer); the tokenizer column is the PSNR of that reconstruction, the ceiling of the model's PSNR.\n",
-        w.clips, w.context_frames, w.frames, w.seed
+        "{} test contexts of {} frames, {} future frames per path, seed {}, {}. The world renders the TRUE future along the same path; path error is the ego-motion estimator's reading of the generated video against the requested path. In brackets: the same estimator on the true frames (its own floor) and on the true frames passed through the tokenizer (the floor of a perfect world model on this tokenizer); the tokenizer column is the PSNR of that reconstruction, the ceiling of the model's PSNR.\n",
+        w.clips, w.context_frames, w.frames, w.seed, sampling_of(&w.sampling)
     );
     let _ = writeln!(s, "| path | PSNR (dB) | tokenizer PSNR (dB) | SSIM | path error 1 s / 2 s / 3 s (m) [true frames / tokenized] | heading error 1 s / 2 s / 3 s (deg) [true frames / tokenized] |\n|---|---|---|---|---|---|");
     // `1s 3.25 [1.54 / 2.15], ...`: the model's error at each horizon and its two floors.
@@ -1087,8 +1124,8 @@ fn ablation_md(s: &mut String, r: &AllReport) {
     let ablation = &table.rows;
     let _ = writeln!(
         s,
-        "As the paper scores logged drives: {} new drives of the data policy in test-split worlds; each model gets the first {} frames and follows the drive's logged path for {} frames (temperature 1, the same seeds for every row); FVD of the first 10 / 25 / 40 frames against the true drives.\n",
-        table.clips, table.context_frames, table.frames
+        "As the paper scores logged drives: {} new drives of the data policy in test-split worlds; each model gets the first {} frames and follows the drive's logged path for {} frames ({}, the same seeds for every row); FVD of the first 10 / 25 / 40 frames against the true drives.\n",
+        table.clips, table.context_frames, table.frames, table.sampling
     );
     let hs: Vec<String> = FVD_HORIZONS.iter().map(|h| format!("FVD {h}f")).collect();
     let _ = writeln!(s, "| variant | {} |\n|---|{}", hs.join(" | "), "---|".repeat(hs.len()));
@@ -1183,8 +1220,8 @@ fn drift_md(s: &mut String, r: &AllReport) {
     };
     let _ = writeln!(
         s,
-        "{} new long drives of the data policy in test-split worlds; the model gets {} context frames and follows the drive's path for {} frames. Each {DRIFT_WINDOW}-frame window is scored against the same window of the true drive.\n",
-        d.clips, d.context_frames, d.frames
+        "{} new long drives of the data policy in test-split worlds; the model gets {} context frames and follows the drive's path for {} frames ({}). Each {DRIFT_WINDOW}-frame window is scored against the same window of the true drive.\n",
+        d.clips, d.context_frames, d.frames, d.sampling
     );
     let _ = writeln!(s, "| frames | PSNR (dB) | FID | FVD |\n|---|---|---|---|");
     for w in &d.windows {

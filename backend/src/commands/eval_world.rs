@@ -454,7 +454,7 @@ pub fn evaluate(a: &EvalWorldArgs) -> Result<WorldReport> {
     if let Some(e) = dw_worldmodel::guidance_error(a.guidance) {
         bail!("--{e}");
     }
-    let sampling = Sampling { temperature: a.temperature, top_k: a.top_k, top_p: a.top_p, guidance: a.guidance };
+    let sampling = a.sampling.with_guidance(a.guidance)?;
     let clips = a.clips.min(super::train::open_split(&a.data, &a.split)?.len());
     if clips == 0 {
         bail!("{}: split `{}` has no clips", a.data.display(), a.split);

@@ -113,8 +113,7 @@ fn write_gif(path: &Path, frames: &[&RgbImage]) -> Result<()> {
 pub fn run(a: GenerateArgs) -> Result<()> {
     let limits = Limits::default();
     ensure!(a.frames >= 1 && a.frames <= limits.max_frames, "--frames must be in 1..={}, got {}", limits.max_frames, a.frames);
-    ensure!(a.temperature.is_finite() && (0.0..=10.0).contains(&a.temperature), "--temperature must be in 0..=10, got {}", a.temperature);
-    ensure!(a.top_p.is_finite() && a.top_p > 0.0 && a.top_p <= 1.0, "--top-p must be in (0, 1], got {}", a.top_p);
+    super::check_sampling(a.temperature, a.top_p)?;
     if let Some(e) = dw_worldmodel::guidance_error(a.guidance) {
         bail!("--{e}");
     }
