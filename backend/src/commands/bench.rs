@@ -183,14 +183,12 @@ fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
     use crate::server::generator::{BranchSpec, CancelToken, Generator, RolloutRequest, Sampling};
     use crate::server::scenes::{SceneCatalog, SceneId};
     let limits = crate::server::protocol::Limits::default();
-    // Warmed up as `serve` warms its default generator before it listens.
-    let load = || -> Result<_> {
-        let g = crate::server::load_model_generator(checkpoint, limits.max_frames)?;
-        g.warm_up()?;
-        Ok(g)
-    };
+    let load = || crate::server::load_model_generator(checkpoint, limits.max_frames);
     // The first rollout's generator is the one read for its info (its cache still empty).
+    // It is warmed up as `serve` warms its default generator before it listens; what that
+    // pays for (thread pools, buffers) is the process's, so later generators find it done.
     let mut unused = Some(load()?);
+    unused.as_ref().expect("just loaded").warm_up()?;
     let info = unused.as_ref().expect("just loaded").info();
     let catalog = SceneCatalog::new(None, dw_world::Camera::default())?;
     let ctx = catalog.context(&SceneId::World { seed: 0, clip: 0 }, info.context.default, info.frame_size)?;

@@ -28,6 +28,7 @@ use super::train::open_split;
 use crate::cli::{EvalAllArgs, EvalWorldArgs};
 use crate::plot::{line_plot, Series};
 use crate::progress::Progress;
+use crate::server::generator::Sampling;
 use anyhow::{ensure, Context, Result};
 use candle_core::Device;
 use dw_motion::{MotionAccuracy, MotionNet};
@@ -109,9 +110,9 @@ struct AblationTable {
     clips: usize,
     context_frames: usize,
     frames: usize,
-    /// The rollouts' sampling (`temperature 1` in reports from before it was kept).
-    #[serde(default = "temperature_1")]
-    sampling: String,
+    /// The rollouts' sampling (the default, temperature 1, in reports from before it was kept).
+    #[serde(default)]
+    sampling: Sampling,
     /// Row (model, tokenizer floor, variant) -> horizon (frames) -> FVD.
     rows: BTreeMap<String, BTreeMap<String, f64>>,
 }
@@ -122,13 +123,9 @@ struct DriftReport {
     context_frames: usize,
     frames: usize,
     /// As [`AblationTable::sampling`].
-    #[serde(default = "temperature_1")]
-    sampling: String,
+    #[serde(default)]
+    sampling: Sampling,
     windows: Vec<DriftWindow>,
-}
-
-fn temperature_1() -> String {
-    "temperature 1".into()
 }
 
 /// The estimator that reads path following from video, scored on test clips against
@@ -263,21 +260,16 @@ fn drift(a: &EvalAllArgs, plan: &Plan) -> Result<DriftReport> {
         };
         windows.push(DriftWindow { first: start + 1, last: end, psnr, fid, fvd });
     }
-    Ok(DriftReport { clips: plan.drift_clips, context_frames: DRIVE_CONTEXT, frames: plan.drift_frames, sampling: sampling_text(a)?, windows })
+    Ok(DriftReport { clips: plan.drift_clips, context_frames: DRIVE_CONTEXT, frames: plan.drift_frames, sampling: sampling(a)?, windows })
 }
 
 /// The sampling of every rollout the report makes (no pose guidance but the guided section's).
-fn sampling(a: &EvalAllArgs) -> Result<crate::server::generator::Sampling> {
+fn sampling(a: &EvalAllArgs) -> Result<Sampling> {
     a.sampling.with_guidance(1.0)
 }
 
-/// The report's sampling as [`sampling_of`] writes it.
-fn sampling_text(a: &EvalAllArgs) -> Result<String> {
-    Ok(sampling_of(&sampling(a)?))
-}
-
 /// A sampling as the report names it: `temperature T`, then top-k / top-p where they cut.
-fn sampling_of(s: &crate::server::generator::Sampling) -> String {
+fn sampling_of(s: &Sampling) -> String {
     let mut t = format!("temperature {}", s.temperature);
     if s.top_k > 0 {
         let _ = write!(t, ", top-k {}", s.top_k);
@@ -357,7 +349,7 @@ fn follow_drives(generator: &dyn crate::server::generator::Generator, drives: &[
 /// follow the same drives from the same contexts and seeds; FVD at 10 / 25 / 40 frames.
 fn ablation_table(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, PathBuf, Pipeline)]) -> Result<AblationTable> {
     let frames = plan.ablation_frames;
-    let mut table = AblationTable { clips: plan.ablation_clips, context_frames: DRIVE_CONTEXT, frames, sampling: sampling_text(a)?, rows: BTreeMap::new() };
+    let mut table = AblationTable { clips: plan.ablation_clips, context_frames: DRIVE_CONTEXT, frames, sampling: sampling(a)?, rows: BTreeMap::new() };
     if !a.distribution {
         // Table 3 is FVD: without it the rollouts would score nothing.
         for (name, _, _) in variants {
@@ -468,7 +460,7 @@ fn inputs(a: &EvalAllArgs, plan: &Plan, pipe: &Pipeline, variants: &[(String, Pa
         ("ablation frames", plan.ablation_frames.to_string()),
         ("quick", a.quick.to_string()),
         ("seed", a.seed.to_string()),
-        ("sampling", sampling_text(a)?),
+        ("sampling", sampling_of(&sampling(a)?)),
         ("distribution", a.distribution.to_string()),
     ];
     m.extend(args.into_iter().map(|(k, v)| (k.to_string(), v)));
@@ -1125,7 +1117,7 @@ fn ablation_md(s: &mut String, r: &AllReport) {
     let _ = writeln!(
         s,
         "As the paper scores logged drives: {} new drives of the data policy in test-split worlds; each model gets the first {} frames and follows the drive's logged path for {} frames ({}, the same seeds for every row); FVD of the first 10 / 25 / 40 frames against the true drives.\n",
-        table.clips, table.context_frames, table.frames, table.sampling
+        table.clips, table.context_frames, table.frames, sampling_of(&table.sampling)
     );
     let hs: Vec<String> = FVD_HORIZONS.iter().map(|h| format!("FVD {h}f")).collect();
     let _ = writeln!(s, "| variant | {} |\n|---|{}", hs.join(" | "), "---|".repeat(hs.len()));
@@ -1221,7 +1213,7 @@ fn drift_md(s: &mut String, r: &AllReport) {
     let _ = writeln!(
         s,
         "{} new long drives of the data policy in test-split worlds; the model gets {} context frames and follows the drive's path for {} frames ({}). Each {DRIFT_WINDOW}-frame window is scored against the same window of the true drive.\n",
-        d.clips, d.context_frames, d.frames, d.sampling
+        d.clips, d.context_frames, d.frames, sampling_of(&d.sampling)
     );
     let _ = writeln!(s, "| frames | PSNR (dB) | FID | FVD |\n|---|---|---|---|");
     for w in &d.windows {
