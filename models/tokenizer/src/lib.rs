@@ -21,7 +21,8 @@
 //! ```
 //!
 //! Speed on CPU: convolutions, group norm (+SiLU) and nearest upsampling run through the
-//! hand-written kernels in `ops` (im2col + gemm, exact backward passes); candle 0.11.1's own
+//! hand-written kernels in `ops` (im2col + gemm, exact backward passes; 3x3 convs
+//! compute their output as Winograd F(2x2, 3x3), `winograd`); candle 0.11.1's own
 //! conv2d backward is ~5x slower here and its upsample gradient is wrong. On a 2-core
 //! machine set `CANDLE_NUM_THREADS=1`: candle's element-wise thread pool otherwise spins
 //! against rayon's (which the kernels and gemm use), costing ~25% of a training step.
@@ -40,6 +41,7 @@ pub mod synthetic;
 mod testutil;
 mod train;
 mod usage;
+mod winograd;
 
 pub use checkpoint::{
     expected_tensors, load, load_with_stored_config, parameter_count, read_codes_of, read_config, save_tensors,

@@ -34,9 +34,13 @@ impl ConvSpec {
 }
 
 /// Conv2d of `x` (N, C_in, H, W) with `w` (C_out, C_in, k, k) plus bias `b` (C_out).
+/// 3x3 "same" convs compute their output as Winograd F(2x2, 3x3) (`winograd.rs`): 16
+/// multiplies per 2x2 output tile and channel pair instead of 36. Their gradients are
+/// im2col's either way (they read the inputs and the output's gradient, not the output).
 pub fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor, spec: ConvSpec) -> Result<Tensor> {
     if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
-        return x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, Conv2dIm2col { spec });
+        let winograd = spec == ConvSpec::same(3) && x.dim(1)? >= crate::winograd::MIN_CHANNELS && crate::winograd::enabled();
+        return x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, Conv2dIm2col { spec, winograd });
     }
     let y = if spec.pad_lo == spec.pad_hi {
         x.conv2d(w, spec.pad_lo, spec.stride, 1, 1)?
@@ -61,7 +65,7 @@ pub fn upsample2x(x: &Tensor) -> Result<Tensor> {
 }
 
 /// Element types the kernels run in: f32 for training, f64 for gradient checks.
-trait Elem:
+pub(crate) trait Elem:
     Copy
     + Send
     + Sync
@@ -118,14 +122,14 @@ fn exp_f32(x: f32) -> f32 {
 }
 
 /// A row-major (or transposed, through the strides) matrix view for `gemm_into`.
-struct MatRef<'a, T> {
-    data: &'a [T],
-    rs: usize,
-    cs: usize,
+pub(crate) struct MatRef<'a, T> {
+    pub data: &'a [T],
+    pub rs: usize,
+    pub cs: usize,
 }
 
 /// dst (m, n) [+]= lhs (m, k) * rhs (k, n); dst is row-major with row stride `dst_rs`.
-fn gemm_into<T: Elem>(
+pub(crate) fn gemm_into<T: Elem>(
     (m, n, k): (usize, usize, usize),
     dst: &mut [T],
     dst_rs: usize,
@@ -466,9 +470,11 @@ fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
     }
 }
 
-/// Conv2d + bias as im2col + gemm, with an input gradient that is also a gemm (+ col2im).
+/// Conv2d + bias as im2col + gemm (or, for a 3x3 "same" conv, Winograd F(2x2, 3x3)), with
+/// an input gradient that is also a gemm (+ col2im).
 struct Conv2dIm2col {
     spec: ConvSpec,
+    winograd: bool,
 }
 
 impl CustomOp3 for Conv2dIm2col {
@@ -497,7 +503,12 @@ impl CustomOp3 for Conv2dIm2col {
             );
         }
         let g = Geom::new(self.spec, xd, c_out)?;
-        let out = dispatch3!([(s1, l1), (s2, l2), (s3, l3)], |x, w, b| conv_fwd(&g, x, w, b));
+        let out = if self.winograd {
+            let s = crate::winograd::Shape3x3 { n: g.n, c_in, c_out, h: g.h, w: g.w };
+            dispatch3!([(s1, l1), (s2, l2), (s3, l3)], |x, w, b| crate::winograd::conv3x3(&s, x, w, b))
+        } else {
+            dispatch3!([(s1, l1), (s2, l2), (s3, l3)], |x, w, b| conv_fwd(&g, x, w, b))
+        };
         Ok((out, Shape::from((g.n, c_out, g.oh, g.ow))))
     }
 
