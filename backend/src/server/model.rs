@@ -149,11 +149,12 @@ impl ModelGenerator {
     /// The context's tokens, from the cache when it was encoded lately (encoding is
     /// deterministic, so a cached encoding is the encoding).
     fn encode_context(&self, ctx: &Context) -> Result<Vec<FrameTokens>> {
-        self.encode_keyed(ctx, context_key(ctx))
+        self.encode_keyed(ctx, context_key(ctx), true)
     }
 
-    /// [`Self::encode_context`] of a context whose key is known.
-    fn encode_keyed(&self, ctx: &Context, key: u64) -> Result<Vec<FrameTokens>> {
+    /// [`Self::encode_context`] of a context whose key is known; `keep` puts a new encoding
+    /// into the cache.
+    fn encode_keyed(&self, ctx: &Context, key: u64, keep: bool) -> Result<Vec<FrameTokens>> {
         let cached = |q: &VecDeque<Prepared>| q.iter().find(|p| p.key == key).map(|p| p.tokens.clone());
         if let Some(t) = cached(&self.contexts.lock().expect("context cache")) {
             return Ok(t);
@@ -162,7 +163,7 @@ impl ModelGenerator {
         // core, not the one stage's share `serve` sizes candle's threads to.
         let tokens = dw_pipeline::with_all_cores(|| self.pipeline.tokenize_context(&ctx.frames, &ctx.poses))?;
         let mut q = self.contexts.lock().expect("context cache");
-        if cached(&q).is_none() {
+        if keep && cached(&q).is_none() {
             q.push_front(Prepared { key, tokens: tokens.clone(), prefill: None });
             q.truncate(CONTEXT_CACHE);
         }
@@ -170,10 +171,11 @@ impl ModelGenerator {
     }
 
     /// The context's tokens and the world model's prefill of them, both from the cache when
-    /// they were made lately (a prefill is a function of the tokens, so a kept one is exact).
-    fn prepared_context(&self, ctx: &Context) -> Result<(Vec<FrameTokens>, Prefilled)> {
+    /// they were made lately (a prefill is a function of the tokens, so a kept one is exact);
+    /// `keep` as in [`Self::encode_keyed`].
+    fn prepared_context(&self, ctx: &Context, keep: bool) -> Result<(Vec<FrameTokens>, Prefilled)> {
         let key = context_key(ctx);
-        let tokens = self.encode_keyed(ctx, key)?;
+        let tokens = self.encode_keyed(ctx, key, keep)?;
         let kept = |q: &VecDeque<Prepared>| q.iter().find(|p| p.key == key).and_then(|p| p.prefill.clone());
         if let Some(p) = kept(&self.contexts.lock().expect("context cache")) {
             return Ok((tokens, p));
@@ -191,6 +193,39 @@ impl ModelGenerator {
     fn context_tokens(&self, ctx: &Context) -> Result<candle_core::Tensor> {
         let tokens = self.encode_context(ctx)?;
         dw_worldmodel::tokens::tokens_from_frames(self.pipeline.world_config(), &[tokens], &candle_core::Device::Cpu)
+    }
+
+    /// A rollout for `req`; with `keep`, its context's tokens and prefill come from (and go
+    /// into) the context cache.
+    fn begin(&self, req: &RolloutRequest, keep: bool) -> Result<Box<dyn RolloutStream>> {
+        let ctx = &req.context;
+        let last = ctx.last_pose();
+        let select = if req.attention { req.attention_map.or_else(|| self.info().attention.map(|a| a.default_select())) } else { None };
+        let mut plans = Vec::with_capacity(req.branches.len());
+        for b in &req.branches {
+            plans.push(match b {
+                BranchSpec::Path { name, poses } => {
+                    anyhow::ensure!(poses.len() >= req.frames, "branch `{name}` has {} poses for {} frames", poses.len(), req.frames);
+                    let poses = poses[..req.frames].to_vec();
+                    let planned = self.pipeline.path_tokens(last, &poses).with_context(|| format!("branch `{name}`"))?;
+                    if !planned.clamped.is_empty() {
+                        tracing::warn!(branch = %name, steps = planned.clamped.len(), first = planned.clamped[0], "path steps outside the pose bins were clamped");
+                    }
+                    BranchPlan::follow(poses, &planned)
+                }
+                BranchSpec::DriveItself { .. } => BranchPlan::DriveItself,
+            });
+        }
+        // A capturing rollout needs the prefill's attention weights, so it prefills itself.
+        let (context, prefill) = match select {
+            Some(_) => (self.encode_keyed(ctx, context_key(ctx), keep)?, None),
+            None => self.prepared_context(ctx, keep).map(|(t, p)| (t, Some(p)))?,
+        };
+        let settings = RolloutSettings { sampler: sampler_config(&req.sampling, req.seed), capture: select.map(attention_request), guidance: req.sampling.guidance, ..RolloutSettings::default() };
+        anyhow::ensure!(!req.cancel.is_cancelled(), "cancelled");
+        let rollout = self.pipeline.rollout_prefilled(&context, prefill.as_ref(), last, plans, req.frames, settings)?;
+        let w = self.pipeline.world_config();
+        Ok(Box::new(ModelStream { rollout, select, grid: (w.image_h, w.image_w) }))
     }
 
     /// The pipeline it runs.
@@ -271,55 +306,40 @@ impl Generator for ModelGenerator {
     }
 
     fn prepare(&self, context: &Context) -> Result<()> {
-        self.prepared_context(context).map(|_| ())
+        self.prepared_context(context, true).map(|_| ())
     }
 
     fn warm_up(&self) -> Result<()> {
-        // A grey road at 8 m/s, encoded, prefilled and rolled two frames as `start` does, but
-        // past the context cache: it holds scenes people opened.
+        // A grey road at 8 m/s rolled two frames along a straight path, through `start`'s own
+        // steps but past the context cache: it holds scenes people opened.
         let size = self.pipeline.frame_size();
         let k = self.info().context.default.max(1);
-        let frames = vec![image::RgbImage::from_pixel(size.width, size.height, image::Rgb([110, 110, 110])); k];
         let pose = |i: usize| dw_data::Pose { x: 0.8 * i as f64, y: 0.0, yaw: 0.0 };
-        let poses: Vec<_> = (0..k).map(pose).collect();
-        let tokens = dw_pipeline::with_all_cores(|| self.pipeline.tokenize_context(&frames, &poses))?;
-        let prefill = dw_pipeline::with_all_cores(|| self.pipeline.prefill(&tokens))?;
-        let path: Vec<_> = (k..k + 2).map(pose).collect();
-        let plan = BranchPlan::follow(path.clone(), &self.pipeline.path_tokens(poses[k - 1], &path)?);
-        let mut rollout = self.pipeline.rollout_prefilled(&tokens, Some(&prefill), poses[k - 1], vec![plan], path.len(), RolloutSettings::default())?;
-        while rollout.next_frame()?.is_some() {}
+        let context = Context {
+            frames: vec![image::RgbImage::from_pixel(size.width, size.height, image::Rgb([110, 110, 110])); k],
+            poses: (0..k).map(pose).collect(),
+            fps: 10.0,
+            start_time: 0.0,
+            world: None,
+            recorded_future: None,
+        };
+        let req = RolloutRequest {
+            context: std::sync::Arc::new(context),
+            branches: vec![BranchSpec::Path { name: "warm-up".into(), poses: (k..k + 2).map(pose).collect() }],
+            frames: 2,
+            sampling: Sampling::default(),
+            seed: 0,
+            attention: false,
+            attention_map: None,
+            cancel: super::generator::CancelToken::new(),
+        };
+        let mut stream = self.begin(&req, false)?;
+        while stream.next_frame()?.is_some() {}
         Ok(())
     }
 
     fn start(&self, req: &RolloutRequest) -> Result<Box<dyn RolloutStream>> {
-        let ctx = &req.context;
-        let last = ctx.last_pose();
-        let select = if req.attention { req.attention_map.or_else(|| self.info().attention.map(|a| a.default_select())) } else { None };
-        let mut plans = Vec::with_capacity(req.branches.len());
-        for b in &req.branches {
-            plans.push(match b {
-                BranchSpec::Path { name, poses } => {
-                    anyhow::ensure!(poses.len() >= req.frames, "branch `{name}` has {} poses for {} frames", poses.len(), req.frames);
-                    let poses = poses[..req.frames].to_vec();
-                    let planned = self.pipeline.path_tokens(last, &poses).with_context(|| format!("branch `{name}`"))?;
-                    if !planned.clamped.is_empty() {
-                        tracing::warn!(branch = %name, steps = planned.clamped.len(), first = planned.clamped[0], "path steps outside the pose bins were clamped");
-                    }
-                    BranchPlan::follow(poses, &planned)
-                }
-                BranchSpec::DriveItself { .. } => BranchPlan::DriveItself,
-            });
-        }
-        // A capturing rollout needs the prefill's attention weights, so it prefills itself.
-        let (context, prefill) = match select {
-            Some(_) => (self.encode_context(ctx)?, None),
-            None => self.prepared_context(ctx).map(|(t, p)| (t, Some(p)))?,
-        };
-        let settings = RolloutSettings { sampler: sampler_config(&req.sampling, req.seed), capture: select.map(attention_request), guidance: req.sampling.guidance, ..RolloutSettings::default() };
-        anyhow::ensure!(!req.cancel.is_cancelled(), "cancelled");
-        let rollout = self.pipeline.rollout_prefilled(&context, prefill.as_ref(), last, plans, req.frames, settings)?;
-        let w = self.pipeline.world_config();
-        Ok(Box::new(ModelStream { rollout, select, grid: (w.image_h, w.image_w) }))
+        self.begin(req, true)
     }
 
     fn pose_share(&self, ctx: &Context) -> Result<Option<PoseShareReport>> {
