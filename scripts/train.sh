@@ -32,10 +32,8 @@ json_field() {
     python3 -c "import json; print(json.load(open('$1'))$2)" 2>/dev/null || true
 }
 MANIFEST=models/weights/manifest.json
-# The step a training run's checkpoint reached (0 without one).
-ckpt_step() {
-    python3 -c "import json; d = json.load(open('$1/checkpoint/trainer.json')); print(d.get('step', d.get('meta', {}).get('step', 0)))" 2>/dev/null || echo 0
-}
+# ckpt_step, tokenizer_v1_chain, tokenizer_v2_stage
+source scripts/lib/tokenizer-chain.sh
 # Re-encode $2 into the cache $3 when it is missing or was made by another tokenizer's codes.
 tokens_of() {
     local want have
@@ -51,11 +49,7 @@ TOK_V1="$RUNS/tok-grow2/tokenizer-f16.safetensors"
 if [ ! -f "$TOK_V1" ] && [ -f models/weights/ablation/tokenizer-v1.safetensors ]; then
     TOK_V1=models/weights/ablation/tokenizer-v1.safetensors
 elif [ ! -f "$TOK_V1" ]; then
-    [ -f "$RUNS/tok-small/tokenizer-f16.safetensors" ] || "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-small" --steps 3200 --resume
-    [ -f "$RUNS/tok-dec/tokenizer-f16.safetensors" ] || "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-dec" --steps 3000 --lr 3e-4 \
-        --init-from "$RUNS/tok-small/tokenizer-f16.safetensors" --init-step 0 --decoder-only --resume
-    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-grow2" --steps 5400 --lr 3e-4 \
-        --init-from "$RUNS/tok-dec/tokenizer-f16.safetensors" --init-step 0 --decoder-only --grow-decoder 2 --resume
+    tokenizer_v1_chain "$RUNS/tok-small" "$RUNS/tok-dec" "$RUNS/tok-grow2"
 fi
 TOKENS_V1="$DATA-tokens"
 
@@ -78,10 +72,7 @@ tstep=$(json_field "$MANIFEST" "['tokenizer.safetensors']['steps']")
 if [ ! -f "$TOK" ] && [ -n "$tstep" ] && [ "$tstep" -ge 8000 ]; then
     TOK=models/weights/tokenizer.safetensors
 elif [ ! -f "$TOK" ]; then
-    if [ "$(ckpt_step "$RUNS/tok-long")" -lt 4242 ]; then
-        "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-long" --init-from "$TOK_V1" --init-step 3200 --steps 12800 --until 4242 --resume
-    fi
-    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-long" --resume --schedule-steps 8000
+    tokenizer_v2_stage "$TOK_V1" "$RUNS/tok-long"
 fi
 TOKENS="$DATA-tokens-long"
 want=$("$BIN" weights --field codes_sha256 "$TOK")
