@@ -236,6 +236,13 @@ fn tokenize_then_train_world_model_and_resume() {
     assert_eq!(grown_manifest["tokenizer_sha256"], manifest["tokenizer_sha256"], "the grown decoder's codes are its parent's");
     let o = dw(&["eval", "tokenizer", "--checkpoint", &format!("g={grown_weights}"), "--data", &ds, "--clips", "2", "--frames", "4", "--distribution", "false", "--json"]);
     assert!(o.status.success(), "the grown weights load with the config they carry: {}", stderr(&o));
+    // Two temporal tokenizers without names would share one report: refused up front.
+    let o = dw(&["eval", "tokenizer", "--checkpoint", &grown_weights, "--checkpoint", &weights, "--data", &ds, "--clips", "2", "--frames", "4", "--distribution", "false", "--json"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("two --checkpoint tokenizers are named `temporal`"), "{}", stderr(&o));
+    let o = dw(&["eval", "tokenizer", "--checkpoint", &format!("g={grown_weights}"), "--checkpoint", &format!("t={weights}"), "--data", &ds, "--clips", "2", "--frames", "4", "--distribution", "false", "--json"]);
+    let both: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap_or_default();
+    assert!(both["variants"]["g"]["psnr"].is_number() && both["variants"]["t"]["psnr"].is_number(), "named, both are reported: {both}");
     let o = grow(&["--grow-decoder", "2", "--resume"]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("not --grow-decoder 2"), "{}", stderr(&o));

@@ -189,8 +189,9 @@ fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {
     if frames < 2 {
         bail!("--frames must be >= 2 and the clips at least that long (got {frames})");
     }
-    let mut variants = BTreeMap::new();
-    let bar = Progress::new((clips * a.checkpoint.len()) as u64, "clips");
+    // Every model is loaded and named before any is measured: two under one name would
+    // leave one report, so that is refused before the work starts.
+    let mut models = Vec::with_capacity(a.checkpoint.len());
     for spec in &a.checkpoint {
         let (name, path) = match spec.split_once('=') {
             Some((n, p)) => (Some(n.to_string()), PathBuf::from(p)),
@@ -198,6 +199,14 @@ fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {
         };
         let model = load_with_stored_config(&path, &device).with_context(|| format!("loading tokenizer {}", path.display()))?;
         let name = name.unwrap_or_else(|| if model.config().temporal { "temporal".into() } else { "per_frame".into() });
+        if models.iter().any(|(n, _, _)| *n == name) {
+            bail!("two --checkpoint tokenizers are named `{name}`: name each, as --checkpoint NAME=PATH (e.g. --checkpoint new={})", path.display());
+        }
+        models.push((name, path, model));
+    }
+    let mut variants = BTreeMap::new();
+    let bar = Progress::new((clips * models.len()) as u64, "clips");
+    for (name, path, model) in models {
         let q = quality(&model, path, &split, clips, frames, a.distribution, &device, &bar)?;
         variants.insert(name, q);
     }
