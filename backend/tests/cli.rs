@@ -191,6 +191,10 @@ fn tokenize_then_train_world_model_and_resume() {
     let q: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let bands: Vec<f64> = q["variants"]["t"]["psnr_bands"].as_array().unwrap().iter().map(|b| b.as_f64().unwrap()).collect();
     assert!(bands.len() == 3 && bands.iter().all(|b| b.is_finite() && *b > 0.0), "{q}");
+    // PSNR by position in the clip: one per frame, and their mean is the clip's PSNR.
+    let by_frame: Vec<f64> = q["variants"]["t"]["psnr_by_frame"].as_array().unwrap().iter().map(|b| b.as_f64().unwrap()).collect();
+    let mean = by_frame.iter().sum::<f64>() / by_frame.len() as f64;
+    assert!(by_frame.len() == 4 && (mean - q["variants"]["t"]["psnr"].as_f64().unwrap()).abs() < 1e-6, "{q}");
     assert_eq!(image_size(&dir.path().join("viz/t.png")), (4 * 32, 3 * 16));
     let o = dw(&["data", "tokenize", "--data", &ds, "--tokenizer", &weights, "--out", &cache, "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));

@@ -44,6 +44,10 @@ pub struct TokenizerQuality {
     /// Mean PSNR of the top, middle and bottom third of each frame (sky and horizon, the
     /// middle distance, the road near the car): where the error lies.
     pub psnr_bands: [f64; 3],
+    /// Mean PSNR at each position in the clip: frame 0 is encoded and decoded with no
+    /// history, frames from the temporal window's last on with the whole window.
+    #[serde(default)]
+    pub psnr_by_frame: Vec<f64>,
     /// Mean SSIM (11x11 Gaussian window, sigma 1.5).
     pub ssim: f64,
     /// Mean |(r_t - r_{t-1}) - (x_t - x_{t-1})| in 8-bit levels: how much the
@@ -88,6 +92,7 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
     let mut usage = CodeUsage::new(model.config().codebook_size);
     let (mut p, mut pu, mut s, mut f) = (0.0, 0.0, 0.0, 0.0);
     let mut bands = [0.0; 3];
+    let mut by_frame = vec![0.0; frames];
     let mut first_clip = None;
     let (mut originals, mut recons) = (Vec::new(), Vec::new());
     for c in 0..clips {
@@ -102,6 +107,9 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
             let (from, to) = (k * h / 3, (k + 1) * h / 3);
             let part = |t: &Tensor| t.narrow(D::Minus2, from, to - from)?.contiguous();
             *band += psnr(&part(&recon)?, &part(&x)?)?;
+        }
+        for (t, sum) in by_frame.iter_mut().enumerate() {
+            *sum += psnr(&recon.narrow(1, t, 1)?, &x.narrow(1, t, 1)?)?;
         }
         if c == 0 {
             first_clip = Some((clip.frames.clone(), dw_pipeline::tensor_to_frames(&recon.squeeze(0)?)?));
@@ -131,6 +139,7 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
         psnr: p / n,
         psnr_unquantized: pu / n,
         psnr_bands: bands.map(|b| b / n),
+        psnr_by_frame: by_frame.iter().map(|b| b / n).collect(),
         first_clip,
         ssim: s / n,
         flicker: f / n,
@@ -225,6 +234,8 @@ fn tokenizer(a: EvalTokenizerArgs) -> Result<()> {
                 q.psnr, q.psnr_unquantized, q.psnr_bands[0], q.psnr_bands[1], q.psnr_bands[2], q.ssim, q.flicker, q.code_usage * 100.0, q.perplexity,
                 q.fid.map_or("-".into(), |v| format!("{v:.1}")), q.fvd.map_or("-".into(), |v| format!("{v:.1}"))
             );
+            let by_frame: Vec<String> = q.psnr_by_frame.iter().map(|p| format!("{p:.2}")).collect();
+            println!("  {:<10} PSNR by frame of the clip (frame 0 has no history): {}", "", by_frame.join(" "));
         }
         Ok(())
     }
