@@ -465,7 +465,8 @@ pub struct TrainTokenizerArgs {
     /// Dataset folder (from `data make`): trains on `train`, validates on `val`.
     #[arg(long)]
     pub data: PathBuf,
-    /// Architecture preset: tiny, small (the shipped default) or paper.
+    /// Architecture preset: tiny, small (the shipped default), wide (small's convs 1.5x as
+    /// wide, the same codes) or paper.
     #[arg(long, default_value = "small")]
     pub preset: String,
     /// Turn the temporal layers off (the per-frame baseline of the ablation).

@@ -184,12 +184,17 @@ mod tests {
     #[test]
     fn preset_parameter_counts() -> Result<()> {
         let paper = parameter_count(&TokenizerConfig::paper())?;
-        println!("paper {paper}, small {}", parameter_count(&TokenizerConfig::small())?);
+        println!("paper {paper}, small {}, wide {}", parameter_count(&TokenizerConfig::small())?, parameter_count(&TokenizerConfig::wide())?);
         // The paper reports a 70M-parameter tokenizer.
         assert!((65_000_000..75_000_000).contains(&paper), "{paper}");
         let small = TokenizerConfig::small();
         assert_eq!((small.latent_hw(), small.num_tokens_per_frame(), small.downsample()), ((8, 16), 128, 8));
         assert!(parameter_count(&small.clone().per_frame())? < parameter_count(&small)?);
+        // `wide` widens the convs only: the same tokens, codebook and temporal layers.
+        let wide = TokenizerConfig::wide();
+        assert_eq!((wide.num_tokens_per_frame(), wide.codebook_size, wide.z_channels), (128, small.codebook_size, small.z_channels));
+        let (s, w) = (parameter_count(&small)? as f64, parameter_count(&wide)? as f64);
+        assert!(w > 1.8 * s && w < 2.4 * s, "wide {w} against small {s}");
         assert!(TokenizerConfig::preset("huge").is_err());
         Ok(())
     }

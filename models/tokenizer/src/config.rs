@@ -95,6 +95,13 @@ impl TokenizerConfig {
         }
     }
 
+    /// `small` half as wide again (48 channels at the two top levels, 192 at the lowest),
+    /// the same 128 tokens and codebook: ~2.25x the convs' FLOPs, to measure what width
+    /// buys against `small`'s schedule (its capacity, not the codebook, caps its PSNR).
+    pub fn wide() -> Self {
+        Self { channels: 48, ..Self::small() }
+    }
+
     /// The paper's tokenizer (official release): 256x512, downsample 16 -> 16x32 = 512
     /// tokens, 16384 x 32 codes, LlamaGen VQ-16 trunk, 16-frame temporal window.
     /// Constructible for parameter counts; far too large to train on a CPU.
@@ -118,13 +125,14 @@ impl TokenizerConfig {
         }
     }
 
-    /// A preset by name: "tiny", "small" or "paper".
+    /// A preset by name: "tiny", "small", "wide" or "paper".
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "tiny" => Ok(Self::tiny()),
             "small" => Ok(Self::small()),
+            "wide" => Ok(Self::wide()),
             "paper" => Ok(Self::paper()),
-            _ => bail!("unknown tokenizer preset {name:?} (expected tiny, small or paper)"),
+            _ => bail!("unknown tokenizer preset {name:?} (expected tiny, small, wide or paper)"),
         }
     }
 
