@@ -8,7 +8,9 @@
 #   v2 (the explorer's default): v1's grown tokenizer trained jointly again (encoder and
 #       codebook too) to step 8000 -> its token cache -> the world model warm-started
 #       from v1's with --new-codes and trained to step 5000. The motion estimator that
-#       scores path following is v1's (fine-tuned on v1's reconstructions).
+#       scores path following is v1's (fine-tuned on v1's reconstructions). v2's
+#       tokenizer ships as models/weights/ablation/tokenizer-v2.safetensors; the shipped
+#       one is v2's decoder grown again and fine-tuned on v2's frozen codes (last stage).
 # Run it again after an interruption; finished stages are skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
 # Then ship the f16 exports into models/weights/ with their manifest.json entries
@@ -68,9 +70,8 @@ fi
 # v1's grown tokenizer trained jointly from step 3200: one 12800-step cosine, shortened to
 # end at step 8000 when it reached step 4242 (as the shipped run was).
 TOK="$RUNS/tok-long/tokenizer-f16.safetensors"
-tstep=$(json_field "$MANIFEST" "['tokenizer.safetensors']['steps']")
-if [ ! -f "$TOK" ] && [ -n "$tstep" ] && [ "$tstep" -ge 8000 ]; then
-    TOK=models/weights/tokenizer.safetensors
+if [ ! -f "$TOK" ] && [ -f models/weights/ablation/tokenizer-v2.safetensors ]; then
+    TOK=models/weights/ablation/tokenizer-v2.safetensors
 elif [ ! -f "$TOK" ]; then
     tokenizer_v2_stage "$TOK_V1" "$RUNS/tok-long"
 fi
@@ -101,5 +102,13 @@ if [ ! -f "$RUNS/world-long/world-f16.safetensors" ] && ! { [ "$wtok" = "$want" 
         "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-long" --steps 5000 --resume --until 4000 "${warm[@]}"
     fi
     "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-long" --steps 5000 --resume --turn-weight 2 "${warm[@]}"
+fi
+# --- the shipped tokenizer -----------------------------------------------------------
+# v2's decoder grown by 2 more ResBlocks per level (4 in all) and fine-tuned on v2's frozen
+# codes: the same codes, so the world model above and v2's token cache pair with it.
+dsteps=$(json_field "$MANIFEST" "['tokenizer.safetensors']['decoder_only_steps_after_v2']")
+if [ ! -f "$RUNS/tok-grow4/tokenizer-f16.safetensors" ] && ! { [ -n "$dsteps" ] && [ "$dsteps" -ge 5000 ]; }; then
+    "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-grow4" --steps 5000 --lr 3e-4 \
+        --init-from "$TOK" --init-step 0 --decoder-only --grow-decoder 2 --resume
 fi
 echo "all stages done"

@@ -588,7 +588,7 @@ fn eval_all_quick_writes_every_table() {
     }
     let per_frame_shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights/ablation/tokenizer-per-frame.safetensors")).is_file();
     assert_eq!(out.join("tokenizer_per_frame.png").is_file(), per_frame_shipped, "the shipped per-frame tokenizer is Table 1's baseline");
-    // The shipped baseline has the shipped tokenizer's budget: no equal-budget row unless given.
+    // No equal-budget row unless one is given (the shipped baseline's, v2, is named by hand).
     assert!(!out.join("tokenizer_temporal_equal_budget.png").is_file() && !summary.contains("at the per-frame baseline's budget"), "{md}");
     for png in ["compute_ms.png", "compute_gflop.png", "controllability_psnr.png", "drift_psnr.png", "tokenizer_temporal.png"] {
         assert!(image::open(out.join(png)).is_ok(), "{png}");
