@@ -8,7 +8,7 @@ use crate::progress::Progress;
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor, D};
 use image::{Rgb, RgbImage};
-use dw_tokenizer::{load_with_stored_config, psnr, ssim, CodeUsage, VideoTokenizer};
+use dw_tokenizer::{load_with_stored_config, psnr, psnr_per_frame, ssim, CodeUsage, VideoTokenizer};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -101,15 +101,15 @@ pub fn quality(model: &VideoTokenizer, checkpoint: PathBuf, split: &dw_data::Spl
         let enc = model.encode(&x)?;
         let recon = model.decode_codes(&enc.codes)?.clamp(-1.0, 1.0)?;
         usage.add(&enc.codes)?;
-        p += psnr(&recon, &x)?;
+        // Per frame of the one clip (batch 1); their mean is the clip's PSNR.
+        let frame_psnr = psnr_per_frame(&recon, &x)?;
+        p += frame_psnr.iter().sum::<f64>() / frame_psnr.len() as f64;
+        by_frame.iter_mut().zip(&frame_psnr).for_each(|(sum, v)| *sum += v);
         let h = x.dim(D::Minus2)?;
         for (k, band) in bands.iter_mut().enumerate() {
             let (from, to) = (k * h / 3, (k + 1) * h / 3);
             let part = |t: &Tensor| t.narrow(D::Minus2, from, to - from)?.contiguous();
             *band += psnr(&part(&recon)?, &part(&x)?)?;
-        }
-        for (t, sum) in by_frame.iter_mut().enumerate() {
-            *sum += psnr(&recon.narrow(1, t, 1)?, &x.narrow(1, t, 1)?)?;
         }
         if c == 0 {
             first_clip = Some((clip.frames.clone(), dw_pipeline::tensor_to_frames(&recon.squeeze(0)?)?));

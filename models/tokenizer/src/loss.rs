@@ -149,6 +149,13 @@ pub fn ssim(x: &Tensor, y: &Tensor, window: usize, sigma: f64) -> Result<Tensor>
 /// Mean per-frame PSNR in dB of frames (..., C, H, W) in [-1, 1], peak 1 after mapping
 /// to [0, 1]. `x` and `y` must have at least 3 dims; frames are the leading ones.
 pub fn psnr(x: &Tensor, y: &Tensor) -> Result<f64> {
+    let per_frame = psnr_per_frame(x, y)?;
+    Ok(per_frame.iter().sum::<f64>() / per_frame.len() as f64)
+}
+
+/// PSNR in dB of each frame of (..., C, H, W), the leading dims flattened in order:
+/// what [`psnr`] averages.
+pub fn psnr_per_frame(x: &Tensor, y: &Tensor) -> Result<Vec<f64>> {
     let dims = x.dims();
     if dims.len() < 3 || x.dims() != y.dims() {
         bail!("psnr: frames {:?} and {:?} must have the same (..., C, H, W) shape", x.dims(), y.dims());
@@ -156,7 +163,7 @@ pub fn psnr(x: &Tensor, y: &Tensor) -> Result<f64> {
     let per_frame: usize = dims[dims.len() - 3..].iter().product();
     let mse = ((x - y)? * 0.5)?.sqr()?.reshape(((), per_frame))?.mean(D::Minus1)?;
     let mse = mse.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
-    Ok(mse.iter().map(|m| -10.0 * m.max(1e-10).log10()).sum::<f64>() / mse.len() as f64)
+    Ok(mse.iter().map(|m| -10.0 * m.max(1e-10).log10()).collect())
 }
 
 #[cfg(test)]
