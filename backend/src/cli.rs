@@ -522,6 +522,11 @@ pub struct TrainTokenizerArgs {
     /// Peak learning rate.
     #[arg(long, default_value_t = 4e-4)]
     pub lr: f64,
+    /// Add the mean per-frame 10 log10(MSE) (minus the PSNR in dB) to the loss with this
+    /// weight: Charbonnier aims at the median pixel, PSNR scores the mean squared error.
+    /// Stored in the checkpoint; a --resume keeps the stored weight.
+    #[arg(long, value_name = "W")]
+    pub log_mse_weight: Option<f64>,
     /// Seed of the weights and the batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

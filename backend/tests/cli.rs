@@ -222,6 +222,28 @@ fn tokenize_then_train_world_model_and_resume() {
         let read = |c: &str| std::fs::read(Path::new(c).join(&split)).unwrap();
         assert!(read(&cache) == read(&p("cache-dec")), "{split:?}: the fine-tune's codes differ from its parent's");
     }
+    // --log-mse-weight adds minus the PSNR to the loss: logged per step, kept by a resume.
+    let lm = p("tok-logmse");
+    let logmse = |extra: &[&str]| {
+        // log.jsonl holds every 10th step.
+        let mut args = vec!["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &lm, "--batch", "1", "--frames", "2", "--val-every", "10", "--val-windows", "1", "--init-from", &weights, "--init-step", "0", "--decoder-only"];
+        args.extend_from_slice(extra);
+        dw(&args)
+    };
+    let o = logmse(&["--log-mse-weight", "0.02", "--steps", "10"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let steps: Vec<serde_json::Value> = std::fs::read_to_string(format!("{lm}/log.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let last = &steps.last().expect("a logged step")["loss"];
+    let (log_mse, charb) = (last["log_mse"].as_f64().unwrap(), last["charbonnier"].as_f64().unwrap());
+    assert!(log_mse < -5.0 && log_mse > -60.0, "minus a PSNR in dB: {last}");
+    let rest = charb + 0.2 * last["structural"].as_f64().unwrap() + last["codebook"].as_f64().unwrap() + 0.25 * last["commit"].as_f64().unwrap();
+    assert!((last["total"].as_f64().unwrap() - (rest + 0.02 * log_mse)).abs() < 1e-3, "the total carries the weighted term: {last}");
+    let o = logmse(&["--log-mse-weight", "0.05", "--resume", "--steps", "12"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("was started with --log-mse-weight 0.02, not 0.05"), "{}", stderr(&o));
+    let o = dw(&["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &p("tok-logmse-bad"), "--steps", "2", "--log-mse-weight=-1"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--log-mse-weight -1: must be a finite weight >= 0"), "{}", stderr(&o));
     // A grown decoder (--grow-decoder) makes the same codes too, and its weights carry the
     // grown config: they decode the parent's cache, and a resume must grow as it started.
     let grown = p("tok-grown");

@@ -80,6 +80,12 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         if a.grow_decoder > tr.config().decoder_extra_blocks {
             bail!("{} has {} grown decoder block(s) per level, not --grow-decoder {}: resume it as it was started", ckpt.display(), tr.config().decoder_extra_blocks, a.grow_decoder);
         }
+        if let Some(w) = a.log_mse_weight {
+            let stored = tr.train_config().loss.log_mse_weight;
+            if w != stored {
+                bail!("{} was started with --log-mse-weight {stored}, not {w}: resume it as it was started", ckpt.display());
+            }
+        }
         if let Some(n) = a.schedule_steps {
             eprintln!("schedule now ends at step {n} (was {})", tr.train_config().total_steps);
             tr.set_total_steps(n)?;
@@ -90,7 +96,12 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         if a.no_temporal {
             cfg = cfg.per_frame();
         }
-        let train = TrainConfig { lr: a.lr, total_steps: a.steps, seed: a.seed, ..TrainConfig::default() };
+        let mut train = TrainConfig { lr: a.lr, total_steps: a.steps, seed: a.seed, ..TrainConfig::default() };
+        match a.log_mse_weight {
+            Some(w) if !(w.is_finite() && w >= 0.0) => bail!("--log-mse-weight {w}: must be a finite weight >= 0"),
+            Some(w) => train.loss.log_mse_weight = w,
+            None => {}
+        }
         match (&a.init_from, a.init_step) {
             (Some(w), Some(step)) => {
                 let mut tr = Trainer::warm_start(w, &train, step, a.rewarm, &device)
@@ -230,7 +241,8 @@ fn plot_curves(out: &Path) -> Result<()> {
         "step",
         "loss",
         &[Series { name: "total", points: &total }, Series { name: "charbonnier", points: &charb }, Series { name: "1 - SSIM", points: &ssim }],
-        true,
+        // A weighted log-MSE term (minus the PSNR) takes the total below zero.
+        total.iter().all(|&(_, y)| y > 0.0),
     )?;
     let vals = read("val.jsonl")?;
     let psnr: Vec<(f64, f64)> = vals.iter().map(|v| (v["step"].as_f64().unwrap_or(0.0), v["psnr"].as_f64().unwrap_or(f64::NAN))).collect();

@@ -48,7 +48,7 @@ pub use checkpoint::{
     save_varmap, CONFIG_KEY,
 };
 pub use config::TokenizerConfig;
-pub use loss::{charbonnier, psnr, psnr_per_frame, ssim, LossConfig, LossValues, TokenizerLoss};
+pub use loss::{charbonnier, log_mse, psnr, psnr_per_frame, ssim, LossConfig, LossValues, TokenizerLoss};
 pub use model::{Encoded, TrainOutput, VideoTokenizer};
 pub use params::seeded_var_builder;
 pub use train::{evaluate, EvalStats, StepStats, TrainConfig, Trainer};

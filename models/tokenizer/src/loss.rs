@@ -3,6 +3,11 @@
 //! CPU, so the perceptual term here is a structural one: 1 - SSIM with an 11-tap Gaussian
 //! window, computed with two small matmuls per image (exact gradients, no pooling ops:
 //! candle's avg_pool2d has no backward for overlapping windows).
+//!
+//! Charbonnier is a smooth L1, whose optimum is the per-pixel median; PSNR scores the
+//! mean squared error. An optional term, each frame's 10 log10(MSE) (the negated PSNR),
+//! lets a fine-tune aim at the metric itself: its gradient is the MSE's divided by the
+//! frame's own MSE, so already-sharp frames are not left behind the blurry ones.
 
 use crate::model::TrainOutput;
 use anyhow::{bail, Result};
@@ -21,6 +26,9 @@ pub struct LossConfig {
     pub ssim_sigma: f64,
     pub codebook_weight: f64,
     pub commit_weight: f64,
+    /// Weight of the mean per-frame 10 log10(MSE) (0 = off; absent from older configs).
+    #[serde(default)]
+    pub log_mse_weight: f64,
 }
 
 impl Default for LossConfig {
@@ -32,6 +40,7 @@ impl Default for LossConfig {
             ssim_sigma: 1.5,
             codebook_weight: 1.0,
             commit_weight: 0.25,
+            log_mse_weight: 0.0,
         }
     }
 }
@@ -45,6 +54,8 @@ pub struct TokenizerLoss {
     pub codebook: Tensor,
     /// Unweighted commitment term.
     pub commit: Tensor,
+    /// Mean per-frame 10 log10(MSE), the negated PSNR in dB (computed only when weighted).
+    pub log_mse: Option<Tensor>,
     pub total: Tensor,
 }
 
@@ -55,6 +66,8 @@ pub struct LossValues {
     pub structural: f64,
     pub codebook: f64,
     pub commit: f64,
+    #[serde(default)]
+    pub log_mse: f64,
     pub total: f64,
 }
 
@@ -66,15 +79,23 @@ impl TokenizerLoss {
         }
         let charb = charbonnier(&out.recon, target, cfg.charbonnier_eps)?;
         let structural = (1.0 - ssim(&out.recon, target, cfg.ssim_window, cfg.ssim_sigma)?)?;
-        let total = (&charb
+        let mut total = (&charb
             + (&structural * cfg.structural_weight)?
             + (&out.codebook_loss * cfg.codebook_weight)?
             + (&out.commit_loss * cfg.commit_weight)?)?;
+        let log_mse = if cfg.log_mse_weight > 0.0 {
+            let term = log_mse(&out.recon, target)?;
+            total = (total + (&term * cfg.log_mse_weight)?)?;
+            Some(term)
+        } else {
+            None
+        };
         Ok(Self {
             charbonnier: charb,
             structural,
             codebook: out.codebook_loss.clone(),
             commit: out.commit_loss.clone(),
+            log_mse,
             total,
         })
     }
@@ -86,6 +107,7 @@ impl TokenizerLoss {
             structural: v(&self.structural)?,
             codebook: v(&self.codebook)?,
             commit: v(&self.commit)?,
+            log_mse: self.log_mse.as_ref().map(v).transpose()?.unwrap_or(0.0),
             total: v(&self.total)?,
         })
     }
@@ -94,6 +116,24 @@ impl TokenizerLoss {
 /// mean sqrt((x - y)^2 + eps^2), a smooth L1.
 pub fn charbonnier(x: &Tensor, y: &Tensor, eps: f64) -> Result<Tensor> {
     Ok(((x - y)?.sqr()? + eps * eps)?.sqrt()?.mean_all()?)
+}
+
+/// Mean over frames of 10 log10(MSE) of frames (..., C, H, W) in [-1, 1], the MSE taken
+/// in [0, 1] as [`psnr`] does, so the value is minus the mean per-frame PSNR in dB.
+pub fn log_mse(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    // The floor keeps a perfect frame's gradient finite (1e-10 is 100 dB).
+    let mse = frame_mse(x, y, "log_mse")?;
+    Ok(((mse + 1e-10)?.log()? * (10.0 / std::f64::consts::LN_10))?.mean_all()?)
+}
+
+/// MSE in [0, 1] of each frame of (..., C, H, W) in [-1, 1], the leading dims flattened.
+fn frame_mse(x: &Tensor, y: &Tensor, what: &str) -> Result<Tensor> {
+    let dims = x.dims();
+    if dims.len() < 3 || x.dims() != y.dims() {
+        bail!("{what}: frames {:?} and {:?} must have the same (..., C, H, W) shape", x.dims(), y.dims());
+    }
+    let per_frame: usize = dims[dims.len() - 3..].iter().product();
+    Ok(((x - y)? * 0.5)?.sqr()?.reshape(((), per_frame))?.mean(D::Minus1)?)
 }
 
 /// (out, in) matrix of a valid 1-D Gaussian blur along an axis of length `n`.
@@ -156,13 +196,7 @@ pub fn psnr(x: &Tensor, y: &Tensor) -> Result<f64> {
 /// PSNR in dB of each frame of (..., C, H, W), the leading dims flattened in order:
 /// what [`psnr`] averages.
 pub fn psnr_per_frame(x: &Tensor, y: &Tensor) -> Result<Vec<f64>> {
-    let dims = x.dims();
-    if dims.len() < 3 || x.dims() != y.dims() {
-        bail!("psnr: frames {:?} and {:?} must have the same (..., C, H, W) shape", x.dims(), y.dims());
-    }
-    let per_frame: usize = dims[dims.len() - 3..].iter().product();
-    let mse = ((x - y)? * 0.5)?.sqr()?.reshape(((), per_frame))?.mean(D::Minus1)?;
-    let mse = mse.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
+    let mse = frame_mse(x, y, "psnr")?.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
     Ok(mse.iter().map(|m| -10.0 * m.max(1e-10).log10()).collect())
 }
 
@@ -177,6 +211,7 @@ mod tests {
         let y = randn(&[2, 3, 12, 14], 2)?.tanh()?;
         check_grads("charbonnier", &[&x], &|| charbonnier(&x, &y, 1e-3), 30)?;
         check_grads("ssim", &[&x], &|| ssim(&x, &y, 7, 1.5), 30)?;
+        check_grads("log_mse", &[&x], &|| log_mse(&x, &y), 30)?;
         Ok(())
     }
 
@@ -191,6 +226,9 @@ mod tests {
         // A constant error of 0.02 in [-1, 1] is 0.01 in [0, 1]: 40 dB.
         assert!((psnr(&(&x + 0.02)?, &x)? - 40.0).abs() < 1e-6);
         assert!(psnr(&x, &x)? > 99.0);
+        // log_mse is the negated psnr, frame by frame (up to its 1e-10 floor).
+        let noisy = (&x + (&noise * 0.1)?)?;
+        assert!((log_mse(&noisy, &x)?.to_scalar::<f64>()? + psnr(&noisy, &x)?).abs() < 1e-6);
         assert!(ssim(&x, &x, 8, 1.5).is_err() && ssim(&x, &x, 21, 1.5).is_err());
         Ok(())
     }
