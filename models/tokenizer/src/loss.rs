@@ -66,8 +66,9 @@ pub struct LossValues {
     pub structural: f64,
     pub codebook: f64,
     pub commit: f64,
-    #[serde(default)]
-    pub log_mse: f64,
+    /// Only when the term is weighted (a 0 would read as a measured 0 dB).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_mse: Option<f64>,
     pub total: f64,
 }
 
@@ -107,7 +108,7 @@ impl TokenizerLoss {
             structural: v(&self.structural)?,
             codebook: v(&self.codebook)?,
             commit: v(&self.commit)?,
-            log_mse: self.log_mse.as_ref().map(v).transpose()?.unwrap_or(0.0),
+            log_mse: self.log_mse.as_ref().map(v).transpose()?,
             total: v(&self.total)?,
         })
     }
