@@ -502,6 +502,12 @@ pub struct TrainTokenizerArgs {
     /// fine-tune starts from the parent's reconstructions with more capacity to fill.
     #[arg(long, default_value_t = 0, requires = "decoder_only")]
     pub grow_decoder: usize,
+    /// With --init-from (the whole tokenizer training): grow the codebook to this many codes.
+    /// The trained codes keep their indices; the new ones start unused and the dead-code
+    /// restarts place them onto latents the codebook covers worst. New codes mean a world
+    /// model trained on the parent's codes must move onto them (`train world --new-codes`).
+    #[arg(long, requires = "init_from", conflicts_with = "decoder_only")]
+    pub grow_codebook: Option<usize>,
     /// Total optimisation steps (the cosine schedule's length).
     #[arg(long, default_value_t = 20_000)]
     pub steps: usize,

@@ -244,6 +244,27 @@ fn tokenize_then_train_world_model_and_resume() {
     let o = dw(&["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &p("tok-logmse-bad"), "--steps", "2", "--log-mse-weight=-1"]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("--log-mse-weight -1: must be a finite weight >= 0"), "{}", stderr(&o));
+    // --grow-codebook adds codes the restarts place: the export and its token cache carry the
+    // new size; a resume asking another size, or a decoder-only run growing, is refused.
+    let gc = p("tok-grown-codebook");
+    let grow_codes = |extra: &[&str]| {
+        let mut args = vec!["train", "tokenizer", "--data", &ds, "--preset", "tiny", "--out", &gc, "--steps", "2", "--batch", "1", "--frames", "2", "--val-every", "2", "--val-windows", "1", "--init-from", &weights, "--init-step", "0"];
+        args.extend_from_slice(extra);
+        dw(&args)
+    };
+    let o = grow_codes(&["--grow-codebook", "128"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("codebook grown to 128 codes"), "{}", stderr(&o));
+    let o = dw(&["data", "tokenize", "--data", &ds, "--tokenizer", &format!("{gc}/tokenizer-f16.safetensors"), "--out", &p("cache-grown-codebook")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let gc_manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(format!("{}/tokens.json", p("cache-grown-codebook"))).unwrap()).unwrap();
+    assert_eq!(gc_manifest["codebook_size"].as_u64(), Some(128));
+    let o = grow_codes(&["--grow-codebook", "256", "--resume"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("a codebook of 128 codes, not --grow-codebook 256"), "{}", stderr(&o));
+    let o = grow_codes(&["--grow-codebook", "128", "--decoder-only"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--decoder-only"), "{}", stderr(&o));
     // A grown decoder (--grow-decoder) makes the same codes too, and its weights carry the
     // grown config: they decode the parent's cache, and a resume must grow as it started.
     let grown = p("tok-grown");

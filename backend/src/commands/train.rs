@@ -80,6 +80,9 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         if a.grow_decoder > tr.config().decoder_extra_blocks {
             bail!("{} has {} grown decoder block(s) per level, not --grow-decoder {}: resume it as it was started", ckpt.display(), tr.config().decoder_extra_blocks, a.grow_decoder);
         }
+        if let Some(n) = a.grow_codebook.filter(|&n| n != tr.config().codebook_size) {
+            bail!("{} has a codebook of {} codes, not --grow-codebook {n}: resume it as it was started", ckpt.display(), tr.config().codebook_size);
+        }
         if let Some(w) = a.log_mse_weight {
             let stored = tr.train_config().loss.log_mse_weight;
             if w != stored {
@@ -106,8 +109,9 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
             (Some(w), Some(step)) => {
                 let mut tr = Trainer::warm_start(w, &train, step, a.rewarm, &device)
                     .with_context(|| format!("--init-from {}", w.display()))?;
-                // A grown decoder is still the preset's tokenizer.
+                // A grown decoder or codebook is still the preset's tokenizer.
                 cfg.decoder_extra_blocks = tr.config().decoder_extra_blocks;
+                cfg.codebook_size = cfg.codebook_size.max(tr.config().codebook_size);
                 let diff = tr.config().differences(&cfg);
                 if !diff.is_empty() {
                     bail!("--init-from {}: not a {} tokenizer{}: {}", w.display(), a.preset, if a.no_temporal { " (--no-temporal)" } else { "" }, diff.join(", "));
@@ -117,6 +121,10 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
                     let params = tr.parameter_count();
                     tr.grow_decoder(a.grow_decoder)?;
                     eprintln!("decoder grown by {} ResBlock(s) per level: {params} -> {} params, decoding as before", a.grow_decoder, tr.parameter_count());
+                }
+                if let Some(n) = a.grow_codebook {
+                    tr.grow_codebook(n)?;
+                    eprintln!("codebook grown to {n} codes: the trained ones keep their indices, restarts place the new ones");
                 }
                 if a.decoder_only {
                     // A fine-tune of a fine-tune still makes the first tokenizer's codes.

@@ -247,9 +247,7 @@ impl Trainer {
         let before: std::collections::HashSet<String> = self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.keys().cloned().collect();
         let mut cfg = self.cfg.clone();
         cfg.decoder_extra_blocks += extra;
-        // Variables already in the varmap come back as they are; only the new blocks are created.
-        let device = self.varmap.all_vars().first().map(|v| v.device().clone()).unwrap_or(Device::Cpu);
-        let model = VideoTokenizer::new(&cfg, seeded_var_builder(&self.varmap, self.train.seed, DType::F32, &device))?;
+        let model = self.model_for(&cfg)?;
         for (name, var) in self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.iter() {
             if before.contains(name) {
                 continue;
@@ -263,6 +261,46 @@ impl Trainer {
         }
         self.opt = new_optimizer(&self.varmap, &self.train)?;
         self.model = model;
+        self.cfg = cfg;
+        Ok(())
+    }
+
+    /// The model of `cfg` on this trainer's variables: those already in the varmap (of the
+    /// shape `cfg` asks) come back as they are, missing ones are created from the seed.
+    fn model_for(&self, cfg: &TokenizerConfig) -> Result<VideoTokenizer> {
+        let device = self.varmap.all_vars().first().map(|v| v.device().clone()).unwrap_or(Device::Cpu);
+        VideoTokenizer::new(cfg, seeded_var_builder(&self.varmap, self.train.seed, DType::F32, &device))
+    }
+
+    /// Grows the codebook to `size` codes, keeping the trained ones at their indices. The new
+    /// rows start at zero, a cosine of 0 with every latent, so no latent picks one and the
+    /// tokenizer encodes exactly as before; their usage starts at 0, so the first restart
+    /// checks move them onto the worst-quantized latents of the batch (a data-driven init,
+    /// at most half a batch of tokens per check). Only before a run's first step, as after
+    /// [`warm_start`](Self::warm_start), and not on frozen codes.
+    pub fn grow_codebook(&mut self, size: usize) -> Result<()> {
+        let old = self.cfg.codebook_size;
+        if size <= old {
+            bail!("the codebook has {old} codes already: grow it to more than that, not {size}");
+        }
+        if self.opt.steps() > 0 {
+            bail!("the codebook can only grow before a run's first step ({} taken)", self.opt.steps());
+        }
+        if self.frozen.is_some() {
+            bail!("a decoder fine-tune keeps its parent's codes: the codebook cannot grow");
+        }
+        if self.train.restart_every == 0 {
+            bail!("new codes are placed by dead-code restarts, and this run has none");
+        }
+        let var = self.codebook_var()?;
+        let zeros = Tensor::zeros((size - old, self.cfg.code_dim), var.dtype(), var.device())?;
+        let grown = Var::from_tensor(&Tensor::cat(&[var.as_tensor(), &zeros], 0)?)?;
+        self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.insert(CODEBOOK.to_string(), grown);
+        let mut cfg = self.cfg.clone();
+        cfg.codebook_size = size;
+        self.model = self.model_for(&cfg)?;
+        self.opt = new_optimizer(&self.varmap, &self.train)?;
+        self.usage_ema.resize(size, 0.0);
         self.cfg = cfg;
         Ok(())
     }
@@ -725,6 +763,40 @@ mod tests {
             Err(e) => format!("{e:#}"),
         };
         assert!(e.contains("decoder_extra_blocks"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    #[test]
+    fn a_grown_codebook_encodes_as_before_then_places_its_new_codes() -> Result<()> {
+        let tc = TrainConfig { restart_every: 1, ..tiny_train() };
+        let (a, dir, parent) = exported_parent(&tc, "grow-codebook", 80)?;
+        let x = clip(90)?;
+        let codes_of = |t: &Trainer| -> Result<Vec<u32>> { Ok(t.model().encode(&x)?.codes.flatten_all()?.to_vec1::<u32>()?) };
+        let old = TokenizerConfig::tiny().codebook_size;
+        let mut b = Trainer::warm_start(&parent, &tc, 0, 1, &Device::Cpu)?;
+        assert!(b.grow_codebook(old).is_err(), "growing to the same size");
+        b.grow_codebook(2 * old)?;
+        assert_eq!(b.config().codebook_size, 2 * old);
+        assert_eq!(b.model().codebook().dims2()?, (2 * old, b.config().code_dim));
+        assert_eq!(codes_of(&b)?, codes_of(&a)?, "no latent picks a new (zero) code");
+        let d = (b.model().forward_train(&x)?.recon - a.model().forward_train(&x)?.recon)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert_eq!(d, 0.0, "the grown tokenizer decodes as before");
+
+        // The first restart check moves new codes onto this batch's latents, and they are used.
+        let s = b.step(&x)?;
+        assert!(s.restarted > 0, "no new code was placed");
+        assert!(b.grow_codebook(4 * old).is_err(), "growing after a step");
+        assert!(codes_of(&b)?.iter().any(|&c| c as usize >= old), "no latent picks a placed new code");
+
+        // The size travels with the weights.
+        let child = dir.join("grown-codebook.safetensors");
+        b.export(&child, DType::F32)?;
+        assert_eq!(checkpoint::load_with_stored_config(&child, &Device::Cpu)?.config().codebook_size, 2 * old);
+
+        let mut c = Trainer::warm_start(&parent, &tc, 0, 1, &Device::Cpu)?;
+        c.freeze_codes(&"ef".repeat(32))?;
+        assert!(c.grow_codebook(2 * old).is_err(), "growing frozen codes");
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }
