@@ -283,6 +283,11 @@ pub struct TrainWorldArgs {
     /// was continued from the old one's (its codes then keep most of their meaning).
     #[arg(long, requires = "init_from")]
     pub new_codes: bool,
+    /// With --new-codes from a tokenizer whose codebook grew (`train tokenizer
+    /// --grow-codebook`): the tokenizer that made --tokens. Each code beyond the old
+    /// vocabulary starts as the old code nearest to it (cosine) in this one's codebook.
+    #[arg(long, requires = "new_codes")]
+    pub tokenizer: Option<PathBuf>,
     /// Steps over which the learning rate ramps back up after --init-from.
     #[arg(long, default_value_t = 100)]
     pub rewarm: usize,

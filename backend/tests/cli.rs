@@ -388,6 +388,25 @@ fn tokenize_then_train_world_model_and_resume() {
     let cache2_sha = dw_worldmodel::TokenCache::open(&cache2).unwrap().manifest().tokenizer_sha256.clone();
     assert_eq!(meta.tokenizer_sha256, Some(cache2_sha));
     assert_ne!(meta.tokenizer_sha256.as_deref(), manifest["tokenizer_sha256"].as_str());
+    // Onto a tokenizer whose codebook grew, the vocabulary grows with it, given the weights
+    // that made the cache (each new code starts as its nearest old one).
+    let grown_world = |out: &str, extra: &[&str]| {
+        let cache = p("cache-grown-codebook");
+        let mut args = vec!["train", "world", "--tokens", &cache, "--preset", "tiny", "--out", out, "--steps", "4", "--batch", "2", "--frames", "4", "--val-every", "2", "--val-windows", "2", "--init-from", &snap, "--new-codes"];
+        args.extend_from_slice(extra);
+        dw(&args)
+    };
+    let o = grown_world(&p("wm-grown-refused"), &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("holds 128 codes") && stderr(&o).contains("needs --tokenizer"), "{}", stderr(&o));
+    let o = grown_world(&p("wm-grown-wrong"), &["--tokenizer", &weights]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("but --tokens holds the codes of tokenizer"), "{}", stderr(&o));
+    let wm_grown = p("wm-grown");
+    let o = grown_world(&wm_grown, &["--tokenizer", &format!("{gc}/tokenizer-f16.safetensors")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("image vocabulary grown 64 -> 128 codes"), "{}", stderr(&o));
+    assert_eq!(dw_worldmodel::read_meta(format!("{wm_grown}/world-f16.safetensors")).unwrap().model.codebook_size, 128);
 
     // Mirror augmentation: the same clips flipped, so every yaw step changes sign about the
     // zero step and the image codes are other codes; they join the training windows.

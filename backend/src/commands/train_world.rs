@@ -60,6 +60,20 @@ fn validate<M: WorldModel>(tr: &Trainer<M>, val: &TokenSplit, windows: &[(usize,
     Ok(ValRecord { step: tr.steps_done(), loss: loss / n, pose_loss: pose / n, image_loss: image / n, train_loss })
 }
 
+/// For each code of `tokenizer` (which must have made the codes `codes_sha256`), the code
+/// among its first `old` whose direction is nearest (cosine); the old codes map to themselves.
+fn nearest_old_codes(tokenizer: &Path, codes_sha256: &str, old: usize) -> Result<Vec<usize>> {
+    let sha = dw_pipeline::codes_sha256(tokenizer)?;
+    if sha != codes_sha256 {
+        bail!("--tokenizer {} makes the codes of {sha}, but --tokens holds the codes of tokenizer {codes_sha256}", tokenizer.display());
+    }
+    let book = dw_tokenizer::load_with_stored_config(tokenizer, &Device::Cpu)?.codebook().to_dtype(candle_core::DType::F32)?;
+    let unit = book.broadcast_div(&book.sqr()?.sum_keepdim(1)?.sqrt()?.clamp(1e-12, f64::INFINITY)?)?;
+    let size = unit.dim(0)?;
+    let nearest = unit.narrow(0, old, size - old)?.matmul(&unit.narrow(0, 0, old)?.t()?)?.argmax(1)?.to_vec1::<u32>()?;
+    Ok((0..old).chain(nearest.into_iter().map(|p| p as usize)).collect())
+}
+
 fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
     let device = Device::Cpu;
     let cache = TokenCache::open(&a.tokens)?;
@@ -113,7 +127,18 @@ fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {
                     Some(t) => bail!("--init-from {} learned the codes of tokenizer {t}, but --tokens holds the codes of tokenizer {}: a warm start needs the same tokenizer (or --new-codes, to start from them anyway)", w.display(), info.tokenizer_sha256),
                     None => {}
                 }
-                let tr = Trainer::<M>::warm_start(w, train, a.rewarm, &device).with_context(|| format!("--init-from {}", w.display()))?;
+                let mut tr = Trainer::<M>::warm_start(w, train, a.rewarm, &device).with_context(|| format!("--init-from {}", w.display()))?;
+                let learned = tr.model().config().codebook_size;
+                if a.new_codes && cfg.codebook_size > learned {
+                    let tok = a.tokenizer.as_ref().ok_or_else(|| {
+                        anyhow::anyhow!("--tokens holds {} codes, --init-from {} learned {learned}: growing its vocabulary needs --tokenizer, the weights that made --tokens", cfg.codebook_size, w.display())
+                    })?;
+                    let parents = nearest_old_codes(tok, &info.tokenizer_sha256, learned)?;
+                    tr.grow_image_vocab(&parents)?;
+                    eprintln!("image vocabulary grown {learned} -> {} codes: each new code starts as its nearest old code in {}", parents.len(), tok.display());
+                } else if let Some(tok) = &a.tokenizer {
+                    eprintln!("note: --tokenizer {} is not read: --tokens holds no more codes than --init-from learned", tok.display());
+                }
                 if tr.model().config() != &cfg {
                     bail!("--init-from {}: its config differs from --preset {} with these flags on this token cache", w.display(), a.preset);
                 }

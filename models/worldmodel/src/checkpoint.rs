@@ -245,6 +245,48 @@ impl<M: WorldModel> Trainer<M> {
         Ok(Self { model, varmap, opt, cfg, step: meta.step, rng, rewarm: Some(Rewarm { from: meta.step, steps: rewarm_steps }) })
     }
 
+    /// Grows the image vocabulary for a tokenizer whose codebook grew (`train tokenizer
+    /// --grow-codebook`): code `j` starts as code `parents[j]`, its embedding and head row
+    /// copied, and the head bias of the codes sharing a parent drops by ln(their number), so
+    /// the model still gives each old code's meaning the probability it gave the code. The
+    /// old codes are their own parents. Only before a run's first step (a warm start).
+    pub fn grow_image_vocab(&mut self, parents: &[usize]) -> Result<()> {
+        let old = self.model.config().codebook_size;
+        if parents.len() <= old {
+            bail!("the image vocabulary has {old} codes already: grow it to more than that, not {}", parents.len());
+        }
+        if self.opt.steps() > 0 {
+            bail!("the image vocabulary can only grow before a run's first step ({} taken)", self.opt.steps());
+        }
+        if let Some((j, &p)) = parents.iter().enumerate().find(|&(j, &p)| if j < old { p != j } else { p >= old }) {
+            bail!("code {j} cannot start as code {p}: old codes keep their own rows and new ones take an old code's (< {old})");
+        }
+        let mut copies = vec![0u32; old];
+        for &p in parents {
+            copies[p] += 1;
+        }
+        let device = self.varmap.all_vars().first().map(|v| v.device().clone()).unwrap_or(Device::Cpu);
+        let index = Tensor::from_vec(parents.iter().map(|&p| p as u32).collect::<Vec<_>>(), parents.len(), &device)?;
+        let shared = Tensor::from_vec(parents.iter().map(|&p| (copies[p] as f32).ln()).collect::<Vec<_>>(), parents.len(), &device)?;
+        let mut tensors: HashMap<String, Tensor> = sorted_vars(&self.varmap)?.into_iter().collect();
+        // Every tensor indexed by image code, and the axis that runs over the codes.
+        for (name, axis) in [("embed.image.weight", 0), ("head_image.weight", 1), ("head_image.bias", 0)] {
+            let t = tensors.get(name).ok_or_else(|| anyhow::anyhow!("a {} model has no {name}: its image vocabulary cannot grow", M::ARCH))?;
+            let mut grown = t.index_select(&index, axis)?;
+            if name == "head_image.bias" {
+                grown = (grown - &shared)?;
+            }
+            tensors.insert(name.to_string(), grown);
+        }
+        let mut meta = self.meta();
+        meta.model.codebook_size = parents.len();
+        let (model, varmap) = model_from::<M>(&meta, &tensors, &device, "the grown world model")?;
+        self.opt = new_optimizer(&varmap, self.cfg.adamw)?;
+        self.model = model;
+        self.varmap = varmap;
+        Ok(())
+    }
+
     /// Writes the weights as one f16 safetensors file with the config in its metadata
     /// (half the size; [`load_model`] reads it back as f32), naming the tokenizer whose
     /// codes they were trained on when given.

@@ -135,6 +135,55 @@ fn warm_start_from_an_export_continues_the_schedule_with_a_ramp() {
 }
 
 #[test]
+fn a_grown_image_vocabulary_predicts_as_before_and_reads_new_codes_as_their_parents() {
+    let cfg = WorldModelConfig::tiny();
+    let old = cfg.codebook_size;
+    let path = std::env::temp_dir().join(format!("dw-wm-grow-{}.safetensors", std::process::id()));
+    let mut a = Trainer::<DrivingWorld>::new(&cfg, quick(), &Device::Cpu).unwrap();
+    a.step(&common::tokens(&cfg, 2, 3, 400)).unwrap();
+    a.export_f16(&path, None).unwrap();
+    let mut b = Trainer::<DrivingWorld>::warm_start(&path, quick(), 4, &Device::Cpu).unwrap();
+    let base = b.model().clone();
+    // Codes old.. start as code 2 (twice) and code 5.
+    let mut parents: Vec<usize> = (0..old).collect();
+    parents.extend([2, 5, 2]);
+    assert!(b.grow_image_vocab(&parents[..old]).is_err(), "no new code");
+    assert!(b.grow_image_vocab(&[&parents[..], &[old]].concat()).is_err(), "a new code as parent");
+    b.grow_image_vocab(&parents).unwrap();
+    assert_eq!(b.model().config().codebook_size, old + 3);
+
+    // On old codes, each parent's probability is shared among its copies.
+    let probe = common::tokens(&cfg, 1, 3, 11);
+    let before = candle_nn::ops::softmax_last_dim(&base.logits(&probe).unwrap().image).unwrap();
+    let after = candle_nn::ops::softmax_last_dim(&b.model().logits(&probe).unwrap().image).unwrap();
+    let shares = [(2, vec![2, old, old + 2]), (5, vec![5, old + 1]), (0, vec![0])];
+    for (p, codes) in shares {
+        let want = before.narrow(3, p, 1).unwrap();
+        for &c in &codes {
+            let got = (after.narrow(3, c, 1).unwrap() * codes.len() as f64).unwrap();
+            assert!(common::max_diff(&got, &want) < 1e-5, "code {c} of parent {p}");
+        }
+    }
+    // A new code in the input (frame 1's first image token) reads as its parent.
+    let mut ids = probe.to_vec3::<u32>().unwrap();
+    ids[0][1][2] = 2;
+    let with_parent = Tensor::new(ids.clone(), &Device::Cpu).unwrap();
+    ids[0][1][2] = old as u32 + 2;
+    let with_copy = Tensor::new(ids, &Device::Cpu).unwrap();
+    let (x, y) = (b.model().logits(&with_parent).unwrap().image, b.model().logits(&with_copy).unwrap().image);
+    assert_eq!(x.dims()[3], old + 3);
+    assert!(common::max_diff(&x, &y) < 1e-5);
+
+    // It trains, and only before its first step does it grow.
+    let grown_cfg = b.model().config().clone();
+    let s = b.step(&common::tokens(&grown_cfg, 2, 3, 500)).unwrap();
+    assert!(s.loss.is_finite());
+    let err = b.grow_image_vocab(&[parents.clone(), vec![0]].concat()).err().unwrap().to_string();
+    assert!(err.contains("before a run's first step"), "{err}");
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
 fn bad_checkpoints_give_clear_errors() {
     let cfg = WorldModelConfig::tiny();
     let dir = std::env::temp_dir().join(format!("dw-wm-bad-{}", std::process::id()));
