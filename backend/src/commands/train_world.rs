@@ -60,18 +60,14 @@ fn validate<M: WorldModel>(tr: &Trainer<M>, val: &TokenSplit, windows: &[(usize,
     Ok(ValRecord { step: tr.steps_done(), loss: loss / n, pose_loss: pose / n, image_loss: image / n, train_loss })
 }
 
-/// For each code of `tokenizer` (which must have made the codes `codes_sha256`), the code
-/// among its first `old` whose direction is nearest (cosine); the old codes map to themselves.
+/// For each code of `tokenizer` (which must have made the codes `codes_sha256`), the nearest
+/// of its first `old` codes ([`dw_tokenizer::VideoTokenizer::nearest_codes`]).
 fn nearest_old_codes(tokenizer: &Path, codes_sha256: &str, old: usize) -> Result<Vec<usize>> {
     let sha = dw_pipeline::codes_sha256(tokenizer)?;
     if sha != codes_sha256 {
         bail!("--tokenizer {} makes the codes of {sha}, but --tokens holds the codes of tokenizer {codes_sha256}", tokenizer.display());
     }
-    let book = dw_tokenizer::load_with_stored_config(tokenizer, &Device::Cpu)?.codebook().to_dtype(candle_core::DType::F32)?;
-    let unit = book.broadcast_div(&book.sqr()?.sum_keepdim(1)?.sqrt()?.clamp(1e-12, f64::INFINITY)?)?;
-    let size = unit.dim(0)?;
-    let nearest = unit.narrow(0, old, size - old)?.matmul(&unit.narrow(0, 0, old)?.t()?)?.argmax(1)?.to_vec1::<u32>()?;
-    Ok((0..old).chain(nearest.into_iter().map(|p| p as usize)).collect())
+    dw_tokenizer::load_with_stored_config(tokenizer, &Device::Cpu)?.nearest_codes(old)
 }
 
 fn train<M: WorldModel>(a: TrainWorldArgs) -> Result<()> {

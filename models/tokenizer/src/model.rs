@@ -419,6 +419,19 @@ struct Quantizer {
 }
 
 impl Quantizer {
+    fn nearest_among(&self, among: usize) -> Result<Vec<usize>> {
+        let (k, _) = self.embedding.dims2()?;
+        if among == 0 || among > k {
+            bail!("the nearest of the first {among} codes: the codebook has {k}");
+        }
+        if among == k {
+            return Ok((0..k).collect());
+        }
+        let e = l2_normalize(&self.embedding.detach())?;
+        let rest = e.narrow(0, among, k - among)?.matmul(&e.narrow(0, 0, among)?.t()?)?.argmax(1)?.to_vec1::<u32>()?;
+        Ok((0..among).chain(rest.into_iter().map(|c| c as usize)).collect())
+    }
+
     fn new(cfg: &TokenizerConfig, vb: VarBuilder) -> Result<Self> {
         // Rows of norm ~1 (as LlamaGen, which normalises its init): Adam's step then moves a
         // code by about lr radians, whatever the codebook size.
@@ -533,6 +546,13 @@ impl VideoTokenizer {
     /// The codebook variable (K, D), unnormalised; the trainer restarts dead rows in it.
     pub fn codebook(&self) -> &Tensor {
         &self.quantizer.embedding
+    }
+
+    /// For each code, the nearest of the first `among` codes by cosine (the lookup's own
+    /// measure); those map to themselves. A world model moving onto a grown codebook starts
+    /// each new code as its nearest old one.
+    pub fn nearest_codes(&self, among: usize) -> Result<Vec<usize>> {
+        self.quantizer.nearest_among(among)
     }
 
     /// Checks frames are (B, T, 3, H, W) in the model's dtype; returns (B, T).
@@ -836,6 +856,23 @@ mod tests {
             .collect();
         assert_eq!(picked.len(), 5);
         check_grads("tokenizer loss, decoder side", &picked, &loss, 6)
+    }
+
+    #[test]
+    fn each_code_finds_its_most_similar_among_the_first() -> Result<()> {
+        let cfg = TokenizerConfig { codebook_size: 8, code_dim: 4, ..TokenizerConfig::tiny() };
+        let vm = VarMap::new();
+        let q = Quantizer::new(&cfg, vb64(&vm, 28))?;
+        let nearest = q.nearest_among(3)?;
+        assert_eq!(&nearest[..3], &[0, 1, 2]);
+        let e = l2_normalize(&q.embedding)?;
+        let sims = e.narrow(0, 3, 5)?.matmul(&e.narrow(0, 0, 3)?.t()?)?.to_vec2::<f64>()?;
+        for (row, &code) in sims.iter().zip(&nearest[3..]) {
+            assert_eq!(row[code], row.iter().cloned().fold(f64::MIN, f64::max));
+        }
+        assert_eq!(q.nearest_among(8)?, (0..8).collect::<Vec<_>>());
+        assert!(q.nearest_among(0).is_err() && q.nearest_among(9).is_err());
+        Ok(())
     }
 
     #[test]
