@@ -7,12 +7,7 @@
 #   nohup nice scripts/tokenizer-baseline.sh > runs/tokenizer-baseline.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
-BIN=${BIN:-target/release/drivingworld}
-DATA=${DATA:-data/world-v1}
-RUNS=${RUNS:-runs}
-export CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
-[ -x "$BIN" ] || cargo build --release
-[ -f "$DATA/dataset.json" ] || "$BIN" data make --out "$DATA" --clips 1200 --frames 40 --seed 0
+source scripts/lib/setup.sh # BIN, DATA, RUNS
 # ckpt_step, tokenizer_v1_chain, tokenizer_v2_stage
 source scripts/lib/tokenizer-chain.sh
 OUT="$RUNS/tok-long-per-frame"

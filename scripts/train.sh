@@ -18,16 +18,9 @@
 # runs/ folder) the stages whose results are shipped are not trained again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-BIN=${BIN:-target/release/drivingworld}
-DATA=${DATA:-data/world-v1}
-RUNS=${RUNS:-runs}
 MOTION_STEPS=${MOTION_STEPS:-3000}
 MOTION_FINETUNE_STEPS=${MOTION_FINETUNE_STEPS:-800}
-export CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
-[ -x "$BIN" ] || cargo build --release
-mkdir -p "$RUNS"
-
-[ -f "$DATA/dataset.json" ] || "$BIN" data make --out "$DATA" --clips 1200 --frames 40 --seed 0
+source scripts/lib/setup.sh # BIN, DATA, RUNS
 
 # A field of a JSON file (a python index such as "['steps']"), or nothing.
 json_field() {

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The third generation, from the shipped pair, as its candidates (models/candidates/) were made:
+#   v3: the shipped tokenizer trained on as a whole for 7000 more steps with the log-MSE term;
+#   v4: v3 trained 3200 more joint steps with its codebook grown to 4096 codes;
+#   v5: v4's decoder grown by 2 more ResBlocks per level and fine-tuned on v4's frozen codes,
+#       so it makes v4's very codes (and pairs with a world model on them);
+#   the world model: the shipped one moved onto v4's codes (`--new-codes --tokenizer`, its
+#       image vocabulary grown to 4096) and trained from its step 5000 to 7000, windows
+#       uniform to step 6000, then weighted to turns.
+# Each stage is skipped once it has exported its weights and resumes from its checkpoint
+# otherwise; the stops and schedule changes are where the candidates' runs made them.
+# On a 2-core machine: nohup nice scripts/train-v3.sh > runs/train-v3.log 2>&1 &
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/lib/setup.sh # BIN, DATA, RUNS
+source scripts/lib/tokenizer-chain.sh # ckpt_step
+
+# One training run in two parts: to step STOP with the first arguments, then resumed with
+# `--resume` and the second ones (a shortened schedule, the turn weighting).
+#   two_part OUT EXPORT STOP "FIRST..." "THEN..." COMMON...
+two_part() {
+    local out=$1 export=$2 stop=$3 first=$4 then=$5
+    shift 5
+    [ -f "$out/$export" ] && return
+    # shellcheck disable=SC2086 # the parts are word lists
+    if [ "$(ckpt_step "$out")" -lt "$stop" ]; then
+        "$BIN" "$@" --out "$out" $first --until "$stop" --resume
+    fi
+    # shellcheck disable=SC2086
+    "$BIN" "$@" --out "$out" $then --resume
+}
+
+# The v2 pair this generation starts from (shipped in models/weights/ while v3 is a candidate).
+SHIPPED_TOK=${FROM_TOKENIZER:-models/weights/tokenizer.safetensors}
+SHIPPED_WORLD=${FROM_WORLD:-models/weights/world.safetensors}
+common=(train tokenizer --data "$DATA" --preset small --init-step 0 --log-mse-weight 0.05 --val-every 500 --val-windows 64)
+
+# v3: one 9000-step cosine from the shipped tokenizer, shortened at step 559 to end at 7000.
+two_part "$RUNS/tok-v3" tokenizer-f16.safetensors 559 "--steps 9000" "--schedule-steps 7000" \
+    "${common[@]}" --init-from "$SHIPPED_TOK" --lr 2e-4 --rewarm 200
+# v4: the codebook grown to 4096; a 3600-step cosine shortened at step 253 to end at 3200.
+two_part "$RUNS/tok-b" tokenizer-f16.safetensors 253 "--steps 3600" "--schedule-steps 3200" \
+    "${common[@]}" --init-from "$RUNS/tok-v3/tokenizer-f16.safetensors" --lr 1e-4 --rewarm 100 --grow-codebook 4096
+TOK_V4="$RUNS/tok-b/tokenizer-f16.safetensors"
+# v5: decoder-only on v4's codes; a 3000-step cosine lengthened at step 559 to end at 4500.
+two_part "$RUNS/tok-v5" tokenizer-f16.safetensors 559 "--steps 3000" "--schedule-steps 4500" \
+    "${common[@]}" --init-from "$TOK_V4" --lr 3e-4 --decoder-only --grow-decoder 2
+
+# The world model on v4's codes (v5 makes the same ones).
+TOKENS="$DATA-v4-tokens"
+want=$("$BIN" weights --field codes_sha256 "$TOK_V4")
+have=$(python3 -c "import json; print(json.load(open('$TOKENS/tokens.json'))['tokenizer_sha256'])" 2>/dev/null || true)
+[ "$want" = "$have" ] || "$BIN" data tokenize --data "$DATA" --tokenizer "$TOK_V4" --out "$TOKENS"
+two_part "$RUNS/world-v4" world-f16.safetensors 6000 "" "--turn-weight 2" \
+    train world --tokens "$TOKENS" --preset small --steps 7000 \
+    --init-from "$SHIPPED_WORLD" --new-codes --tokenizer "$TOK_V4"
+echo "all stages done"
