@@ -8,7 +8,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/lib/setup.sh # BIN, DATA, RUNS
-# ckpt_step, tokenizer_v1_chain, tokenizer_v2_stage
+# tokenizer_v1_chain, tokenizer_v2_stage
 source scripts/lib/tokenizer-chain.sh
 OUT="$RUNS/tok-long-per-frame"
 # On a fresh machine the shipped baseline is not trained again (FORCE=1 does).

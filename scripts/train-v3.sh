@@ -12,23 +12,7 @@
 # On a 2-core machine: nohup nice scripts/train-v3.sh > runs/train-v3.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source scripts/lib/setup.sh # BIN, DATA, RUNS
-source scripts/lib/tokenizer-chain.sh # ckpt_step
-
-# One training run in two parts: to step STOP with the first arguments, then resumed with
-# `--resume` and the second ones (a shortened schedule, the turn weighting).
-#   two_part OUT EXPORT STOP "FIRST..." "THEN..." COMMON...
-two_part() {
-    local out=$1 export=$2 stop=$3 first=$4 then=$5
-    shift 5
-    [ -f "$out/$export" ] && return
-    # shellcheck disable=SC2086 # the parts are word lists
-    if [ "$(ckpt_step "$out")" -lt "$stop" ]; then
-        "$BIN" "$@" --out "$out" $first --until "$stop" --resume
-    fi
-    # shellcheck disable=SC2086
-    "$BIN" "$@" --out "$out" $then --resume
-}
+source scripts/lib/setup.sh # BIN, DATA, RUNS, tokens_of, two_part
 
 # The v2 pair this generation starts from (shipped in models/weights/ while v3 is a candidate).
 SHIPPED_TOK=${FROM_TOKENIZER:-models/weights/tokenizer.safetensors}
@@ -48,9 +32,7 @@ two_part "$RUNS/tok-v5" tokenizer-f16.safetensors 559 "--steps 3000" "--schedule
 
 # The world model on v4's codes (v5 makes the same ones).
 TOKENS="$DATA-v4-tokens"
-want=$("$BIN" weights --field codes_sha256 "$TOK_V4")
-have=$(python3 -c "import json; print(json.load(open('$TOKENS/tokens.json'))['tokenizer_sha256'])" 2>/dev/null || true)
-[ "$want" = "$have" ] || "$BIN" data tokenize --data "$DATA" --tokenizer "$TOK_V4" --out "$TOKENS"
+tokens_of "$TOK_V4" "$TOKENS"
 two_part "$RUNS/world-v4" world-f16.safetensors 6000 "" "--turn-weight 2" \
     train world --tokens "$TOKENS" --preset small --steps 7000 \
     --init-from "$SHIPPED_WORLD" --new-codes --tokenizer "$TOK_V4"

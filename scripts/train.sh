@@ -20,22 +20,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 MOTION_STEPS=${MOTION_STEPS:-3000}
 MOTION_FINETUNE_STEPS=${MOTION_FINETUNE_STEPS:-800}
-source scripts/lib/setup.sh # BIN, DATA, RUNS
+source scripts/lib/setup.sh # BIN, DATA, RUNS, json_field, tokens_of, two_part
 
-# A field of a JSON file (a python index such as "['steps']"), or nothing.
-json_field() {
-    python3 -c "import json; print(json.load(open('$1'))$2)" 2>/dev/null || true
-}
 MANIFEST=models/weights/manifest.json
-# ckpt_step, tokenizer_v1_chain, tokenizer_v2_stage
+# tokenizer_v1_chain, tokenizer_v2_stage
 source scripts/lib/tokenizer-chain.sh
-# Re-encode $2 into the cache $3 when it is missing or was made by another tokenizer's codes.
-tokens_of() {
-    local want have
-    want=$("$BIN" weights --field codes_sha256 "$1")
-    have=$(json_field "$2/tokens.json" "['tokenizer_sha256']")
-    [ "$want" = "$have" ] || "$BIN" data tokenize --data "$DATA" --tokenizer "$1" --out "$2"
-}
 
 # --- v1 -------------------------------------------------------------------------------
 # The tokenizer, its decoder fine-tuned on the frozen codes, then grown by 2 ResBlocks per
@@ -91,10 +80,8 @@ wtok=$(json_field "$MANIFEST" "['world.safetensors']['tokenizer_sha256']")
 if [ ! -f "$RUNS/world-long/world-f16.safetensors" ] && ! { [ "$wtok" = "$want" ] && [ -n "$wstep" ] && [ "$wstep" -ge 5000 ]; }; then
     tokens_of "$TOK" "$TOKENS"
     warm=(--init-from "$WORLD_V1" --new-codes)
-    if [ "$(ckpt_step "$RUNS/world-long")" -lt 4000 ]; then
-        "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-long" --steps 5000 --resume --until 4000 "${warm[@]}"
-    fi
-    "$BIN" train world --tokens "$TOKENS" --preset small --out "$RUNS/world-long" --steps 5000 --resume --turn-weight 2 "${warm[@]}"
+    two_part "$RUNS/world-long" world-f16.safetensors 4000 "" "--turn-weight 2" \
+        train world --tokens "$TOKENS" --preset small --steps 5000 "${warm[@]}"
 fi
 # --- the shipped tokenizer -----------------------------------------------------------
 # v2's decoder grown by 2 more ResBlocks per level (4 in all) and fine-tuned on v2's frozen

@@ -1,12 +1,7 @@
 # The shipped tokenizer's training chain, shared by scripts/train.sh (the shipped tokenizer)
 # and scripts/tokenizer-baseline.sh (Table 1's per-frame baseline, the same chain with
-# --no-temporal). Sourced; needs BIN and DATA. Each stage is skipped once it has exported
-# its weights and resumes from its checkpoint otherwise.
-
-# The step a training run's checkpoint reached (0 without one).
-ckpt_step() {
-    python3 -c "import json; d = json.load(open('$1/checkpoint/trainer.json')); print(d.get('step', d.get('meta', {}).get('step', 0)))" 2>/dev/null || echo 0
-}
+# --no-temporal). Sourced after scripts/lib/setup.sh (BIN, DATA, two_part). Each stage is
+# skipped once it has exported its weights and resumes from its checkpoint otherwise.
 
 # v1's stages into SMALL, DEC and GROW: 3200 joint steps; 3000 decoder-only steps on the
 # frozen codes; the decoder grown by 2 ResBlocks per level (each starts as the identity)
@@ -29,10 +24,6 @@ tokenizer_v1_chain() {
 tokenizer_v2_stage() {
     local from=$1 out=$2
     shift 2
-    local common=(--data "$DATA" --preset small "$@")
-    [ -f "$out/tokenizer-f16.safetensors" ] && return
-    if [ "$(ckpt_step "$out")" -lt 4242 ]; then
-        "$BIN" train tokenizer "${common[@]}" --out "$out" --init-from "$from" --init-step 3200 --steps 12800 --until 4242 --resume
-    fi
-    "$BIN" train tokenizer "${common[@]}" --out "$out" --resume --schedule-steps 8000
+    two_part "$out" tokenizer-f16.safetensors 4242 "--steps 12800" "--schedule-steps 8000" \
+        train tokenizer --data "$DATA" --preset small "$@" --init-from "$from" --init-step 3200
 }
