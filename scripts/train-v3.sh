@@ -3,7 +3,8 @@
 #   v3: the shipped tokenizer trained on as a whole for 7000 more steps with the log-MSE term;
 #   v4: v3 trained 3200 more joint steps with its codebook grown to 4096 codes;
 #   v5: v4's decoder grown by 2 more ResBlocks per level and fine-tuned on v4's frozen codes,
-#       so it makes v4's very codes (and pairs with a world model on them);
+#       so it makes v4's very codes (and pairs with a world model on them); v6: v5's decoder
+#       grown by 2 more ResBlocks per level again (8 in all) and fine-tuned on the same codes;
 #   the world model: the shipped one moved onto v4's codes (`--new-codes --tokenizer`, its
 #       image vocabulary grown to 4096) and trained from its step 5000 to 7000, windows
 #       uniform to step 6000, then weighted to turns.
@@ -29,6 +30,9 @@ TOK_V4="$RUNS/tok-b/tokenizer-f16.safetensors"
 # v5: decoder-only on v4's codes; a 3000-step cosine lengthened at step 559 to end at 4500.
 two_part "$RUNS/tok-v5" tokenizer-f16.safetensors 559 "--steps 3000" "--schedule-steps 4500" \
     "${common[@]}" --init-from "$TOK_V4" --lr 3e-4 --decoder-only --grow-decoder 2
+# v6: v5's decoder grown again (8 ResBlocks per level) and fine-tuned 2500 steps on the same codes.
+[ -f "$RUNS/tok-g8a/tokenizer-f16.safetensors" ] || "$BIN" "${common[@]}" --out "$RUNS/tok-g8a" \
+    --init-from "$RUNS/tok-v5/tokenizer-f16.safetensors" --steps 2500 --lr 2e-4 --decoder-only --grow-decoder 2 --resume
 
 # The world model on v4's codes (v5 makes the same ones).
 TOKENS="$DATA-v4-tokens"

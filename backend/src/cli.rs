@@ -374,9 +374,9 @@ pub struct EvalAllArgs {
     pub per_frame_tokenizer: Option<PathBuf>,
     /// A temporal tokenizer trained with the per-frame baseline's budget, for Table 1 when
     /// the one under test was trained longer (none by default; the shipped per-frame
-    /// baseline has the budget of v2, models/weights/ablation/tokenizer-v2.safetensors, and
-    /// the shipped tokenizer is v2 with a decoder fine-tune more; naming the tokenizer under
-    /// test leaves the row out).
+    /// baseline has the budget of models/weights/ablation/tokenizer-v2.safetensors, and the
+    /// shipped tokenizer was trained longer; naming the tokenizer under test leaves the row
+    /// out).
     #[arg(long)]
     pub equal_budget_tokenizer: Option<PathBuf>,
     /// Ablation variants for Table 3, `NAME=PATH` (repeat): a checkpoint folder or a world
