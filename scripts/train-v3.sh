@@ -34,7 +34,7 @@ two_part "$RUNS/tok-v5" tokenizer-f16.safetensors 559 "--steps 3000" "--schedule
 [ -f "$RUNS/tok-g8a/tokenizer-f16.safetensors" ] || "$BIN" "${common[@]}" --out "$RUNS/tok-g8a" \
     --init-from "$RUNS/tok-v5/tokenizer-f16.safetensors" --steps 2500 --lr 2e-4 --decoder-only --grow-decoder 2 --resume
 
-# The world model on v4's codes (v5 makes the same ones).
+# The world model on v4's codes (v5 and v6 make the same ones).
 TOKENS="$DATA-v4-tokens"
 tokens_of "$TOK_V4" "$TOKENS"
 two_part "$RUNS/world-v4" world-f16.safetensors 6000 "" "--turn-weight 2" \
