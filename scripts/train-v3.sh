@@ -1,26 +1,26 @@
 #!/usr/bin/env bash
-# The third generation, from the shipped pair, as its candidates (models/candidates/) were made:
-#   v3: the shipped tokenizer trained on as a whole for 7000 more steps with the log-MSE term;
+# The third generation (the shipped pair, v6 and world v3), from the v2 pair, as it was made:
+#   v3: the v2 pair's tokenizer trained on as a whole for 7000 more steps with the log-MSE term;
 #   v4: v3 trained 3200 more joint steps with its codebook grown to 4096 codes;
 #   v5: v4's decoder grown by 2 more ResBlocks per level and fine-tuned on v4's frozen codes,
 #       so it makes v4's very codes (and pairs with a world model on them); v6: v5's decoder
 #       grown by 2 more ResBlocks per level again (8 in all) and fine-tuned on the same codes;
-#   the world model: the shipped one moved onto v4's codes (`--new-codes --tokenizer`, its
+#   the world model: the v2 pair's moved onto v4's codes (`--new-codes --tokenizer`, its
 #       image vocabulary grown to 4096) and trained from its step 5000 to 7000, windows
 #       uniform to step 6000, then weighted to turns.
 # Each stage is skipped once it has exported its weights and resumes from its checkpoint
-# otherwise; the stops and schedule changes are where the candidates' runs made them.
+# otherwise; the stops and schedule changes are where the shipped weights' runs made them.
 # On a 2-core machine: nohup nice scripts/train-v3.sh > runs/train-v3.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/lib/setup.sh # BIN, DATA, RUNS, tokens_of, two_part
 
-# The v2 pair this generation starts from (shipped in models/weights/ while v3 is a candidate).
-SHIPPED_TOK=${FROM_TOKENIZER:-models/weights/tokenizer.safetensors}
-SHIPPED_WORLD=${FROM_WORLD:-models/weights/world.safetensors}
+# The v2 pair this generation starts from (shipped before it, kept in models/weights/ablation/).
+SHIPPED_TOK=${FROM_TOKENIZER:-models/weights/ablation/tokenizer-grow4.safetensors}
+SHIPPED_WORLD=${FROM_WORLD:-models/weights/ablation/world-v2.safetensors}
 common=(train tokenizer --data "$DATA" --preset small --init-step 0 --log-mse-weight 0.05 --val-every 500 --val-windows 64)
 
-# v3: one 9000-step cosine from the shipped tokenizer, shortened at step 559 to end at 7000.
+# v3: one 9000-step cosine from the v2 tokenizer, shortened at step 559 to end at 7000.
 two_part "$RUNS/tok-v3" tokenizer-f16.safetensors 559 "--steps 9000" "--schedule-steps 7000" \
     "${common[@]}" --init-from "$SHIPPED_TOK" --lr 2e-4 --rewarm 200
 # v4: the codebook grown to 4096; a 3600-step cosine shortened at step 253 to end at 3200.

@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
 # Trains every shipped model on the bundled world, or resumes each stage where it stopped.
-# Two generations of tokenizer and world model:
+# The first two generations of tokenizer and world model (scripts/train-v3.sh the third):
 #   v1: tokenizer (3200 joint steps, then its decoder fine-tuned and grown on the frozen
 #       codes) -> its token cache -> world model (3000 steps). The ablation world models
 #       (scripts/ablations.sh) read these codes; v1's tokenizer ships for them as
 #       models/weights/ablation/tokenizer-v1.safetensors.
-#   v2 (the explorer's default): v1's grown tokenizer trained jointly again (encoder and
-#       codebook too) to step 8000 -> its token cache -> the world model warm-started
-#       from v1's with --new-codes and trained to step 5000. The motion estimator that
-#       scores path following is v1's (fine-tuned on v1's reconstructions). v2's
-#       tokenizer ships as models/weights/ablation/tokenizer-v2.safetensors; the shipped
-#       one is v2's decoder grown again and fine-tuned on v2's frozen codes (last stage).
+#   v2 (shipped until v3; scripts/train-v3.sh starts from it): v1's grown tokenizer
+#       trained jointly again (encoder and codebook too) to step 8000 -> its token cache
+#       -> the world model warm-started from v1's with --new-codes and trained to step
+#       5000. The motion estimator that scores path following is v1's (fine-tuned on
+#       v1's reconstructions). v2's
+#       tokenizer ships as models/weights/ablation/tokenizer-v2.safetensors, and v2's
+#       decoder grown again and fine-tuned on v2's frozen codes (last stage) as
+#       ablation/tokenizer-grow4.safetensors; the world model as ablation/world-v2.
 # Run it again after an interruption; finished stages are skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
 # Then ship the f16 exports into models/weights/ with their manifest.json entries
@@ -58,7 +60,6 @@ elif [ ! -f "$TOK" ]; then
     tokenizer_v2_stage "$TOK_V1" "$RUNS/tok-long"
 fi
 TOKENS="$DATA-tokens-long"
-want=$("$BIN" weights --field codes_sha256 "$TOK")
 
 # The motion estimator: on rendered frames, then fine-tuned on a half-and-half mix with v1's
 # reconstructions (what world-model video is decoded into). It reads v2's reconstructions
@@ -75,19 +76,16 @@ fi
 
 # The world model, warm-started from v1's on the new codes (each code keeps its number:
 # the codebook was continued), windows uniform to step 4000, then weighted to turns.
-wstep=$(json_field "$MANIFEST" "['world.safetensors']['steps']")
-wtok=$(json_field "$MANIFEST" "['world.safetensors']['tokenizer_sha256']")
-if [ ! -f "$RUNS/world-long/world-f16.safetensors" ] && ! { [ "$wtok" = "$want" ] && [ -n "$wstep" ] && [ "$wstep" -ge 5000 ]; }; then
+if [ ! -f "$RUNS/world-long/world-f16.safetensors" ] && [ ! -f models/weights/ablation/world-v2.safetensors ]; then
     tokens_of "$TOK" "$TOKENS"
     warm=(--init-from "$WORLD_V1" --new-codes)
     two_part "$RUNS/world-long" world-f16.safetensors 4000 "" "--turn-weight 2" \
         train world --tokens "$TOKENS" --preset small --steps 5000 "${warm[@]}"
 fi
-# --- the shipped tokenizer -----------------------------------------------------------
+# --- v2's grown tokenizer -----------------------------------------------------------
 # v2's decoder grown by 2 more ResBlocks per level (4 in all) and fine-tuned on v2's frozen
 # codes: the same codes, so the world model above and v2's token cache pair with it.
-dsteps=$(json_field "$MANIFEST" "['tokenizer.safetensors']['decoder_only_steps_after_v2']")
-if [ ! -f "$RUNS/tok-grow4/tokenizer-f16.safetensors" ] && ! { [ -n "$dsteps" ] && [ "$dsteps" -ge 5000 ]; }; then
+if [ ! -f "$RUNS/tok-grow4/tokenizer-f16.safetensors" ] && [ ! -f models/weights/ablation/tokenizer-grow4.safetensors ]; then
     "$BIN" train tokenizer --data "$DATA" --preset small --out "$RUNS/tok-grow4" --steps 5000 --lr 3e-4 \
         --init-from "$TOK" --init-step 0 --decoder-only --grow-decoder 2 --resume
 fi

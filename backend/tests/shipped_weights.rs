@@ -74,7 +74,9 @@ fn a_world_model_file_finds_the_tokenizer_it_names() {
         eprintln!("no trained weights shipped: nothing to check");
         return;
     }
-    let cfg = dw_worldmodel::read_meta(root.join(dw_pipeline::WORLD_FILE)).unwrap().model;
+    // The shipped world model's shape, on the per-frame tokenizer's vocabulary.
+    let mut cfg = dw_worldmodel::read_meta(root.join(dw_pipeline::WORLD_FILE)).unwrap().model;
+    cfg.codebook_size = dw_tokenizer::read_config(&per_frame).unwrap().expect("the per-frame tokenizer stores its config").codebook_size;
     let trainer = dw_worldmodel::Trainer::<dw_worldmodel::DrivingWorld>::new(&cfg, Default::default(), &candle_core::Device::Cpu).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let (on_per_frame, on_unknown) = (dir.path().join("a.safetensors"), dir.path().join("b.safetensors"));
