@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Table 1's per-frame baseline: v2's chain (scripts/train.sh) and budget with the temporal
 # layers off (--no-temporal in every stage), so it differs from v2
-# (models/weights/ablation/tokenizer-v2.safetensors) in those layers alone. Resumable like scripts/train.sh; the last
-# export, runs/tok-long-per-frame/tokenizer-f16.safetensors, ships as
-# models/weights/ablation/tokenizer-per-frame.safetensors (`eval all` compares it).
+# (models/weights/ablation/tokenizer-v2.safetensors) in those layers alone. Resumable like
+# scripts/train.sh; the last export, runs/tok-long-per-frame/tokenizer-f16.safetensors,
+# ships as models/weights/ablation/tokenizer-per-frame.safetensors (`eval all` compares it).
 #   nohup nice scripts/tokenizer-baseline.sh > runs/tokenizer-baseline.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -16,13 +16,13 @@ cd "$(dirname "$0")/.."
 source scripts/lib/setup.sh # BIN, DATA, RUNS, tokens_of, two_part
 
 # The v2 pair this generation starts from (shipped before it, kept in models/weights/ablation/).
-SHIPPED_TOK=${FROM_TOKENIZER:-models/weights/ablation/tokenizer-grow4.safetensors}
-SHIPPED_WORLD=${FROM_WORLD:-models/weights/ablation/world-v2.safetensors}
+V2_TOK=${FROM_TOKENIZER:-models/weights/ablation/tokenizer-grow4.safetensors}
+V2_WORLD=${FROM_WORLD:-models/weights/ablation/world-v2.safetensors}
 common=(train tokenizer --data "$DATA" --preset small --init-step 0 --log-mse-weight 0.05 --val-every 500 --val-windows 64)
 
 # v3: one 9000-step cosine from the v2 tokenizer, shortened at step 559 to end at 7000.
 two_part "$RUNS/tok-v3" tokenizer-f16.safetensors 559 "--steps 9000" "--schedule-steps 7000" \
-    "${common[@]}" --init-from "$SHIPPED_TOK" --lr 2e-4 --rewarm 200
+    "${common[@]}" --init-from "$V2_TOK" --lr 2e-4 --rewarm 200
 # v4: the codebook grown to 4096; a 3600-step cosine shortened at step 253 to end at 3200.
 two_part "$RUNS/tok-b" tokenizer-f16.safetensors 253 "--steps 3600" "--schedule-steps 3200" \
     "${common[@]}" --init-from "$RUNS/tok-v3/tokenizer-f16.safetensors" --lr 1e-4 --rewarm 100 --grow-codebook 4096
@@ -39,5 +39,5 @@ TOKENS="$DATA-v4-tokens"
 tokens_of "$TOK_V4" "$TOKENS"
 two_part "$RUNS/world-v4" world-f16.safetensors 6000 "" "--turn-weight 2" \
     train world --tokens "$TOKENS" --preset small --steps 7000 \
-    --init-from "$SHIPPED_WORLD" --new-codes --tokenizer "$TOK_V4"
+    --init-from "$V2_WORLD" --new-codes --tokenizer "$TOK_V4"
 echo "all stages done"

@@ -9,10 +9,10 @@
 #       trained jointly again (encoder and codebook too) to step 8000 -> its token cache
 #       -> the world model warm-started from v1's with --new-codes and trained to step
 #       5000. The motion estimator that scores path following is v1's (fine-tuned on
-#       v1's reconstructions). v2's
-#       tokenizer ships as models/weights/ablation/tokenizer-v2.safetensors, and v2's
-#       decoder grown again and fine-tuned on v2's frozen codes (last stage) as
-#       ablation/tokenizer-grow4.safetensors; the world model as ablation/world-v2.
+#       v1's reconstructions). v2's tokenizer ships as
+#       models/weights/ablation/tokenizer-v2.safetensors, and v2's decoder grown again and
+#       fine-tuned on v2's frozen codes (last stage) as ablation/tokenizer-grow4.safetensors;
+#       the world model as ablation/world-v2.
 # Run it again after an interruption; finished stages are skipped. On a 2-core machine:
 #   nohup nice scripts/train.sh > runs/train.log 2>&1 &
 # Then ship the f16 exports into models/weights/ with their manifest.json entries
