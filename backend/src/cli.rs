@@ -507,6 +507,11 @@ pub struct TrainTokenizerArgs {
     /// fine-tune starts from the parent's reconstructions with more capacity to fill.
     #[arg(long, default_value_t = 0, requires = "decoder_only")]
     pub grow_decoder: usize,
+    /// With --decoder-only: give the decoder this layout (`fast`: the real-time decoder,
+    /// ~1.4 GFLOP a frame). Decoder weights the layout keeps by name and shape start
+    /// trained (the low levels' first blocks), the rest from the seed.
+    #[arg(long, requires = "decoder_only", conflicts_with = "grow_decoder")]
+    pub decoder_layout: Option<String>,
     /// With --init-from (the whole tokenizer training): grow the codebook to this many codes.
     /// The trained codes keep their indices; the new ones start unused and the dead-code
     /// restarts place them onto latents the codebook covers worst. New codes mean a world

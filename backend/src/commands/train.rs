@@ -8,7 +8,7 @@ use crate::progress::Progress;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use dw_data::{Dataset, SplitReader};
-use dw_tokenizer::{psnr, CodeUsage, TokenizerConfig, TrainConfig, Trainer};
+use dw_tokenizer::{psnr, CodeUsage, DecoderLayout, TokenizerConfig, TrainConfig, Trainer};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
@@ -80,6 +80,11 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
         if a.grow_decoder > tr.config().decoder_extra_blocks {
             bail!("{} has {} grown decoder block(s) per level, not --grow-decoder {}: resume it as it was started", ckpt.display(), tr.config().decoder_extra_blocks, a.grow_decoder);
         }
+        if let Some(name) = &a.decoder_layout {
+            if tr.config().decoder.as_ref() != Some(&DecoderLayout::preset(name)?) {
+                bail!("{} was not started with --decoder-layout {name}: resume it as it was started", ckpt.display());
+            }
+        }
         if let Some(n) = a.grow_codebook.filter(|&n| n != tr.config().codebook_size) {
             bail!("{} has a codebook of {} codes, not --grow-codebook {n}: resume it as it was started", ckpt.display(), tr.config().codebook_size);
         }
@@ -111,6 +116,7 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
                     .with_context(|| format!("--init-from {}", w.display()))?;
                 // A grown decoder or codebook is still the preset's tokenizer.
                 cfg.decoder_extra_blocks = tr.config().decoder_extra_blocks;
+                cfg.decoder = tr.config().decoder.clone();
                 cfg.codebook_size = cfg.codebook_size.max(tr.config().codebook_size);
                 let diff = tr.config().differences(&cfg);
                 if !diff.is_empty() {
@@ -121,6 +127,12 @@ fn tokenizer(a: TrainTokenizerArgs) -> Result<()> {
                     let params = tr.parameter_count();
                     tr.grow_decoder(a.grow_decoder)?;
                     eprintln!("decoder grown by {} ResBlock(s) per level: {params} -> {} params, decoding as before", a.grow_decoder, tr.parameter_count());
+                }
+                if let Some(name) = &a.decoder_layout {
+                    let params = tr.parameter_count();
+                    tr.relayout_decoder(DecoderLayout::preset(name)?)?;
+                    let cost = dw_tokenizer::TokenizerCost::of(tr.config());
+                    eprintln!("decoder laid out as `{name}`: {params} -> {} params, {:.2} GFLOP a decoded frame", tr.parameter_count(), cost.decode_gflop);
                 }
                 if let Some(n) = a.grow_codebook {
                     tr.grow_codebook(n)?;

@@ -42,6 +42,44 @@ pub struct TokenizerConfig {
     /// of the JSON when zero, so configs written before it read and hash as they did.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub decoder_extra_blocks: usize,
+    /// A decoder laid out on its own instead of as the encoder's mirror: the real-time
+    /// decoder ([`DecoderLayout::fast`]). Left out of the JSON when absent, so configs
+    /// written before it read and hash as they did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decoder: Option<DecoderLayout>,
+}
+
+/// Widths, depths and upsamplers of a decoder that does not mirror the encoder. Lists run
+/// over the levels as `channel_mult` does: index 0 is the full resolution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecoderLayout {
+    /// Channels of each level.
+    pub widths: Vec<usize>,
+    /// ResBlocks of each level (0 is allowed: the level only resamples).
+    pub blocks: Vec<usize>,
+    /// Levels entered by pixel shuffle (a 1x1 conv at the lower resolution to 4x the new
+    /// level's width, then depth-to-space) instead of nearest upsampling and a 3x3 conv at
+    /// the higher resolution, which costs 9 x (4 x the width) as many multiplies.
+    pub shuffle_into: Vec<usize>,
+}
+
+impl DecoderLayout {
+    /// The real-time decoder (issue 41): capacity where pixels are few. `small`'s widths
+    /// and conv upsamplers at the three low levels (so a trained `small` decoder's first
+    /// blocks carry over), 3-4 ResBlocks there instead of v6's 10, and a thin
+    /// full-resolution level (16 channels, one ResBlock) entered by pixel shuffle:
+    /// 1.49 GFLOP per 64x128 frame against v6's 6.2 (`TokenizerCost`).
+    pub fn fast() -> Self {
+        Self { widths: vec![16, 32, 64, 128], blocks: vec![1, 3, 4, 3], shuffle_into: vec![0] }
+    }
+
+    /// A layout by name: "fast".
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "fast" => Ok(Self::fast()),
+            _ => bail!("unknown decoder layout {name:?} (expected fast)"),
+        }
+    }
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -67,6 +105,7 @@ impl TokenizerConfig {
             temporal_heads: 2,
             temporal_mlp_ratio: 2,
             decoder_extra_blocks: 0,
+            decoder: None,
         }
     }
 
@@ -92,6 +131,7 @@ impl TokenizerConfig {
             temporal_heads: 4,
             temporal_mlp_ratio: 2,
             decoder_extra_blocks: 0,
+            decoder: None,
         }
     }
 
@@ -122,6 +162,7 @@ impl TokenizerConfig {
             temporal_heads: 8,
             temporal_mlp_ratio: 4,
             decoder_extra_blocks: 0,
+            decoder: None,
         }
     }
 
@@ -142,9 +183,25 @@ impl TokenizerConfig {
         self
     }
 
-    /// ResBlocks per decoder level.
-    pub fn decoder_blocks(&self) -> usize {
-        self.num_res_blocks + 1 + self.decoder_extra_blocks
+    /// ResBlocks of decoder level `level` (0: full resolution).
+    pub fn decoder_blocks(&self, level: usize) -> usize {
+        match &self.decoder {
+            Some(d) => d.blocks[level],
+            None => self.num_res_blocks + 1 + self.decoder_extra_blocks,
+        }
+    }
+
+    /// Channels of decoder level `level` (0: full resolution).
+    pub fn decoder_width(&self, level: usize) -> usize {
+        match &self.decoder {
+            Some(d) => d.widths[level],
+            None => self.channels * self.channel_mult[level],
+        }
+    }
+
+    /// Whether decoder level `level` is entered by pixel shuffle (else nearest + 3x3 conv).
+    pub fn decoder_shuffles_into(&self, level: usize) -> bool {
+        self.decoder.as_ref().is_some_and(|d| d.shuffle_into.contains(&level))
     }
 
     /// Spatial downsampling factor, 2^(levels - 1).
@@ -190,6 +247,18 @@ impl TokenizerConfig {
         for &m in &self.channel_mult {
             if m == 0 || (self.channels * m) % self.norm_groups != 0 {
                 bail!("channels {} x mult {m} is not divisible by norm_groups {}", self.channels, self.norm_groups);
+            }
+        }
+        if let Some(d) = &self.decoder {
+            let n = self.channel_mult.len();
+            if d.widths.len() != n || d.blocks.len() != n {
+                bail!("the decoder layout lists {} widths and {} block counts for {n} levels", d.widths.len(), d.blocks.len());
+            }
+            if let Some(w) = d.widths.iter().find(|&&w| w == 0 || w % self.norm_groups != 0) {
+                bail!("decoder width {w} is not a positive multiple of norm_groups {}", self.norm_groups);
+            }
+            if let Some(l) = d.shuffle_into.iter().find(|&&l| l + 1 >= n) {
+                bail!("decoder level {l} is not entered by an upsampling (levels 0..{})", n - 1);
             }
         }
         if self.z_channels % self.norm_groups != 0 {

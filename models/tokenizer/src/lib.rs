@@ -30,6 +30,7 @@
 pub mod bench;
 mod checkpoint;
 mod config;
+pub mod cost;
 mod loss;
 mod model;
 /// The CPU kernels with backward passes (conv2d, group norm + SiLU, 2x upsampling), public
@@ -47,7 +48,8 @@ pub use checkpoint::{
     expected_tensors, load, load_with_stored_config, parameter_count, read_codes_of, read_config, save_tensors,
     save_varmap, CONFIG_KEY,
 };
-pub use config::TokenizerConfig;
+pub use config::{DecoderLayout, TokenizerConfig};
+pub use cost::TokenizerCost;
 pub use loss::{charbonnier, log_mse, psnr, psnr_per_frame, ssim, LossConfig, LossValues, TokenizerLoss};
 pub use model::{Encoded, TrainOutput, VideoTokenizer};
 pub use params::seeded_var_builder;

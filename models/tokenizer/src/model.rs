@@ -158,7 +158,7 @@ impl MidBlock {
 
 struct Level {
     blocks: Vec<ResBlock>,
-    /// Downsample (encoder) or upsample conv (decoder) after the blocks, if any.
+    /// The stride-2 downsampling conv after the blocks, if any.
     resample: Option<Conv2d>,
 }
 
@@ -214,12 +214,44 @@ impl Encoder {
     }
 }
 
-/// Per-frame conv decoder: (N, z_channels, h, w) -> (N, 3, H, W).
+/// How a decoder level's output reaches the next, higher resolution.
+enum Upsample {
+    /// Nearest 2x, then a 3x3 conv at the higher resolution (VQGAN's).
+    Conv(Conv2d),
+    /// A 1x1 conv to 4x the next width at the lower resolution, then depth-to-space.
+    Shuffle(Conv2d),
+}
+
+impl Upsample {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Conv(c) => c.forward(&ops::upsample2x(x)?),
+            Self::Shuffle(c) => depth_to_space(&c.forward(x)?),
+        }
+    }
+}
+
+/// (N, 4C, H, W) -> (N, C, 2H, 2W): channel 4c + 2i + j becomes sub-pixel (i, j) of c.
+fn depth_to_space(x: &Tensor) -> Result<Tensor> {
+    let (n, c4, h, w) = x.dims4()?;
+    let c = c4 / 4;
+    let x = x.reshape(vec![n, c, 2, 2, h, w])?.permute(vec![0, 1, 4, 2, 5, 3])?;
+    Ok(x.contiguous()?.reshape((n, c, 2 * h, 2 * w))?)
+}
+
+struct DecoderLevel {
+    blocks: Vec<ResBlock>,
+    /// Into the next higher resolution, if any.
+    up: Option<Upsample>,
+}
+
+/// Per-frame conv decoder: (N, z_channels, h, w) -> (N, 3, H, W). Widths and depths per
+/// level come from the config (the encoder's mirror, or a [`DecoderLayout`](crate::config::DecoderLayout)).
 struct Decoder {
     conv_in: Conv2d,
     mid: MidBlock,
     /// In processing order, lowest resolution first.
-    levels: Vec<Level>,
+    levels: Vec<DecoderLevel>,
     norm_out: GroupNorm,
     conv_out: Conv2d,
 }
@@ -227,22 +259,28 @@ struct Decoder {
 impl Decoder {
     fn new(cfg: &TokenizerConfig, vb: VarBuilder) -> Result<Self> {
         let g = cfg.norm_groups;
-        let mut c = cfg.channels * cfg.channel_mult[cfg.channel_mult.len() - 1];
+        let mut c = cfg.decoder_width(cfg.channel_mult.len() - 1);
         let conv_in = Conv2d::new(cfg.z_channels, c, ConvSpec::same(3), vb.pp("conv_in"))?;
         let mid = MidBlock::new(c, cfg, vb.pp("mid"))?;
         let mut levels = Vec::with_capacity(cfg.channel_mult.len());
-        for (i, m) in cfg.channel_mult.iter().enumerate().rev() {
+        for i in (0..cfg.channel_mult.len()).rev() {
             let vbl = vb.pp(format!("up.{i}"));
-            let mut blocks = Vec::with_capacity(cfg.decoder_blocks());
-            for j in 0..cfg.decoder_blocks() {
-                blocks.push(ResBlock::new(c, cfg.channels * m, g, vbl.pp(format!("block.{j}")))?);
-                c = cfg.channels * m;
+            let mut blocks = Vec::with_capacity(cfg.decoder_blocks(i));
+            for j in 0..cfg.decoder_blocks(i) {
+                blocks.push(ResBlock::new(c, cfg.decoder_width(i), g, vbl.pp(format!("block.{j}")))?);
+                c = cfg.decoder_width(i);
             }
-            let resample = match i > 0 {
-                true => Some(Conv2d::new(c, c, ConvSpec::same(3), vbl.pp("upsample"))?),
-                false => None,
+            let up = match i {
+                0 => None,
+                _ if cfg.decoder_shuffles_into(i - 1) => {
+                    let next = cfg.decoder_width(i - 1);
+                    let conv = Conv2d::new(c, 4 * next, ConvSpec::same(1), vbl.pp("shuffle"))?;
+                    c = next;
+                    Some(Upsample::Shuffle(conv))
+                }
+                _ => Some(Upsample::Conv(Conv2d::new(c, c, ConvSpec::same(3), vbl.pp("upsample"))?)),
             };
-            levels.push(Level { blocks, resample });
+            levels.push(DecoderLevel { blocks, up });
         }
         Ok(Self {
             conv_in,
@@ -259,8 +297,8 @@ impl Decoder {
             for b in &level.blocks {
                 h = b.forward(&h)?;
             }
-            if let Some(up) = &level.resample {
-                h = up.forward(&ops::upsample2x(&h)?)?;
+            if let Some(up) = &level.up {
+                h = up.forward(&h)?;
             }
         }
         self.conv_out.forward(&self.norm_out.forward(&h, true)?)
@@ -807,6 +845,44 @@ mod tests {
         let dec = Decoder::new(&cfg, vb64(&vm, 20))?;
         let z = var(&[1, cfg.z_channels, 8, 16], 1.0, 21)?;
         check_module("decoder", &vm, &[&z], &|| project(&dec.forward(&z)?, 22), 3)
+    }
+
+    #[test]
+    fn depth_to_space_puts_each_channel_quad_into_its_sub_pixels() -> Result<()> {
+        let x = Tensor::arange(0f32, 32.0, &candle_core::Device::Cpu)?.reshape((1, 8, 2, 2))?; // 2 channels x 4
+        let y = depth_to_space(&x)?.squeeze(0)?.to_vec3::<f32>()?; // (2, 4, 4)
+        for (c, h, w, i, j) in (0..32).map(|k| (k / 16, (k / 8) % 2, (k / 4) % 2, (k / 2) % 2, k % 2)) {
+            // input channel 4c + 2i + j at (h, w) is output (c, 2h + i, 2w + j)
+            let want = ((4 * c + 2 * i + j) * 4 + h * 2 + w) as f32;
+            assert_eq!(y[c][2 * h + i][2 * w + j], want, "c {c} h {h} w {w} i {i} j {j}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn a_laid_out_decoder_has_gradients_and_its_own_widths() -> Result<()> {
+        use crate::config::DecoderLayout;
+        // Two levels: the low one 16 wide with no blocks, the full one 8 wide, entered by shuffle.
+        let layout = DecoderLayout { widths: vec![8, 16], blocks: vec![1, 0], shuffle_into: vec![0] };
+        let cfg = TokenizerConfig { decoder: Some(layout), ..TokenizerConfig::tiny() };
+        cfg.validate()?;
+        let vm = VarMap::new();
+        let dec = Decoder::new(&cfg, vb64(&vm, 23))?;
+        let z = var(&[1, cfg.z_channels, 8, 16], 1.0, 24)?;
+        assert_eq!(dec.forward(&z)?.dims(), &[1, 3, 16, 32]);
+        let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        assert!(names.iter().any(|n| n == "up.1.shuffle.weight"), "{names:?}");
+        assert!(!names.iter().any(|n| n.contains("upsample")), "{names:?}");
+        assert_eq!(vm.data().lock().unwrap()["up.0.block.0.conv1.weight"].dims(), &[8, 8, 3, 3]);
+        check_module("laid-out decoder", &vm, &[&z], &|| project(&dec.forward(&z)?, 25), 3)?;
+        // Lists of the wrong length and widths the norm cannot split are refused.
+        let bad = TokenizerConfig { decoder: Some(DecoderLayout { widths: vec![8], blocks: vec![1, 0], shuffle_into: vec![] }), ..TokenizerConfig::tiny() };
+        assert!(bad.validate().is_err());
+        let bad = TokenizerConfig { decoder: Some(DecoderLayout { widths: vec![6, 16], blocks: vec![1, 0], shuffle_into: vec![] }), ..TokenizerConfig::tiny() };
+        assert!(bad.validate().is_err());
+        let bad = TokenizerConfig { decoder: Some(DecoderLayout { widths: vec![8, 16], blocks: vec![1, 0], shuffle_into: vec![1] }), ..TokenizerConfig::tiny() };
+        assert!(bad.validate().is_err());
+        Ok(())
     }
 
     #[test]

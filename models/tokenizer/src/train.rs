@@ -5,7 +5,7 @@
 //! exact `--resume` needs them saved, and restarting a code has to clear that code's moments.
 
 use crate::checkpoint;
-use crate::config::TokenizerConfig;
+use crate::config::{DecoderLayout, TokenizerConfig};
 use crate::loss::{psnr, LossConfig, LossValues, TokenizerLoss};
 use crate::model::VideoTokenizer;
 use crate::params::seeded_var_builder;
@@ -261,6 +261,29 @@ impl Trainer {
         }
         self.opt = new_optimizer(&self.varmap, &self.train)?;
         self.model = model;
+        self.cfg = cfg;
+        Ok(())
+    }
+
+    /// Gives the decoder a new layout ([`DecoderLayout`]): every decoder variable the new
+    /// layout has with the same name and shape keeps its trained value (e.g. the first
+    /// blocks of each low-resolution level), the rest start from the seed, and variables
+    /// the layout drops are removed. Only before a run's first step and before freezing.
+    pub fn relayout_decoder(&mut self, layout: DecoderLayout) -> Result<()> {
+        if self.opt.steps() > 0 {
+            bail!("the decoder can only be laid out anew before a run's first step ({} taken)", self.opt.steps());
+        }
+        if self.frozen.is_some() {
+            bail!("lay the decoder out before freezing the codes");
+        }
+        let cfg = TokenizerConfig { decoder: Some(layout), decoder_extra_blocks: 0, ..self.cfg.clone() };
+        let wanted: HashMap<String, candle_core::Shape> = checkpoint::expected_tensors(&cfg)?.into_iter().collect();
+        {
+            let mut data = self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
+            data.retain(|name, var| !name.starts_with("decoder.") || wanted.get(name).is_some_and(|s| s == var.shape()));
+        }
+        self.model = self.model_for(&cfg)?;
+        self.opt = new_optimizer(&self.varmap, &self.train)?;
         self.cfg = cfg;
         Ok(())
     }
@@ -723,6 +746,46 @@ mod tests {
     }
 
     #[test]
+    fn a_laid_out_decoder_keeps_what_fits_and_learns() -> Result<()> {
+        let tc = TrainConfig { lr: 2e-3, ..tiny_train() };
+        let (_, dir, parent) = exported_parent(&tc, "layout", 61)?;
+        let mut b = Trainer::warm_start(&parent, &tc, 0, 1, &Device::Cpu)?;
+        let x = clip(71)?;
+        let kept = |t: &Trainer, name: &str| t.varmap.data().lock().unwrap().get(name).map(|v| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        let (mid, conv_in) = (kept(&b, "decoder.mid.block_1.conv1.weight"), kept(&b, "decoder.conv_in.weight"));
+        // tiny: levels [8, 16] channels, 2 blocks each; the new layout keeps the low level's
+        // first block and conv, drops its second block and shuffles into a thinner top.
+        let layout = DecoderLayout { widths: vec![4, 16], blocks: vec![1, 1], shuffle_into: vec![0] };
+        b.relayout_decoder(layout.clone())?;
+        assert_eq!(b.config().decoder.as_ref(), Some(&layout));
+        assert_eq!(kept(&b, "decoder.mid.block_1.conv1.weight"), mid);
+        assert_eq!(kept(&b, "decoder.conv_in.weight"), conv_in);
+        assert!(kept(&b, "decoder.up.1.block.1.conv1.weight").is_none(), "a dropped block is gone");
+        assert!(kept(&b, "decoder.up.1.upsample.weight").is_none(), "the conv upsampler gave way to the shuffle");
+        assert_eq!(b.varmap.data().lock().unwrap()["decoder.up.0.block.0.conv1.weight"].dims(), &[4, 4, 3, 3]);
+        assert_eq!(b.model().forward_train(&x)?.recon.dims(), x.dims());
+
+        b.freeze_codes(&"ab".repeat(32))?;
+        assert!(b.relayout_decoder(DecoderLayout::fast()).is_err(), "laying out after freezing");
+        let first = b.step(&x)?;
+        let mut last = first.clone();
+        for _ in 0..30 {
+            last = b.step(&x)?;
+        }
+        assert!(last.psnr > first.psnr + 1.0, "the new decoder learns: psnr {} -> {}", first.psnr, last.psnr);
+        // The layout travels with the weights and the checkpoint.
+        let child = dir.join("laid-out.safetensors");
+        b.export(&child, DType::F32)?;
+        let loaded = checkpoint::load_with_stored_config(&child, &Device::Cpu)?;
+        let d = (loaded.forward_train(&x)?.recon - b.model().forward_train(&x)?.recon)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert_eq!(d, 0.0);
+        b.save(&dir.join("ckpt"))?;
+        assert_eq!(Trainer::resume(&dir.join("ckpt"), &Device::Cpu)?.config().decoder.as_ref(), Some(&layout));
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    #[test]
     fn a_grown_decoder_decodes_as_before_then_learns() -> Result<()> {
         let tc = TrainConfig { lr: 2e-3, ..tiny_train() };
         let (_, dir, parent) = exported_parent(&tc, "grow", 60)?;
@@ -731,7 +794,7 @@ mod tests {
         let before = b.model().forward_train(&x)?.recon;
         let params = b.parameter_count();
         b.grow_decoder(1)?;
-        assert_eq!((b.config().decoder_extra_blocks, b.config().decoder_blocks()), (1, TokenizerConfig::tiny().num_res_blocks + 2));
+        assert_eq!((b.config().decoder_extra_blocks, b.config().decoder_blocks(0)), (1, TokenizerConfig::tiny().num_res_blocks + 2));
         assert!(b.parameter_count() > params);
         let grown = b.model().forward_train(&x)?.recon;
         let d = (&grown - &before)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
