@@ -137,7 +137,18 @@ fn bench_stream_reports_what_the_explorer_streams() {
             let m = r[key].as_f64().unwrap();
             assert!(lo <= m && m <= hi, "{key}: {m} outside [{lo}, {hi}]");
         }
+        // Each stage's per-frame time: the world model's (its parts inside it) and decoding's.
+        let st = &r["stages"];
+        assert_eq!(st["frames"], 40, "{r}");
+        for key in ["world_ms", "tokens_ms", "decode_ms"] {
+            assert!(st[key].as_f64().unwrap() > 0.0, "{key}: {st}");
+        }
+        let parts: f64 = ["next_frame_ms", "tokens_ms", "sampling_ms"].iter().map(|k| st[*k].as_f64().unwrap()).sum();
+        assert!(parts <= st["world_ms"].as_f64().unwrap() * 1.01, "the world model's parts fit inside it: {st}");
     }
+    // Every figure names the host it was measured on.
+    assert!(v["host"]["cores"].as_u64().unwrap() >= 1 && !v["host"]["cpu"].as_str().unwrap().is_empty(), "{}", v["host"]);
+    assert!(["avx512", "avx2", "baseline"].contains(&v["host"]["simd"].as_str().unwrap()), "{}", v["host"]);
     assert_eq!(s["frames_per_s"], rows[0]["frames_per_s"]);
     assert_eq!(s["checkpoint"].as_str().unwrap().len(), 64);
 }
@@ -931,6 +942,10 @@ fn weights_names_each_file_and_the_hashes_that_pair_them() {
         assert_eq!(v[i]["sha256"], manifest[name]["sha256"], "{name}");
         assert!(v[i]["parameters"].as_u64().unwrap() > 1000, "{name}");
     }
+    // Computed cost per frame: the tokenizer's each way, the world model's per generated frame.
+    let (enc, dec) = (v[0]["tokenizer_gflop"]["encode_gflop"].as_f64().unwrap(), v[0]["tokenizer_gflop"]["decode_gflop"].as_f64().unwrap());
+    assert!(enc > 0.1 && dec > 0.1, "{}", v[0]);
+    assert!(v[1]["world_gflop_per_frame"].as_f64().unwrap() > 0.1, "{}", v[1]);
     // One field per line, for scripts.
     let o = dw(&["weights", "--field", "codes_sha256", &tok]);
     assert!(o.status.success(), "{}", stderr(&o));

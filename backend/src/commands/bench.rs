@@ -35,6 +35,11 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
     let all = what.contains(&"all");
     let mut report = serde_json::Map::new();
+    let host = dw_worldmodel::bench::Host::detect();
+    if !a.json {
+        println!("host: {host}");
+    }
+    report.insert("host".into(), serde_json::to_value(&host)?);
     if all || what.contains(&"render") {
         let mut rows = Vec::new();
         for (h, w, ss) in [(64, 128, 1), (64, 128, 2), (128, 256, 2)] {
@@ -93,6 +98,10 @@ pub(crate) struct StreamBench {
     /// Lowest and highest of the repeats, for each of the three.
     #[serde(default)]
     pub spread: Option<StreamSpread>,
+    /// Per-frame ms of each stage (the median repeat's scene-open run), for generators
+    /// that keep them.
+    #[serde(default)]
+    pub stages: Option<dw_pipeline::StreamStages>,
 }
 
 /// `[lowest, highest]` over a stream row's repeats.
@@ -210,7 +219,7 @@ fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
             attention_map: None,
             cancel: CancelToken::new(),
         };
-        let (mut cold, mut cached, mut rates) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut cold, mut cached, mut rates, mut stages) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..STREAM_REPEATS {
             // A fresh generator, so the first run encodes the context and the second reuses it.
             let generator = match unused.take() {
@@ -229,10 +238,17 @@ fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
                 ensure!(n == STREAM_FRAMES, "the generator stopped after {n} of {STREAM_FRAMES} frames");
                 firsts.push((t1 - t0).as_secs_f64() * 1e3);
                 rates.push((n - 1) as f64 / t1.elapsed().as_secs_f64());
+                stages.extend(stream.stages());
             }
         }
         let (ms_to_first_frame, cold) = median_and_range(cold);
         let (ms_to_first_frame_cached, cached) = median_and_range(cached);
+        // The stages of the run whose rate is the median.
+        let median_stages = {
+            let mut order: Vec<usize> = (0..rates.len()).collect();
+            order.sort_by(|&a, &b| rates[a].total_cmp(&rates[b]));
+            stages.get(order[order.len() / 2]).copied()
+        };
         let (frames_per_s, rates) = median_and_range(rates);
         rows.push(StreamBench {
             branches: kinds.len(),
@@ -243,6 +259,7 @@ fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
             ms_to_first_frame_cached,
             frames_per_s,
             spread: Some(StreamSpread { ms_to_first_frame: cold, ms_to_first_frame_cached: cached, frames_per_s: rates }),
+            stages: median_stages,
         });
     }
     Ok(StreamReport { generator: info.name, checkpoint: info.checkpoint, rollouts: rows })
@@ -278,6 +295,12 @@ fn bench_stream(checkpoint: Option<&Path>, print: bool) -> Result<serde_json::Va
                 "  {} branch(es){guided}: first frame {cold} ms ({open} ms once the scene is open: its context encoded and prefilled), then {rate} frames/s per branch (medians of {} fresh generators [lowest-highest])",
                 r.branches, r.repeats
             );
+            if let Some(s) = &r.stages {
+                println!(
+                    "    per frame, side by side: world model {:.1} ms (next-frame step {:.1}, token loop {:.1}, sampling {:.1}), decode {:.1} ms",
+                    s.world_ms, s.next_frame_ms, s.tokens_ms, s.sampling_ms, s.decode_ms
+                );
+            }
         }
     }
     let mut v = serde_json::to_value(&r)?;
@@ -304,6 +327,8 @@ struct TokenizerBench {
     decode_frames_per_s: f64,
     /// Streaming decode (newest frame of a temporal window), frames/s.
     decode_last_frames_per_s: f64,
+    /// Computed cost of a frame each way.
+    gflop: dw_tokenizer::TokenizerCost,
 }
 
 fn bench_tokenizer(path: Option<&Path>, print: bool) -> Result<serde_json::Value> {
@@ -337,10 +362,19 @@ fn bench_tokenizer(path: Option<&Path>, print: bool) -> Result<serde_json::Value
             }
             Ok((tp, best))
         })?;
-        rows.push(TokenizerBench { weights: weights.clone(), threads, encode_frames_per_s: tp.encode_fps, decode_frames_per_s: tp.decode_fps, decode_last_frames_per_s: 1.0 / best });
+        rows.push(TokenizerBench { weights: weights.clone(), threads, encode_frames_per_s: tp.encode_fps, decode_frames_per_s: tp.decode_fps, decode_last_frames_per_s: 1.0 / best, gflop: dw_tokenizer::TokenizerCost::of(&cfg) });
     }
     if print {
-        println!("tokenizer ({weights}, {}x{} -> {}x{} codes):", cfg.image_height, cfg.image_width, cfg.latent_hw().0, cfg.latent_hw().1);
+        let cost = dw_tokenizer::TokenizerCost::of(&cfg);
+        println!(
+            "tokenizer ({weights}, {}x{} -> {}x{} codes; {:.2} GFLOP to encode a frame, {:.2} to decode one):",
+            cfg.image_height,
+            cfg.image_width,
+            cfg.latent_hw().0,
+            cfg.latent_hw().1,
+            cost.encode_gflop,
+            cost.decode_gflop
+        );
         for r in &rows {
             println!(
                 "  {} thread(s): encode {:.1} frames/s, decode {:.1} frames/s, streaming decode of the newest frame {:.1} frames/s",
@@ -353,13 +387,15 @@ fn bench_tokenizer(path: Option<&Path>, print: bool) -> Result<serde_json::Value
 
 fn bench_world(path: Option<&Path>, print: bool) -> Result<serde_json::Value> {
     let device = candle_core::Device::Cpu;
-    let cfg = match shipped(path, "world.safetensors") {
-        Some(p) => dw_worldmodel::read_meta(&p)?.model,
+    let weights = shipped(path, "world.safetensors");
+    let model: Option<dw_worldmodel::DrivingWorld> = weights.as_ref().map(|p| dw_worldmodel::load_model(p, &device)).transpose()?;
+    let cfg = match &model {
+        Some(m) => m.config().clone(),
         None => dw_worldmodel::WorldModelConfig::small(),
     };
-    // Speed depends on the architecture, not on the weights' values: measure at the config.
+    // Rollouts run on the weights themselves: f16-exact weights take the sampling loop's f16 path.
     let opts = dw_worldmodel::bench::BenchOptions { train_steps: 2, gpt2_train: false, ..Default::default() };
-    let rep = dw_worldmodel::bench::run_bench(&cfg, &opts, &device)?;
+    let rep = dw_worldmodel::bench::run_bench(&cfg, &opts, model.as_ref(), &device)?;
     let one = rep.rollouts.iter().filter(|r| r.branches == 1).max_by(|a, b| a.frames_per_s.total_cmp(&b.frames_per_s));
     let mut v = serde_json::to_value(&rep)?;
     if let Some(one) = one {
@@ -370,8 +406,9 @@ fn bench_world(path: Option<&Path>, print: bool) -> Result<serde_json::Value> {
         println!("world model ({} params, context {}):", cfg.param_count().total, cfg.context_frames);
         println!("  train step {}x{} frames: {:.0} ms ({:.0} tokens/s)", rep.train.batch, rep.train.frames, rep.train.ms_per_step, rep.train.tokens_per_s);
         for r in &rep.rollouts {
+            let [next, tokens, sampling] = r.stage_ms;
             println!(
-                "  {} branch(es), {} thread(s): {:.1} frames/s per stream, first frame {:.0} ms (prefill of {} frames), KV cache {:.1} MB",
+                "  {} branch(es), {} thread(s): {:.1} frames/s per stream, first frame {:.0} ms (prefill of {} frames), KV cache {:.1} MB; per frame: next-frame step {next:.1} ms, token loop {tokens:.1} ms, sampling {sampling:.1} ms",
                 r.branches, r.threads, r.frames_per_s, r.first_frame_ms, r.context, r.cache_bytes as f64 / 1e6
             );
         }

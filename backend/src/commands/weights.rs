@@ -28,6 +28,12 @@ struct WeightsInfo {
     /// World models: training steps behind the weights.
     #[serde(skip_serializing_if = "Option::is_none")]
     step: Option<usize>,
+    /// Tokenizers: computed GFLOP to encode and to decode one 64x128 frame.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    tokenizer_gflop: Option<dw_tokenizer::TokenizerCost>,
+    /// World models: computed GFLOP per generated frame at the full context.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    world_gflop_per_frame: Option<f64>,
     parameters: usize,
     /// Tensor dtypes, e.g. `F16`.
     dtypes: Vec<String>,
@@ -78,6 +84,12 @@ fn print_info(i: &WeightsInfo) {
     if let Some(s) = i.step {
         println!("  steps       {s}");
     }
+    if let Some(c) = &i.tokenizer_gflop {
+        println!("  compute     {:.2} GFLOP to encode a frame, {:.2} to decode one", c.encode_gflop, c.decode_gflop);
+    }
+    if let Some(g) = i.world_gflop_per_frame {
+        println!("  compute     {g:.2} GFLOP per generated frame (full context)");
+    }
     println!("  parameters  {:.2} M ({}, {:.1} MB)", i.parameters as f64 / 1e6, i.dtypes.join("/"), i.bytes as f64 / 1e6);
 }
 
@@ -92,17 +104,21 @@ fn describe(file: &Path) -> Result<WeightsInfo> {
     dtypes.sort();
     dtypes.dedup();
     let sha256 = dw_pipeline::sha256_hex(&bytes);
-    let mut info = WeightsInfo { file: file.to_path_buf(), kind: String::new(), sha256, codes_sha256: None, temporal: None, tokenizer_sha256: None, step: None, parameters, dtypes, bytes: bytes.len() as u64 };
+    let mut info = WeightsInfo { file: file.to_path_buf(), kind: String::new(), sha256, codes_sha256: None, temporal: None, tokenizer_sha256: None, step: None, tokenizer_gflop: None, world_gflop_per_frame: None, parameters, dtypes, bytes: bytes.len() as u64 };
     if meta.contains_key(TOKENIZER_KEY) {
         let cfg = dw_tokenizer::read_config(file)?.with_context(|| format!("{}: no tokenizer config", file.display()))?;
         info.kind = "tokenizer".into();
         info.temporal = Some(cfg.temporal);
+        info.tokenizer_gflop = Some(dw_tokenizer::TokenizerCost::of(&cfg));
         info.codes_sha256 = Some(dw_pipeline::codes_owner(file, || Ok(info.sha256.clone()))?);
     } else if meta.contains_key(WORLD_KEY) {
         let m = dw_worldmodel::read_meta(file)?;
         info.kind = if m.arch == "gpt2" { "gpt2".into() } else { "world".into() };
         info.tokenizer_sha256 = m.tokenizer_sha256;
         info.step = Some(m.step);
+        if m.arch != "gpt2" {
+            info.world_gflop_per_frame = Some(dw_worldmodel::cost::drivingworld(&m.model, m.model.context_frames).flops / 1e9);
+        }
     } else if meta.contains_key(MOTION_KEY) {
         info.kind = "motion".into();
     } else {

@@ -344,6 +344,11 @@ pub struct PoseShareReport {
 /// order of `RolloutRequest::branches`; `None` when done.
 pub trait RolloutStream: Send {
     fn next_frame(&mut self) -> anyhow::Result<Option<Vec<BranchFrame>>>;
+
+    /// Per-frame ms of the stages so far, where the generator keeps them.
+    fn stages(&self) -> Option<dw_pipeline::StreamStages> {
+        None
+    }
 }
 
 #[cfg(test)]

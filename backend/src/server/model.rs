@@ -410,6 +410,10 @@ impl RolloutStream for ModelStream {
             .collect::<Result<Vec<_>>>()
             .map(Some)
     }
+
+    fn stages(&self) -> Option<dw_pipeline::StreamStages> {
+        Some(self.rollout.stages())
+    }
 }
 
 #[cfg(test)]

@@ -40,7 +40,7 @@ pub use pipeline::{
     PipelineSource, TOKENIZER_FILE, WORLD_FILE,
 };
 pub use images::tensor_to_frames;
-pub use rollout::{AttentionWeights, BranchOutput, BranchPlan, PipelineRollout, RolloutSettings, StepOutput, stage_threads, with_all_cores};
+pub use rollout::{AttentionWeights, BranchOutput, BranchPlan, PipelineRollout, RolloutSettings, StepOutput, StreamStages, stage_threads, with_all_cores};
 
 // What users of the pipeline name in its API, so they need no direct dependency.
 pub use dw_tokenizer::TokenizerConfig;

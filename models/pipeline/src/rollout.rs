@@ -146,6 +146,25 @@ pub struct PipelineRollout {
     capture: Option<AttentionRequest>,
     /// Frame `produced`'s tokens, sampled while the previous frame was decoding.
     lookahead: Option<Vec<Made>>,
+    /// Wall ms spent sampling tokens and decoding frames, summed over the frames so far.
+    sample_ms: f64,
+    decode_ms: f64,
+}
+
+/// Per-frame ms of a streamed rollout's stages. Sampling frame k+1 and decoding frame k
+/// run side by side, so the slower of `world_ms` and `decode_ms` sets the frame rate.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StreamStages {
+    /// Frames the means are over.
+    pub frames: usize,
+    /// The world model's tokens of one frame for every branch ...
+    pub world_ms: f64,
+    /// ... of which the next-frame step, the token loop and sampling.
+    pub next_frame_ms: f64,
+    pub tokens_ms: f64,
+    pub sampling_ms: f64,
+    /// Decoding one frame of every branch into pixels.
+    pub decode_ms: f64,
 }
 
 impl Pipeline {
@@ -208,13 +227,20 @@ impl Pipeline {
         let keep = self.temporal_window() - 1;
         let recent: VecDeque<Vec<u32>> = context[context.len().saturating_sub(keep)..].iter().map(|f| f.image.clone()).collect();
         let branches = plans.into_iter().map(|plan| BranchState { plan, pose: last_pose, codes: recent.clone() }).collect();
-        Ok(PipelineRollout { pipeline: self.clone(), groups, branches, frames, produced: 0, capture: settings.capture, lookahead: None })
+        Ok(PipelineRollout { pipeline: self.clone(), groups, branches, frames, produced: 0, capture: settings.capture, lookahead: None, sample_ms: 0.0, decode_ms: 0.0 })
     }
 }
 
 impl PipelineRollout {
     /// The world model's tokens (and captured attention) of frame `k` for every branch.
     fn sample(&mut self, k: usize) -> Result<Vec<Made>> {
+        let start = std::time::Instant::now();
+        let made = self.sample_untimed(k);
+        self.sample_ms += start.elapsed().as_secs_f64() * 1e3;
+        made
+    }
+
+    fn sample_untimed(&mut self, k: usize) -> Result<Vec<Made>> {
         let mut made: Vec<Option<Made>> = vec![None; self.branches.len()];
         for g in &mut self.groups {
             let poses: Option<Vec<PoseTokens>> = g.follows.then(|| {
@@ -277,14 +303,19 @@ impl PipelineRollout {
         let flat: Vec<u32> = self.branches.iter().flat_map(|s| s.codes.iter().flatten().copied()).collect();
         let codes = Tensor::from_vec(flat, (self.branches.len(), len, h, w), self.pipeline.device())?;
         let pipeline = self.pipeline.clone();
-        let decode = move || -> Result<Vec<RgbImage>> { tensor_to_frames(&pipeline.tokenizer().decode_last(&codes)?) };
-        let images = if k + 1 < self.frames {
+        let decode = move || -> Result<(Vec<RgbImage>, f64)> {
+            let start = std::time::Instant::now();
+            let images = tensor_to_frames(&pipeline.tokenizer().decode_last(&codes)?)?;
+            Ok((images, start.elapsed().as_secs_f64() * 1e3))
+        };
+        let (images, decode_ms) = if k + 1 < self.frames {
             let (images, next) = with_all_cores(|| rayon::join(decode, || self.sample(k + 1)));
             self.lookahead = Some(next?);
             images?
         } else {
             with_all_cores(decode)?
         };
+        self.decode_ms += decode_ms;
 
         let mut branches = Vec::with_capacity(self.branches.len());
         for ((state, (tokens, attention)), image) in self.branches.iter_mut().zip(made).zip(images) {
@@ -297,6 +328,26 @@ impl PipelineRollout {
         }
         self.produced += 1;
         Ok(Some(StepOutput { index: k, branches }))
+    }
+
+    /// Per-frame means of each stage over the frames so far.
+    pub fn stages(&self) -> StreamStages {
+        let n = self.produced.max(1) as f64;
+        let mut inner = [0.0; 3];
+        for g in &self.groups {
+            let t = g.rollout.stage_times();
+            for (sum, v) in inner.iter_mut().zip([t.next_frame_ms, t.tokens_ms, t.sampling_ms]) {
+                *sum += v;
+            }
+        }
+        StreamStages {
+            frames: self.produced,
+            world_ms: self.sample_ms / n,
+            next_frame_ms: inner[0] / n,
+            tokens_ms: inner[1] / n,
+            sampling_ms: inner[2] / n,
+            decode_ms: self.decode_ms / n,
+        }
     }
 
     /// Frames made so far (per branch).

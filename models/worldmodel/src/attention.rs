@@ -146,10 +146,10 @@ pub(crate) struct AttnOut {
 /// Multi-head self-attention with a fused qkv projection and RMS QK-norm.
 #[derive(Debug, Clone)]
 pub(crate) struct Attention {
-    qkv: Linear,
-    proj: Linear,
-    q_norm: RmsNorm,
-    k_norm: RmsNorm,
+    pub(crate) qkv: Linear,
+    pub(crate) proj: Linear,
+    pub(crate) q_norm: RmsNorm,
+    pub(crate) k_norm: RmsNorm,
     n_head: usize,
     head_dim: usize,
 }

@@ -26,6 +26,63 @@ use crate::sampler::{Sampler, SamplerConfig};
 use crate::tokens::PoseTokens;
 use crate::train::{TrainConfig, Trainer, WorldModel};
 
+/// The machine a figure was measured on: every speed depends on it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Host {
+    /// The CPU's model name (`/proc/cpuinfo`), with its family and model numbers, which
+    /// name the generation where a hypervisor shortens the name (AMD family 23: Zen 1/2,
+    /// 25: Zen 3/4, 26: Zen 5).
+    pub cpu: String,
+    /// Cores this process may use.
+    pub cores: usize,
+    /// The widest SIMD the kernels use here: avx512, avx2 or baseline.
+    pub simd: String,
+}
+
+impl Host {
+    pub fn detect() -> Self {
+        let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let field = |key: &str| {
+            info.lines().find_map(|l| {
+                let (k, v) = l.split_once(':')?;
+                (k.trim() == key).then(|| v.trim().to_string())
+            })
+        };
+        let mut cpu = field("model name").unwrap_or_else(|| std::env::consts::ARCH.to_string());
+        if let (Some(family), Some(model)) = (field("cpu family"), field("model")) {
+            let generation = match (field("vendor_id").as_deref(), family.as_str()) {
+                (Some("AuthenticAMD"), "23") => ", Zen 1/2",
+                (Some("AuthenticAMD"), "25") => ", Zen 3/4",
+                (Some("AuthenticAMD"), "26") => ", Zen 5",
+                _ => "",
+            };
+            cpu = format!("{cpu} (family {family} model {model}{generation})");
+        }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Self { cpu, cores, simd: simd_level().to_string() }
+    }
+}
+
+impl std::fmt::Display for Host {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}, {} cores, {}", self.cpu, self.cores, self.simd)
+    }
+}
+
+/// The widest SIMD level gemm and the multiversioned kernels pick on this CPU.
+fn simd_level() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "avx512";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            return "avx2";
+        }
+    }
+    "baseline"
+}
+
 /// Sets the number of threads candle's matmuls use from now on (`RAYON_NUM_THREADS`).
 /// Call it from the main thread before other threads run candle ops.
 pub fn set_matmul_threads(n: usize) {
@@ -154,6 +211,9 @@ pub struct RolloutBench {
     pub follow_path: bool,
     /// Matmul threads.
     pub threads: usize,
+    /// Per-frame ms of the next-frame step, the token loop and sampling (frames after the first).
+    #[serde(default)]
+    pub stage_ms: [f64; 3],
 }
 
 /// Times a rollout of `frames` frames for `branches` branches after `context` frames.
@@ -170,12 +230,20 @@ pub fn bench_rollout(model: &DrivingWorld, context: usize, branches: usize, fram
         rollout.next_frame(poses)?;
         Ok(rollout)
     })?;
+    let first_times = rollout.stage_times();
     let ((), rest, rest_cpu) = timed(|| {
         for _ in 1..frames {
             rollout.next_frame(poses)?;
         }
         Ok(())
     })?;
+    let all = rollout.stage_times();
+    let later = crate::rollout::StageTimes {
+        frames: all.frames - first_times.frames,
+        next_frame_ms: all.next_frame_ms - first_times.next_frame_ms,
+        tokens_ms: all.tokens_ms - first_times.tokens_ms,
+        sampling_ms: all.sampling_ms - first_times.sampling_ms,
+    };
     let per_frame = rest / (frames - 1) as f64;
     Ok(RolloutBench {
         branches,
@@ -190,6 +258,7 @@ pub fn bench_rollout(model: &DrivingWorld, context: usize, branches: usize, fram
         cache_bytes: rollout.cache_bytes(),
         follow_path,
         threads: matmul_threads(),
+        stage_ms: later.per_frame(),
     })
 }
 
@@ -361,15 +430,20 @@ pub struct BenchReport {
     pub compute: Vec<ComputeRate>,
 }
 
-/// Runs the whole benchmark for a config on randomly initialised weights.
-pub fn run_bench(cfg: &WorldModelConfig, opts: &BenchOptions, device: &Device) -> Result<BenchReport> {
+/// Runs the whole benchmark for a config, its rollouts on `weights` when given (trained
+/// weights loaded from an f16 file take the f16 path of the sampling loop) and on randomly
+/// initialised f32 weights otherwise.
+pub fn run_bench(cfg: &WorldModelConfig, opts: &BenchOptions, weights: Option<&DrivingWorld>, device: &Device) -> Result<BenchReport> {
     let frames = cfg.context_frames + 1;
     let train = bench_train_step::<DrivingWorld>(cfg, opts.train_batch, frames, opts.train_steps, device)?;
     let gpt2_train = match opts.gpt2_train {
         true => Some(bench_train_step::<Gpt2Baseline>(cfg, opts.train_batch, frames, opts.train_steps, device)?),
         false => None,
     };
-    let model: DrivingWorld = random_model(cfg, 0, device)?;
+    let model: DrivingWorld = match weights {
+        Some(m) => m.clone(),
+        None => random_model(cfg, 0, device)?,
+    };
     let gpt2: Gpt2Baseline = random_model(cfg, 0, device)?;
     let mut rollouts = Vec::new();
     for branches in [1, 2] {

@@ -23,10 +23,10 @@ pub(crate) struct InternalOut {
 /// One internal-frame block: x + attn(ln(x)); x + mlp(ln(x)).
 #[derive(Debug, Clone)]
 pub(crate) struct InternalFrameBlock {
-    ln_attn: LayerNorm,
-    attn: Attention,
-    ln_mlp: LayerNorm,
-    mlp: Mlp,
+    pub(crate) ln_attn: LayerNorm,
+    pub(crate) attn: Attention,
+    pub(crate) ln_mlp: LayerNorm,
+    pub(crate) mlp: Mlp,
 }
 
 impl InternalFrameBlock {

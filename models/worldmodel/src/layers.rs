@@ -23,8 +23,8 @@ pub(crate) enum Pass {
 /// Pre-norm LayerNorm with weight and bias.
 #[derive(Debug, Clone)]
 pub(crate) struct LayerNorm {
-    weight: Tensor,
-    bias: Tensor,
+    pub(crate) weight: Tensor,
+    pub(crate) bias: Tensor,
     eps: f32,
 }
 
@@ -46,7 +46,7 @@ impl LayerNorm {
 /// RMSNorm over the head dimension, used as QK-norm.
 #[derive(Debug, Clone)]
 pub(crate) struct RmsNorm {
-    weight: Tensor,
+    pub(crate) weight: Tensor,
     eps: f32,
 }
 
@@ -73,8 +73,8 @@ impl RmsNorm {
 /// of a PyTorch-style (out, in) weight (it would repack the whole matrix every call).
 #[derive(Debug, Clone)]
 pub(crate) struct Linear {
-    weight: Tensor,
-    bias: Option<Tensor>,
+    pub(crate) weight: Tensor,
+    pub(crate) bias: Option<Tensor>,
 }
 
 impl Linear {
@@ -133,8 +133,8 @@ pub(crate) fn residual_std(cfg: &WorldModelConfig) -> f64 {
 /// GELU MLP with a `mlp_ratio`x hidden layer.
 #[derive(Debug, Clone)]
 pub(crate) struct Mlp {
-    fc: Linear,
-    proj: Linear,
+    pub(crate) fc: Linear,
+    pub(crate) proj: Linear,
 }
 
 impl Mlp {

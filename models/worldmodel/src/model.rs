@@ -397,6 +397,37 @@ impl DrivingWorld {
         Ok(StepOut { f, weights })
     }
 
+    /// The weights the internal-frame token loop reads, for [`FastInternal`](crate::fast_internal::FastInternal).
+    pub(crate) fn weights_for_fast_path(&self) -> Result<FastPathWeights<'_>> {
+        fn pair(n: &LayerNorm) -> (&Tensor, &Tensor) {
+            (&n.weight, &n.bias)
+        }
+        fn head(l: &Linear) -> Result<(&Tensor, &Tensor)> {
+            Ok((&l.weight, l.bias.as_ref().ok_or_else(|| anyhow::anyhow!("an output head without its bias"))?))
+        }
+        Ok(FastPathWeights {
+            blocks: self
+                .internal
+                .iter()
+                .map(|b| FastBlockWeights {
+                    ln_attn: (&b.ln_attn.weight, &b.ln_attn.bias),
+                    qkv: &b.attn.qkv.weight,
+                    q_norm: &b.attn.q_norm.weight,
+                    k_norm: &b.attn.k_norm.weight,
+                    proj: &b.attn.proj.weight,
+                    ln_mlp: (&b.ln_mlp.weight, &b.ln_mlp.bias),
+                    fc: &b.mlp.fc.weight,
+                    fc_proj: &b.mlp.proj.weight,
+                })
+                .collect(),
+            ln_f: pair(&self.ln_f),
+            heads: [head(&self.head_phi)?, head(&self.head_v)?, head(&self.head_image)?],
+            tables: [self.embed.phi.embeddings(), self.embed.v.embeddings(), self.embed.image.embeddings()],
+            sos: &self.sos,
+            internal_bias: &self.internal_bias.bias,
+        })
+    }
+
     /// Logits of slot `slot` from a final-layer hidden state (B, 1, C) -> (B, V).
     fn slot_logits(&self, h: &Tensor, slot: usize) -> Result<Tensor> {
         let h = self.ln_f.forward(h, Pass::Infer)?.squeeze(1)?;
@@ -485,6 +516,30 @@ impl DrivingWorld {
         };
         Ok(DecodedFrame { frames, internal })
     }
+}
+
+/// Borrowed weights of the internal-frame path (see [`DrivingWorld::weights_for_fast_path`]).
+pub(crate) struct FastPathWeights<'a> {
+    pub blocks: Vec<FastBlockWeights<'a>>,
+    pub ln_f: (&'a Tensor, &'a Tensor),
+    /// (C, V) weights and (V,) biases of the phi, v and image heads.
+    pub heads: [(&'a Tensor, &'a Tensor); 3],
+    /// (V, C) embedding tables of phi, v and image tokens.
+    pub tables: [&'a Tensor; 3],
+    pub sos: &'a Tensor,
+    /// (1, S, S)
+    pub internal_bias: &'a Tensor,
+}
+
+pub(crate) struct FastBlockWeights<'a> {
+    pub ln_attn: (&'a Tensor, &'a Tensor),
+    pub qkv: &'a Tensor,
+    pub q_norm: &'a Tensor,
+    pub k_norm: &'a Tensor,
+    pub proj: &'a Tensor,
+    pub ln_mlp: (&'a Tensor, &'a Tensor),
+    pub fc: &'a Tensor,
+    pub fc_proj: &'a Tensor,
 }
 
 /// Output of a next-frame module pass over one new frame.

@@ -590,3 +590,75 @@ pub(crate) fn cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor>
     }
     logits.contiguous()?.apply_op2_arc(&targets.contiguous()?, std::sync::Arc::new(Box::new(CrossEntropyOp)))?.mean_all()
 }
+
+// ---------------------------------------------------------------- in-place f32 row kernels
+// For the internal-frame token loop (`fast_internal`), which runs on preallocated buffers.
+
+/// LayerNorm of each `w.len()`-wide row of `x` into `y`.
+#[multiversion(targets("x86_64+avx2"))]
+pub(crate) fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f64, y: &mut [f32]) {
+    let c = w.len();
+    for (xr, yr) in x.chunks_exact(c).zip(y.chunks_exact_mut(c)) {
+        let (mean, rstd) = ln_stats(xr, eps);
+        for i in 0..c {
+            yr[i] = (xr[i] - mean) * rstd * w[i] + b[i];
+        }
+    }
+}
+
+/// RMSNorm of each `w.len()`-wide row of `x` in place, times `scale`.
+#[multiversion(targets("x86_64+avx2"))]
+pub(crate) fn rms_norm_rows(x: &mut [f32], w: &[f32], eps: f64, scale: f32) {
+    let c = w.len();
+    for xr in x.chunks_exact_mut(c) {
+        let rstd = rms_rstd(xr, eps) * scale;
+        for i in 0..c {
+            xr[i] = xr[i] * rstd * w[i];
+        }
+    }
+}
+
+/// GELU (erf form) in place: the same function as [`gelu_erf`].
+#[multiversion(targets("x86_64+avx2"))]
+pub(crate) fn gelu_in_place(xs: &mut [f32]) {
+    let k = FRAC_1_SQRT_2 as f32;
+    for x in xs.iter_mut() {
+        *x = 0.5 * *x * (1.0 + erf_f32(*x * k));
+    }
+}
+
+/// sum_i a_i b_i, in 8 lanes so it vectorises.
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..8 {
+            lanes[i] += x[i] * y[i];
+        }
+    }
+    row_sum(&lanes) + tail
+}
+
+/// One query's attention over the keys cached so far: `y = softmax(K q + bias) V`, with
+/// `k` and `v` (len, D) row-major, `bias` and `scores` of length len (q is pre-scaled).
+#[multiversion(targets("x86_64+avx2"))]
+pub(crate) fn attend_cached(q: &[f32], k: &[f32], v: &[f32], bias: &[f32], scores: &mut [f32], y: &mut [f32]) {
+    let d = q.len();
+    for ((s, kr), &b) in scores.iter_mut().zip(k.chunks_exact(d)).zip(bias) {
+        *s = dot(q, kr) + b;
+    }
+    let max = row_max(scores);
+    for s in scores.iter_mut() {
+        *s = exp_f32(*s - max);
+    }
+    let inv = 1.0 / row_sum(scores);
+    y.fill(0.0);
+    for (&w, vr) in scores.iter().zip(v.chunks_exact(d)) {
+        let w = w * inv;
+        for (o, &u) in y.iter_mut().zip(vr) {
+            *o += w * u;
+        }
+    }
+}

@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::attention::{AttentionKind, AttentionRequest};
 use crate::cache::{repeat_rows, FrameCache, TemporalCache};
+use crate::fast_internal::FastInternal;
 use crate::model::{DrivingWorld, StepOut};
 use crate::sampler::{Sampler, SamplerConfig};
 use crate::tokens::{check_tokens, FrameTokens, PoseTokens};
@@ -97,6 +98,27 @@ impl FrameOut {
     }
 }
 
+/// Where a rollout's time went, summed over the frames it produced (ms of wall time).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageTimes {
+    /// Frames produced (per branch).
+    pub frames: usize,
+    /// Feeding each finished frame through the next-frame module (one cached step).
+    pub next_frame_ms: f64,
+    /// The internal-frame loop: every token through its blocks and head.
+    pub tokens_ms: f64,
+    /// Drawing the tokens from the logits (guidance's combination included).
+    pub sampling_ms: f64,
+}
+
+impl StageTimes {
+    /// Per-frame means of the three stages, in that order.
+    pub fn per_frame(&self) -> [f64; 3] {
+        let n = self.frames.max(1) as f64;
+        [self.next_frame_ms / n, self.tokens_ms / n, self.sampling_ms / n]
+    }
+}
+
 /// One context's prefill (its temporal KV cache and features), for rollouts that start
 /// from it again and again ([`Rollout::from_prefilled`]).
 #[derive(Debug, Clone)]
@@ -133,6 +155,9 @@ pub struct Rollout {
     sampler: Sampler,
     temporal: TemporalCache,
     frame_cache: FrameCache,
+    /// The internal-frame loop on flat buffers (CPU f32 models; `DW_NO_FAST_STEP=1` turns
+    /// it off), used whenever no internal-frame attention is captured.
+    fast: Option<FastInternal>,
     /// Tokens of the last `window` frames fed to the next-frame module, (B, 1, S) each.
     recent: VecDeque<Tensor>,
     /// The last output frame, not yet fed to the next-frame module, (B, 1, S).
@@ -142,8 +167,15 @@ pub struct Rollout {
     /// Weights captured while computing `f`.
     f_weights: Option<Tensor>,
     produced: usize,
+    times: StageTimes,
     /// Branches B; a guided rollout runs 2B rows, the reference rows after the branches.
     branches: usize,
+}
+
+/// Whether rollouts sample through [`FastInternal`] (unless `DW_NO_FAST_STEP=1`, kept to
+/// compare the two on one host).
+fn fast_step_enabled() -> bool {
+    std::env::var("DW_NO_FAST_STEP").map_or(true, |v| v != "1")
 }
 
 /// The largest pose-guidance scale the front ends (CLI, protocol, studies) accept: 3 and 5
@@ -249,11 +281,16 @@ impl Rollout {
             sampler,
             temporal,
             frame_cache: FrameCache::new(mcfg, rows, model.dtype(), model.device())?,
+            fast: match fast_step_enabled() {
+                true => FastInternal::new(model, rows)?,
+                false => None,
+            },
             recent,
             pending: None,
             f: out.f,
             f_weights: out.weights,
             produced: 0,
+            times: StageTimes::default(),
             branches,
         })
     }
@@ -314,22 +351,37 @@ impl Rollout {
 
     /// One frame over all rows; `poses` covers every row (branches, then references).
     fn step(&mut self, poses: Option<Vec<PoseTokens>>) -> Result<FrameOut> {
+        let start = std::time::Instant::now();
         if let Some(frame) = self.pending.take() {
             self.feed(frame)?;
         }
+        let fed = std::time::Instant::now();
+        let mut sampling = std::time::Duration::ZERO;
         let capture = self.cfg.capture;
         let (b, w) = (self.branches, self.cfg.guidance);
         let sampler = &mut self.sampler;
         let mut choose = |_slot: usize, logits: &Tensor| -> Result<Vec<u32>> {
-            if logits.dim(0)? == b {
-                return sampler.sample(logits);
-            }
-            // Guided: one draw per branch from the combined logits, fed to both its rows.
-            let (path, reference) = (logits.narrow(0, 0, b)?, logits.narrow(0, b, b)?);
-            let ids = sampler.sample(&(&reference + ((&path - &reference)? * w)?)?)?;
-            Ok([ids.as_slice(), ids.as_slice()].concat())
+            let t = std::time::Instant::now();
+            let ids = if logits.dim(0)? == b {
+                sampler.sample(logits)?
+            } else {
+                // Guided: one draw per branch from the combined logits, fed to both its rows.
+                let (path, reference) = (logits.narrow(0, 0, b)?, logits.narrow(0, b, b)?);
+                let ids = sampler.sample(&(&reference + ((&path - &reference)? * w)?)?)?;
+                [ids.as_slice(), ids.as_slice()].concat()
+            };
+            sampling += t.elapsed();
+            Ok(ids)
         };
-        let decoded = self.model.decode_frame(&self.f, poses.as_deref(), &mut choose, &mut self.frame_cache, capture)?;
+        let decoded = match &mut self.fast {
+            Some(fast) if capture.is_none_or(|r| r.kind != AttentionKind::Internal) => fast.decode_frame(&self.f, poses.as_deref(), &mut choose)?,
+            _ => self.model.decode_frame(&self.f, poses.as_deref(), &mut choose, &mut self.frame_cache, capture)?,
+        };
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        self.times.frames += 1;
+        self.times.next_frame_ms += ms(fed - start);
+        self.times.tokens_ms += ms(fed.elapsed() - sampling);
+        self.times.sampling_ms += ms(sampling);
         let rows: Vec<u32> = decoded.frames.iter().flat_map(|f| f.to_row()).collect();
         let (n, s) = (decoded.frames.len(), self.model.config().frame_tokens());
         self.pending = Some(Tensor::from_vec(rows, (n, 1, s), self.model.device())?);
@@ -368,9 +420,28 @@ impl Rollout {
         Ok(())
     }
 
+    /// Switches the flat-buffer internal-frame loop on or off (between frames; both give
+    /// the same logits to f32 rounding). On is the default where it applies.
+    pub fn set_fast_path(&mut self, on: bool) -> Result<()> {
+        self.fast = match on {
+            true => FastInternal::new(&self.model, self.frame_cache_rows())?,
+            false => None,
+        };
+        Ok(())
+    }
+
+    fn frame_cache_rows(&self) -> usize {
+        if self.cfg.guided() { 2 * self.branches } else { self.branches }
+    }
+
     /// The rollout's settings.
     pub fn config(&self) -> &RolloutConfig {
         &self.cfg
+    }
+
+    /// Where the time of the frames so far went.
+    pub fn stage_times(&self) -> StageTimes {
+        self.times
     }
 
     /// Frames generated so far.

@@ -8,7 +8,7 @@ use dw_worldmodel::WorldModelConfig;
 fn run_bench_reports_every_section() {
     let cfg = WorldModelConfig::tiny();
     let opts = BenchOptions { train_batch: 1, train_steps: 1, rollout_frames: 3, threads: vec![1], contexts: vec![1, 3], gpt2_train: true };
-    let report = run_bench(&cfg, &opts, &Device::Cpu).unwrap();
+    let report = run_bench(&cfg, &opts, None, &Device::Cpu).unwrap();
     assert_eq!(report.train.params, cfg.param_count().total);
     assert!(report.gpt2_train.is_some());
     assert_eq!(report.rollouts.len(), 2);
