@@ -147,6 +147,9 @@ pub(crate) struct StreamReport {
     pub generator: String,
     pub checkpoint: Option<String>,
     pub rollouts: Vec<StreamBench>,
+    /// The machine it ran on (absent in reports from before it was kept).
+    #[serde(default)]
+    pub host: Option<dw_worldmodel::bench::Host>,
 }
 
 /// Frames of each streamed rollout, as the explorer's default request.
@@ -262,7 +265,7 @@ fn measure_stream(checkpoint: Option<&Path>) -> Result<StreamReport> {
             stages: median_stages,
         });
     }
-    Ok(StreamReport { generator: info.name, checkpoint: info.checkpoint, rollouts: rows })
+    Ok(StreamReport { generator: info.name, checkpoint: info.checkpoint, rollouts: rows, host: Some(dw_worldmodel::bench::Host::detect()) })
 }
 
 /// [`measure_stream`] in a fresh `drivingworld bench --what stream` process, as `serve`

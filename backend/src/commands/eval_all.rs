@@ -900,7 +900,8 @@ fn summary_md(r: &AllReport) -> String {
     }
     if let Some(one) = r.stream.as_ref().and_then(|st| st.rollouts.iter().find(|b| b.branches == 1 && b.guidance == 1.0)) {
         let two = r.stream.as_ref().and_then(|st| st.rollouts.iter().find(|b| b.branches == 2));
-        row("Explorer stream (decoded frames, this machine): frames/s, first frame new scene / scene open", format!("{:.1} frames/s, {:.0} / {:.0} ms", one.frames_per_s, one.ms_to_first_frame, one.ms_to_first_frame_cached), two.map_or(String::new(), |t| format!("two branches {:.1} frames/s each, {:.0} / {:.0} ms", t.frames_per_s, t.ms_to_first_frame, t.ms_to_first_frame_cached)));
+        let on = r.stream.as_ref().and_then(|st| st.host.as_ref()).map_or("this machine".to_string(), |h| h.to_string());
+        row(&format!("Explorer stream (decoded frames, {on}): frames/s, first frame new scene / scene open"), format!("{:.1} frames/s, {:.0} / {:.0} ms", one.frames_per_s, one.ms_to_first_frame, one.ms_to_first_frame_cached), two.map_or(String::new(), |t| format!("two branches {:.1} frames/s each, {:.0} / {:.0} ms", t.frames_per_s, t.ms_to_first_frame, t.ms_to_first_frame_cached)));
     }
     if let Some(d) = &r.dilution {
         let mean = |name: &str| d.series.get(name).filter(|v| !v.is_empty()).map(|v| v.iter().map(|p| p.share).sum::<f64>() / v.len() as f64);

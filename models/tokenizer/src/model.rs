@@ -1016,6 +1016,25 @@ mod tests {
         Ok(())
     }
 
+    /// The real-time decoder's streaming decode (what a rollout shows) is its training-time
+    /// forward: the frame-by-frame sliding decode equals the reconstruction `forward_train`
+    /// makes of the same clip, and the full-clip decode of the codes.
+    #[test]
+    fn a_laid_out_decoder_streams_what_it_trained_on() -> Result<()> {
+        use crate::config::DecoderLayout;
+        let layout = DecoderLayout { widths: vec![8, 16], blocks: vec![1, 2], shuffle_into: vec![0] };
+        let cfg = TokenizerConfig { temporal_window: 3, decoder: Some(layout), ..TokenizerConfig::tiny() };
+        let vm = VarMap::new();
+        let m = VideoTokenizer::new(&cfg, vb64(&vm, 34))?;
+        let x = frames(6, 35)?;
+        let trained = m.forward_train(&x)?;
+        let full = m.decode_codes(&trained.codes)?;
+        assert!(max_diff(&full, &trained.recon)? < 1e-10);
+        let streamed = m.decode_streaming(&trained.codes, 0)?;
+        assert!(max_diff(&streamed, &trained.recon)? < 1e-10);
+        Ok(())
+    }
+
     #[test]
     fn per_frame_switch_makes_frames_independent() -> Result<()> {
         for temporal in [false, true] {

@@ -46,29 +46,68 @@ impl Matrix {
         assert!(x.len() >= m * k && y.len() >= m * n, "matrix ({k}, {n}) applied to {m} rows of buffers {} / {}", x.len(), y.len());
         // SAFETY: the three row-major matrices are in bounds (asserted above) and y aliases
         // neither x nor the weights (distinct Vecs, borrowed shared vs mutable).
-        unsafe {
-            gemm::gemm(
-                m,
-                n,
-                k,
-                y.as_mut_ptr(),
-                1,
-                n as isize,
-                accumulate,
-                x.as_ptr(),
-                1,
-                k as isize,
-                self.data.as_ptr(),
-                1,
-                n as isize,
-                1.0f32,
-                1.0f32,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            )
-        }
+        unsafe { self.columns(x, m, y.as_mut_ptr(), accumulate, 0, n) }
+    }
+
+    /// [`apply`](Self::apply) for a wide matrix (the vocabulary head), its columns in two
+    /// halves under `rayon::join`: a rollout samples beside the frame being decoded, and
+    /// when the decode finishes first its thread takes the second half; otherwise both
+    /// halves run here, one after the other, at the cost of one join.
+    fn apply_split(&self, x: &[f32], m: usize, y: &mut [f32], accumulate: bool) {
+        let (k, n) = (self.rows, self.cols);
+        assert!(x.len() >= m * k && y.len() >= m * n, "matrix ({k}, {n}) applied to {m} rows of buffers {} / {}", x.len(), y.len());
+        let half = n / 2;
+        let dst = SendPtr(y.as_mut_ptr());
+        // SAFETY: as in `apply`; the halves write disjoint columns of y.
+        rayon::join(
+            || unsafe { self.columns(x, m, dst.get(), accumulate, 0, half) },
+            || unsafe { self.columns(x, m, dst.get(), accumulate, half, n - half) },
+        );
+    }
+
+    /// y[:, from..from + cols] (+)= x W[:, from..from + cols], y (m, self.cols) row-major.
+    ///
+    /// # Safety
+    /// `y` must point to m * self.cols writable floats that nothing else reads or writes in
+    /// these columns meanwhile, and x must hold m * self.rows floats.
+    unsafe fn columns(&self, x: &[f32], m: usize, y: *mut f32, accumulate: bool, from: usize, cols: usize) {
+        let (k, n) = (self.rows, self.cols);
+        gemm::gemm(
+            m,
+            cols,
+            k,
+            y.add(from),
+            1,
+            n as isize,
+            accumulate,
+            x.as_ptr(),
+            1,
+            k as isize,
+            self.data.as_ptr().add(from),
+            1,
+            n as isize,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// A raw output pointer shared by the two halves of [`Matrix::apply_split`], which write
+/// disjoint columns.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+
+// SAFETY: only used for disjoint writes inside one `rayon::join`.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    fn get(self) -> *mut f32 {
+        self.0
     }
 }
 
@@ -317,7 +356,7 @@ impl FastInternal {
         for row in 0..b {
             sc.logits[row * v..(row + 1) * v].copy_from_slice(bias);
         }
-        head.apply(&sc.h, b, &mut sc.logits, true);
+        head.apply_split(&sc.h, b, &mut sc.logits, true);
         Ok(Tensor::from_slice(&sc.logits[..b * v], (b, v), &self.device)?)
     }
 }

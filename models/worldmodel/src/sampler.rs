@@ -70,6 +70,47 @@ pub struct Sampler {
     rngs: Vec<ChaCha8Rng>,
 }
 
+/// Ids by logit, best first, ties by lower id: the order of `total_cmp` on the logits,
+/// descending, then the id. Each logit becomes a u32 key whose ascending order is that
+/// descending order, and a stable radix sort by it keeps ties in id order: a few linear
+/// passes instead of a comparator reading two logits per comparison (full-vocabulary
+/// sampling sorts every token's logits).
+fn sorted_by_logit(logits: &[f32]) -> Vec<usize> {
+    // f32 bits mapped so unsigned order is total_cmp's order, then flipped for descending.
+    let descending = |x: f32| {
+        let b = x.to_bits();
+        !(if b & 0x8000_0000 != 0 { !b } else { b | 0x8000_0000 })
+    };
+    let mut idx: Vec<usize> = (0..logits.len()).collect();
+    radsort::sort_by_key(&mut idx, |&i| descending(logits[i]));
+    idx
+}
+
+/// The candidate `u` (in [0, 1)) falls on when each takes its share exp(arg) of the total,
+/// `idx` best first (arg 0 for the first). The exps are taken only as far as they count:
+/// below exp(-37) a term is under half an ulp of a total that is already >= 1, so adding it
+/// changes nothing, and the walk rarely goes past the first few. The same draw, bit for bit,
+/// as summing and walking every candidate.
+fn draw(idx: &[usize], arg: impl Fn(usize) -> f64, u: f64) -> usize {
+    let mut total = 0.0;
+    for &i in idx {
+        let a = arg(i);
+        if a < -37.0 {
+            break;
+        }
+        total += a.exp();
+    }
+    let mut target = u * total;
+    for &i in idx {
+        let q = arg(i).exp();
+        if target < q {
+            return i;
+        }
+        target -= q;
+    }
+    idx[idx.len() - 1]
+}
+
 impl Sampler {
     /// A sampler for `branches` rows.
     pub fn new(cfg: SamplerConfig, branches: usize) -> Result<Self> {
@@ -117,17 +158,22 @@ impl Sampler {
             return Ok(best.unwrap_or(0) as u32);
         }
         // Candidates sorted by logit, best first (ties: lower id first, for determinism).
-        let mut idx: Vec<usize> = (0..logits.len()).collect();
         let by_logit = |a: &usize, b: &usize| logits[*b].total_cmp(&logits[*a]).then(a.cmp(b));
-        if let Some(k) = self.cfg.top_k {
-            if k < idx.len() {
+        let idx: Vec<usize> = match self.cfg.top_k {
+            Some(k) if k < logits.len() => {
+                let mut idx: Vec<usize> = (0..logits.len()).collect();
                 idx.select_nth_unstable_by(k - 1, by_logit);
                 idx.truncate(k);
+                idx.sort_unstable_by(by_logit);
+                idx
             }
-        }
-        idx.sort_unstable_by(by_logit);
+            _ => sorted_by_logit(logits),
+        };
         let inv_t = 1.0 / self.cfg.temperature;
         let max = logits[idx[0]] as f64;
+        if self.cfg.top_p.is_none() {
+            return Ok(draw(&idx, |i| (logits[i] as f64 - max) * inv_t, u) as u32);
+        }
         let mut probs: Vec<f64> = idx.iter().map(|&i| ((logits[i] as f64 - max) * inv_t).exp()).collect();
         let total: f64 = probs.iter().sum();
         if let Some(p) = self.cfg.top_p {
@@ -151,5 +197,48 @@ impl Sampler {
             target -= q;
         }
         Ok(idx[probs.len() - 1] as u32)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_key_sort_orders_as_the_logit_comparator() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        // Ties, both zeros, negatives, infinities and subnormals among ordinary values.
+        let mut logits: Vec<f32> = (0..3000).map(|_| (rng.random::<f32>() - 0.5) * 40.0).collect();
+        logits.extend([0.0, -0.0, 0.0, f32::INFINITY, f32::NEG_INFINITY, 1e-40, -1e-40, 3.5, 3.5, -7.25, -7.25]);
+        logits.extend((0..200).map(|i| (i % 7) as f32));
+        let mut want: Vec<usize> = (0..logits.len()).collect();
+        want.sort_unstable_by(|a, b| logits[*b].total_cmp(&logits[*a]).then(a.cmp(b)));
+        assert_eq!(sorted_by_logit(&logits), want);
+    }
+
+    /// `draw` against summing and walking every candidate's share (the sampler before it).
+    #[test]
+    fn draw_matches_the_full_sum_and_walk() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for spread in [0.5f32, 5.0, 60.0] {
+            let logits: Vec<f32> = (0..4096).map(|_| (rng.random::<f32>() - 0.5) * spread).collect();
+            let idx = sorted_by_logit(&logits);
+            let max = logits[idx[0]] as f64;
+            let probs: Vec<f64> = idx.iter().map(|&i| (logits[i] as f64 - max).exp()).collect();
+            let total: f64 = probs.iter().sum();
+            for _ in 0..2000 {
+                let u: f64 = rng.random();
+                let mut target = u * total;
+                let mut want = idx[idx.len() - 1];
+                for (j, q) in probs.iter().enumerate() {
+                    if target < *q {
+                        want = idx[j];
+                        break;
+                    }
+                    target -= q;
+                }
+                assert_eq!(draw(&idx, |i| logits[i] as f64 - max, u), want, "spread {spread}, u {u}");
+            }
+        }
     }
 }
