@@ -52,8 +52,13 @@ impl Matrix {
     /// [`apply`](Self::apply) for a wide matrix (the vocabulary head), its columns in two
     /// halves under `rayon::join`: a rollout samples beside the frame being decoded, and
     /// when the decode finishes first its thread takes the second half; otherwise both
-    /// halves run here, one after the other, at the cost of one join.
+    /// halves run here, one after the other, at the cost of one join. Outside a rayon
+    /// worker a join would hand work to the pool and wait on it at every token (measured:
+    /// the token loop 17 -> 31 ms a frame), so there it is one call.
     fn apply_split(&self, x: &[f32], m: usize, y: &mut [f32], accumulate: bool) {
+        if rayon::current_thread_index().is_none() {
+            return self.apply(x, m, y, accumulate);
+        }
         let (k, n) = (self.rows, self.cols);
         assert!(x.len() >= m * k && y.len() >= m * n, "matrix ({k}, {n}) applied to {m} rows of buffers {} / {}", x.len(), y.len());
         let half = n / 2;
