@@ -238,11 +238,10 @@ impl Trainer {
     /// Only before the first step of a run (the Adam moments are rebuilt for the new
     /// variables), as after [`warm_start`](Self::warm_start).
     pub fn grow_decoder(&mut self, extra: usize) -> Result<()> {
-        if self.opt.steps() > 0 {
-            bail!("the decoder can only grow before a run's first step ({} taken)", self.opt.steps());
-        }
-        if self.frozen.is_some() {
-            bail!("grow the decoder before freezing the codes");
+        self.check_decoder_change("grow", "grow the decoder")?;
+        if self.cfg.decoder.is_some() {
+            // A layout fixes every level's depth: extra blocks would build nothing.
+            bail!("a laid-out decoder grows by a new layout (relayout_decoder), not by extra blocks");
         }
         let before: std::collections::HashSet<String> = self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.keys().cloned().collect();
         let mut cfg = self.cfg.clone();
@@ -270,12 +269,7 @@ impl Trainer {
     /// blocks of each low-resolution level), the rest start from the seed, and variables
     /// the layout drops are removed. Only before a run's first step and before freezing.
     pub fn relayout_decoder(&mut self, layout: DecoderLayout) -> Result<()> {
-        if self.opt.steps() > 0 {
-            bail!("the decoder can only be laid out anew before a run's first step ({} taken)", self.opt.steps());
-        }
-        if self.frozen.is_some() {
-            bail!("lay the decoder out before freezing the codes");
-        }
+        self.check_decoder_change("be laid out anew", "lay the decoder out")?;
         let cfg = TokenizerConfig { decoder: Some(layout), decoder_extra_blocks: 0, ..self.cfg.clone() };
         let wanted: HashMap<String, candle_core::Shape> = checkpoint::expected_tensors(&cfg)?.into_iter().collect();
         {
@@ -285,6 +279,18 @@ impl Trainer {
         self.model = self.model_for(&cfg)?;
         self.opt = new_optimizer(&self.varmap, &self.train)?;
         self.cfg = cfg;
+        Ok(())
+    }
+
+    /// A decoder can change shape only before a run's first step (the Adam moments are
+    /// rebuilt for its new variables) and before the codes are frozen (the frozen digest).
+    fn check_decoder_change(&self, verb: &str, imperative: &str) -> Result<()> {
+        if self.opt.steps() > 0 {
+            bail!("the decoder can only {verb} before a run's first step ({} taken)", self.opt.steps());
+        }
+        if self.frozen.is_some() {
+            bail!("{imperative} before freezing the codes");
+        }
         Ok(())
     }
 
@@ -758,6 +764,7 @@ mod tests {
         let layout = DecoderLayout { widths: vec![4, 16], blocks: vec![1, 1], shuffle_into: vec![0] };
         b.relayout_decoder(layout.clone())?;
         assert_eq!(b.config().decoder.as_ref(), Some(&layout));
+        assert!(b.grow_decoder(1).is_err(), "extra blocks would not reach a laid-out decoder");
         assert_eq!(kept(&b, "decoder.mid.block_1.conv1.weight"), mid);
         assert_eq!(kept(&b, "decoder.conv_in.weight"), conv_in);
         assert!(kept(&b, "decoder.up.1.block.1.conv1.weight").is_none(), "a dropped block is gone");

@@ -237,13 +237,7 @@ pub fn bench_rollout(model: &DrivingWorld, context: usize, branches: usize, fram
         }
         Ok(())
     })?;
-    let all = rollout.stage_times();
-    let later = crate::rollout::StageTimes {
-        frames: all.frames - first_times.frames,
-        next_frame_ms: all.next_frame_ms - first_times.next_frame_ms,
-        tokens_ms: all.tokens_ms - first_times.tokens_ms,
-        sampling_ms: all.sampling_ms - first_times.sampling_ms,
-    };
+    let later = rollout.stage_times().since(&first_times);
     let per_frame = rest / (frames - 1) as f64;
     Ok(RolloutBench {
         branches,
@@ -430,9 +424,8 @@ pub struct BenchReport {
     pub compute: Vec<ComputeRate>,
 }
 
-/// Runs the whole benchmark for a config, its rollouts on `weights` when given (trained
-/// weights loaded from an f16 file take the f16 path of the sampling loop) and on randomly
-/// initialised f32 weights otherwise.
+/// Runs the whole benchmark for a config, its rollouts on `weights` when given (the shipped
+/// model, say) and on randomly initialised weights otherwise.
 pub fn run_bench(cfg: &WorldModelConfig, opts: &BenchOptions, weights: Option<&DrivingWorld>, device: &Device) -> Result<BenchReport> {
     let frames = cfg.context_frames + 1;
     let train = bench_train_step::<DrivingWorld>(cfg, opts.train_batch, frames, opts.train_steps, device)?;

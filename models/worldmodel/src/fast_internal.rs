@@ -42,11 +42,16 @@ impl Matrix {
 
     /// `y (m, cols) = x (m, rows) W`, or `y += x W` with `accumulate`: one gemm call.
     fn apply(&self, x: &[f32], m: usize, y: &mut [f32], accumulate: bool) {
-        let (k, n) = (self.rows, self.cols);
-        assert!(x.len() >= m * k && y.len() >= m * n, "matrix ({k}, {n}) applied to {m} rows of buffers {} / {}", x.len(), y.len());
+        self.check(x, m, y);
         // SAFETY: the three row-major matrices are in bounds (asserted above) and y aliases
         // neither x nor the weights (distinct Vecs, borrowed shared vs mutable).
-        unsafe { self.columns(x, m, y.as_mut_ptr(), accumulate, 0, n) }
+        unsafe { self.columns(x, m, y.as_mut_ptr(), accumulate, 0, self.cols) }
+    }
+
+    /// x holds m rows of the input and y m rows of the output.
+    fn check(&self, x: &[f32], m: usize, y: &[f32]) {
+        let (k, n) = (self.rows, self.cols);
+        assert!(x.len() >= m * k && y.len() >= m * n, "matrix ({k}, {n}) applied to {m} rows of buffers {} / {}", x.len(), y.len());
     }
 
     /// [`apply`](Self::apply) for a wide matrix (the vocabulary head), its columns in two
@@ -59,9 +64,8 @@ impl Matrix {
         if rayon::current_thread_index().is_none() {
             return self.apply(x, m, y, accumulate);
         }
-        let (k, n) = (self.rows, self.cols);
-        assert!(x.len() >= m * k && y.len() >= m * n, "matrix ({k}, {n}) applied to {m} rows of buffers {} / {}", x.len(), y.len());
-        let half = n / 2;
+        self.check(x, m, y);
+        let (n, half) = (self.cols, self.cols / 2);
         let dst = SendPtr(y.as_mut_ptr());
         // SAFETY: as in `apply`; the halves write disjoint columns of y.
         rayon::join(

@@ -410,12 +410,12 @@ impl DrivingWorld {
                 .internal
                 .iter()
                 .map(|b| FastBlockWeights {
-                    ln_attn: (&b.ln_attn.weight, &b.ln_attn.bias),
+                    ln_attn: pair(&b.ln_attn),
                     qkv: &b.attn.qkv.weight,
                     q_norm: &b.attn.q_norm.weight,
                     k_norm: &b.attn.k_norm.weight,
                     proj: &b.attn.proj.weight,
-                    ln_mlp: (&b.ln_mlp.weight, &b.ln_mlp.bias),
+                    ln_mlp: pair(&b.ln_mlp),
                     fc: &b.mlp.fc.weight,
                     fc_proj: &b.mlp.proj.weight,
                 })

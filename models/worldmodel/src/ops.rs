@@ -17,7 +17,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layo
 use multiversion::multiversion;
 
 /// Float types the kernels support.
-trait Real: WithDType {
+pub(crate) trait Real: WithDType {
     fn sqrt(self) -> Self;
     fn exp(self) -> Self;
     fn ln(self) -> Self;
@@ -186,16 +186,9 @@ fn ln_stats<T: Real>(row: &[T], eps: f64) -> (T, T) {
     (mean, rstd)
 }
 
-#[multiversion(targets("x86_64+avx2"))]
 fn ln_fwd<T: Real>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
-    let c = w.len();
     let mut y = vec![T::zero(); x.len()];
-    for (xr, yr) in x.chunks_exact(c).zip(y.chunks_exact_mut(c)) {
-        let (mean, rstd) = ln_stats(xr, eps);
-        for i in 0..c {
-            yr[i] = (xr[i] - mean) * rstd * w[i] + b[i];
-        }
-    }
+    layer_norm_rows(x, w, b, eps, &mut y);
     y
 }
 
@@ -279,16 +272,9 @@ fn rms_rstd<T: Real>(row: &[T], eps: f64) -> T {
     T::one() / (ms / T::from_f64(row.len() as f64) + T::from_f64(eps)).sqrt()
 }
 
-#[multiversion(targets("x86_64+avx2"))]
 fn rms_fwd<T: Real>(x: &[T], w: &[T], eps: f64, scale: f64) -> Vec<T> {
-    let c = w.len();
-    let mut y = vec![T::zero(); x.len()];
-    for (xr, yr) in x.chunks_exact(c).zip(y.chunks_exact_mut(c)) {
-        let rstd = rms_rstd(xr, eps) * T::from_f64(scale);
-        for i in 0..c {
-            yr[i] = xr[i] * rstd * w[i];
-        }
-    }
+    let mut y = x.to_vec();
+    rms_norm_rows(&mut y, w, eps, T::from_f64(scale));
     y
 }
 
@@ -468,15 +454,9 @@ const FRAC_1_SQRT_2: f64 = std::f64::consts::FRAC_1_SQRT_2;
 /// 1 / sqrt(2 pi)
 const INV_SQRT_2PI: f64 = 0.398_942_280_401_432_7;
 
-#[multiversion(targets("x86_64+avx2"))]
 fn gelu_fwd<T: Real>(xs: &[T]) -> Vec<T> {
-    let (half, k) = (T::from_f64(0.5), T::from_f64(FRAC_1_SQRT_2));
-    // A plain loop, not map-collect: std's collect loop is not built for AVX2, and it could
-    // not inline an AVX2 closure.
-    let mut y = vec![T::zero(); xs.len()];
-    for (yv, &x) in y.iter_mut().zip(xs) {
-        *yv = half * x * (T::one() + (x * k).erf());
-    }
+    let mut y = xs.to_vec();
+    gelu_in_place(&mut y);
     y
 }
 
@@ -591,12 +571,13 @@ pub(crate) fn cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor>
     logits.contiguous()?.apply_op2_arc(&targets.contiguous()?, std::sync::Arc::new(Box::new(CrossEntropyOp)))?.mean_all()
 }
 
-// ---------------------------------------------------------------- in-place f32 row kernels
-// For the internal-frame token loop (`fast_internal`), which runs on preallocated buffers.
+// ---------------------------------------------------------------- row kernels into given buffers
+// The forward passes above, and the internal-frame token loop (`fast_internal`), which runs
+// on preallocated buffers.
 
 /// LayerNorm of each `w.len()`-wide row of `x` into `y`.
 #[multiversion(targets("x86_64+avx2"))]
-pub(crate) fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f64, y: &mut [f32]) {
+pub(crate) fn layer_norm_rows<T: Real>(x: &[T], w: &[T], b: &[T], eps: f64, y: &mut [T]) {
     let c = w.len();
     for (xr, yr) in x.chunks_exact(c).zip(y.chunks_exact_mut(c)) {
         let (mean, rstd) = ln_stats(xr, eps);
@@ -608,7 +589,7 @@ pub(crate) fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f64, y: &mut
 
 /// RMSNorm of each `w.len()`-wide row of `x` in place, times `scale`.
 #[multiversion(targets("x86_64+avx2"))]
-pub(crate) fn rms_norm_rows(x: &mut [f32], w: &[f32], eps: f64, scale: f32) {
+pub(crate) fn rms_norm_rows<T: Real>(x: &mut [T], w: &[T], eps: f64, scale: T) {
     let c = w.len();
     for xr in x.chunks_exact_mut(c) {
         let rstd = rms_rstd(xr, eps) * scale;
@@ -618,12 +599,14 @@ pub(crate) fn rms_norm_rows(x: &mut [f32], w: &[f32], eps: f64, scale: f32) {
     }
 }
 
-/// GELU (erf form) in place: the same function as [`gelu_erf`].
+/// GELU (erf form) in place: the function of [`gelu_erf`].
 #[multiversion(targets("x86_64+avx2"))]
-pub(crate) fn gelu_in_place(xs: &mut [f32]) {
-    let k = FRAC_1_SQRT_2 as f32;
+pub(crate) fn gelu_in_place<T: Real>(xs: &mut [T]) {
+    let (half, k) = (T::from_f64(0.5), T::from_f64(FRAC_1_SQRT_2));
+    // A plain loop, not map-collect: std's collect loop is not built for AVX2, and it could
+    // not inline an AVX2 closure.
     for x in xs.iter_mut() {
-        *x = 0.5 * *x * (1.0 + erf_f32(*x * k));
+        *x = half * *x * (T::one() + (*x * k).erf());
     }
 }
 

@@ -66,6 +66,11 @@ impl RolloutConfig {
     pub fn guided(&self) -> bool {
         self.guidance != 1.0
     }
+
+    /// Rows a rollout of `branches` branches runs: guidance adds a reference row to each.
+    fn rows(&self, branches: usize) -> usize {
+        if self.guided() { 2 * branches } else { branches }
+    }
 }
 
 /// Attention weights captured for one output frame (head `request.head`, layer `request.layer`).
@@ -112,6 +117,16 @@ pub struct StageTimes {
 }
 
 impl StageTimes {
+    /// The time since `earlier`, an earlier reading of the same rollout.
+    pub fn since(&self, earlier: &StageTimes) -> StageTimes {
+        StageTimes {
+            frames: self.frames - earlier.frames,
+            next_frame_ms: self.next_frame_ms - earlier.next_frame_ms,
+            tokens_ms: self.tokens_ms - earlier.tokens_ms,
+            sampling_ms: self.sampling_ms - earlier.sampling_ms,
+        }
+    }
+
     /// Per-frame means of the three stages, in that order.
     pub fn per_frame(&self) -> [f64; 3] {
         let n = self.frames.max(1) as f64;
@@ -220,7 +235,7 @@ impl Rollout {
             bail!("the context was prefilled for a window of {} frames, the rollout asks for {window}", prefilled.window);
         }
         let sampler = Sampler::new(cfg.sampler, branches)?;
-        let rows = if cfg.guided() { 2 * branches } else { branches };
+        let rows = cfg.rows(branches);
         let (_, t, s) = prefilled.context.dims3()?;
         let context = prefilled.context.broadcast_as((rows, t, s))?.contiguous()?;
         let out = StepOut { f: repeat_rows(&prefilled.f, rows)?, weights: None };
@@ -424,14 +439,10 @@ impl Rollout {
     /// the same logits to f32 rounding). On is the default where it applies.
     pub fn set_fast_path(&mut self, on: bool) -> Result<()> {
         self.fast = match on {
-            true => FastInternal::new(&self.model, self.frame_cache_rows())?,
+            true => FastInternal::new(&self.model, self.cfg.rows(self.branches))?,
             false => None,
         };
         Ok(())
-    }
-
-    fn frame_cache_rows(&self) -> usize {
-        if self.cfg.guided() { 2 * self.branches } else { self.branches }
     }
 
     /// The rollout's settings.
